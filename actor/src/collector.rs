@@ -1,0 +1,90 @@
+use apex_envs::{EnvError, VecEnv, VecStep};
+use apex_nets::Policy;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+/// How actions are perturbed while collecting.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Exploration {
+    /// Sample the SAC policy `tanh(μ + σ ε)`.
+    Sample,
+    /// TD3: `clip(tanh(μ) + N(0, σ²), -1, 1)`.
+    Gaussian { sigma: f32 },
+}
+
+/// Steps a [`VecEnv`] with a policy. Actions are produced in `[-1, 1]` (the networks' space,
+/// which the replay stores) and rescaled to the env's bounds only to step it.
+pub struct Collector {
+    envs: VecEnv,
+    exploration: Exploration,
+    rng: StdRng,
+    /// Unit-space actions of the last step, `n × act_dim`.
+    actions: Vec<f32>,
+    env_actions: Vec<f32>,
+    eps: Vec<f32>,
+}
+
+impl Collector {
+    pub fn new(envs: VecEnv, exploration: Exploration, seed: u64) -> Self {
+        let width = envs.len() * envs.spec().act_dim();
+        Self {
+            envs,
+            exploration,
+            rng: StdRng::seed_from_u64(seed),
+            actions: vec![0.0; width],
+            env_actions: vec![0.0; width],
+            eps: vec![0.0; width],
+        }
+    }
+
+    pub fn envs(&self) -> &VecEnv {
+        &self.envs
+    }
+
+    /// The observations the next step acts on.
+    pub fn obs(&self) -> &[f32] {
+        self.envs.obs()
+    }
+
+    /// The unit-space actions taken by the last [`Collector::step`].
+    pub fn actions(&self) -> &[f32] {
+        &self.actions
+    }
+
+    /// One step of every env: uniform random actions without a policy (warm-up), else the
+    /// policy with this collector's exploration.
+    pub fn step(&mut self, policy: Option<&Policy>) -> Result<&VecStep, EnvError> {
+        match policy {
+            None => {
+                for a in &mut self.actions {
+                    *a = self.rng.random_range(-1.0..=1.0);
+                }
+            }
+            Some(policy) => {
+                for e in &mut self.eps {
+                    *e = StandardNormal.sample(&mut self.rng);
+                }
+                self.actions = match self.exploration {
+                    Exploration::Sample => policy.act(self.envs.obs(), Some(&self.eps)),
+                    Exploration::Gaussian { sigma } => {
+                        let mut a = policy.act(self.envs.obs(), None);
+                        for x in &mut a {
+                            let e: f32 = StandardNormal.sample(&mut self.rng);
+                            *x = (*x + sigma * e).clamp(-1.0, 1.0);
+                        }
+                        a
+                    }
+                };
+            }
+        }
+        let space = &self.envs.spec().action_space;
+        let d = space.dim();
+        for (u, x) in self.actions.chunks_exact(d).zip(self.env_actions.chunks_exact_mut(d)) {
+            space.from_unit(u, x);
+        }
+        self.envs.step(&self.env_actions)
+    }
+}

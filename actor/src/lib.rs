@@ -1,0 +1,10 @@
+//! The acting side of a run: N environments stepped together with one batched policy forward per
+//! step ([`Collector`]), the exploration of each algorithm ([`Exploration`]), and deterministic
+//! evaluation ([`evaluate`]). The single-process trainer drives a `Collector` in its own loop;
+//! the `apex-actor` process of the distributed mode will drive the same one.
+
+mod collector;
+mod evaluate;
+
+pub use collector::{Collector, Exploration};
+pub use evaluate::{EvalResult, evaluate};

@@ -1,0 +1,69 @@
+use apex_proto::{RunSpec, SpaceError};
+
+/// What a step returns besides the observation, which it writes in place.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Outcome {
+    pub reward: f64,
+    /// The MDP reached a terminal state: do not bootstrap from the next observation.
+    pub terminated: bool,
+    /// The episode was cut (time limit): the next observation is still a valid bootstrap.
+    pub truncated: bool,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EnvError {
+    #[error("bad action for {env}: {source}")]
+    BadAction {
+        env: String,
+        #[source]
+        source: SpaceError,
+    },
+    #[error("observation buffer for {env} has length {got}, expected {expected}")]
+    BadObsBuffer {
+        env: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("step called on {0} before reset")]
+    NotReset(String),
+    #[error(
+        "unknown environment id `{id}`; available: {}",
+        crate::registry::ids().join(", ")
+    )]
+    UnknownId { id: String },
+}
+
+/// One environment with gymnasium's `reset`/`step` semantics.
+pub trait Env: Send {
+    /// Id, spaces and time limit. The time limit is applied by [`crate::TimeLimit`].
+    fn spec(&self) -> &RunSpec;
+
+    /// Starts an episode. `Some(seed)` reseeds the env's generator, as gymnasium's
+    /// `reset(seed=...)`; `None` continues the current stream.
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), EnvError>;
+
+    /// Applies `action` and writes the next observation into `obs`.
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<Outcome, EnvError>;
+}
+
+/// The checks every env runs on its arguments before touching its state.
+pub(crate) fn check_step(spec: &RunSpec, action: &[f32], obs: &[f32]) -> Result<(), EnvError> {
+    spec.action_space
+        .validate(action)
+        .map_err(|source| EnvError::BadAction {
+            env: spec.env_id.clone(),
+            source,
+        })?;
+    check_obs(spec, obs)
+}
+
+pub(crate) fn check_obs(spec: &RunSpec, obs: &[f32]) -> Result<(), EnvError> {
+    if obs.len() != spec.obs_dim() {
+        return Err(EnvError::BadObsBuffer {
+            env: spec.env_id.clone(),
+            expected: spec.obs_dim(),
+            got: obs.len(),
+        });
+    }
+    Ok(())
+}

@@ -1,0 +1,20 @@
+//! Environments with gymnasium's semantics, behind one [`Env`] trait.
+//!
+//! - [`Env`]: reset with a seed, step to `(reward, terminated, truncated)` writing the observation
+//!   into the caller's buffer (no allocation per step).
+//! - [`TimeLimit`]: gymnasium's `TimeLimit` wrapper; [`make`] applies it from the registry.
+//! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on.
+//! - [`registry`]: gymnasium ids to constructors.
+
+mod classic;
+mod env;
+pub mod registry;
+mod time_limit;
+mod vec_env;
+
+pub use apex_proto::{BoxSpace, RunSpec};
+pub use classic::{MountainCarContinuous, Pendulum};
+pub use env::{Env, EnvError, Outcome};
+pub use registry::{available, make};
+pub use time_limit::TimeLimit;
+pub use vec_env::{VecEnv, VecStep};

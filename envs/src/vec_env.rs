@@ -1,0 +1,167 @@
+use crate::{Env, EnvError};
+use apex_proto::RunSpec;
+
+/// The result of stepping every env once; rows are envs, row-major.
+#[derive(Clone, Debug, Default)]
+pub struct VecStep {
+    /// The observation each transition ends in: the true final observation where an episode
+    /// ended, which is what the replay must store.
+    pub next_obs: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// Return and length of the episodes that ended on this step, with the env index.
+    pub finished: Vec<(usize, f64, usize)>,
+}
+
+/// N copies of one env stepped together. An env whose episode ends is reset in the same step
+/// (gymnasium's "same-step" autoreset): [`VecEnv::obs`] then holds the first observation of the
+/// new episode, while [`VecStep::next_obs`] keeps the final one.
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    spec: RunSpec,
+    obs: Vec<f32>,
+    step: VecStep,
+    returns: Vec<f64>,
+    lengths: Vec<usize>,
+}
+
+impl VecEnv {
+    /// Builds `n` envs from `make` and resets env `i` with `seed + i`.
+    pub fn new(
+        n: usize,
+        seed: u64,
+        mut make: impl FnMut() -> Result<Box<dyn Env>, EnvError>,
+    ) -> Result<Self, EnvError> {
+        let envs = (0..n.max(1)).map(|_| make()).collect::<Result<Vec<_>, _>>()?;
+        let spec = envs[0].spec().clone();
+        let (n, d) = (envs.len(), spec.obs_dim());
+        let mut v = Self {
+            envs,
+            obs: vec![0.0; n * d],
+            step: VecStep {
+                next_obs: vec![0.0; n * d],
+                reward: vec![0.0; n],
+                terminated: vec![false; n],
+                truncated: vec![false; n],
+                finished: Vec::new(),
+            },
+            returns: vec![0.0; n],
+            lengths: vec![0; n],
+            spec,
+        };
+        for (i, env) in v.envs.iter_mut().enumerate() {
+            env.reset(Some(seed.wrapping_add(i as u64)), &mut v.obs[i * d..(i + 1) * d])?;
+        }
+        Ok(v)
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    pub fn spec(&self) -> &RunSpec {
+        &self.spec
+    }
+
+    /// The observations to act on, `len() × obs_dim`.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Steps env `i` with row `i` of `actions` (`len() × act_dim`). All actions are checked
+    /// before any env moves, so a bad batch leaves every env where it was.
+    pub fn step(&mut self, actions: &[f32]) -> Result<&VecStep, EnvError> {
+        let (d, a) = (self.spec.obs_dim(), self.spec.act_dim());
+        let expected = self.len() * a;
+        if actions.len() != expected {
+            return Err(EnvError::BadAction {
+                env: self.spec.env_id.clone(),
+                source: apex_proto::SpaceError::WrongLength {
+                    expected,
+                    got: actions.len(),
+                },
+            });
+        }
+        for row in actions.chunks_exact(a) {
+            self.spec
+                .action_space
+                .validate(row)
+                .map_err(|source| EnvError::BadAction {
+                    env: self.spec.env_id.clone(),
+                    source,
+                })?;
+        }
+        self.step.finished.clear();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let next = &mut self.step.next_obs[i * d..(i + 1) * d];
+            let out = env.step(&actions[i * a..(i + 1) * a], next)?;
+            self.step.reward[i] = out.reward as f32;
+            self.step.terminated[i] = out.terminated;
+            self.step.truncated[i] = out.truncated;
+            self.returns[i] += out.reward;
+            self.lengths[i] += 1;
+            let obs = &mut self.obs[i * d..(i + 1) * d];
+            if out.terminated || out.truncated {
+                self.step.finished.push((i, self.returns[i], self.lengths[i]));
+                self.returns[i] = 0.0;
+                self.lengths[i] = 0;
+                env.reset(None, obs)?;
+            } else {
+                obs.copy_from_slice(next);
+            }
+        }
+        Ok(&self.step)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::make;
+
+    #[test]
+    fn auto_resets_and_keeps_the_final_observation() {
+        let mut v = VecEnv::new(3, 7, || make("Pendulum-v1")).unwrap();
+        assert_eq!(v.obs().len(), 9);
+        let mut finished = 0;
+        for t in 1..=200 {
+            let step = v.step(&[0.5, -0.5, 0.0]).unwrap().clone();
+            assert!(step.truncated.iter().all(|&x| x == (t == 200)));
+            finished += step.finished.len();
+            if t == 200 {
+                // The stored final observation differs from the fresh reset one.
+                assert_ne!(&step.next_obs[0..3], &v.obs()[0..3]);
+            }
+        }
+        assert_eq!(finished, 3);
+        assert!(v.step(&[0.0; 3]).unwrap().finished.is_empty());
+    }
+
+    #[test]
+    fn same_seed_same_trajectory_and_distinct_envs() {
+        let run = || {
+            let mut v = VecEnv::new(2, 11, || make("Pendulum-v1")).unwrap();
+            (0..50)
+                .map(|_| v.step(&[1.0, 1.0]).unwrap().next_obs.clone())
+                .collect::<Vec<_>>()
+        };
+        let a = run();
+        assert_eq!(a, run());
+        assert_ne!(a[0][0..3], a[0][3..6], "envs must get different seeds");
+    }
+
+    #[test]
+    fn bad_batches_are_rejected_before_any_env_moves() {
+        let mut v = VecEnv::new(2, 0, || make("Pendulum-v1")).unwrap();
+        let before = v.obs().to_vec();
+        assert!(v.step(&[0.0]).is_err());
+        assert!(v.step(&[0.0, f32::NAN]).is_err());
+        assert_eq!(v.obs(), &before[..]);
+        assert!(VecEnv::new(2, 0, || make("Nope-v0")).is_err());
+    }
+}

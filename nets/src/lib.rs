@@ -1,0 +1,32 @@
+//! The networks of the method, defined once and used by the learner (training, on an autodiff
+//! device) and by actors (inference, through [`Policy`]).
+//!
+//! - [`Torso`]: the hidden layers in one of four connectivities, MLP-DenseNet among them.
+//! - [`Ofenet`]: `phi_s`, `phi_sa` and the linear head of the auxiliary task (thesis §2.3).
+//! - [`Actor`] (tanh-Gaussian for SAC, deterministic for TD3) and [`TwinCritic`].
+//! - [`polyak`]: target-network tracking; [`Policy`]: batched inference from `f32` slices.
+//!
+//! Linear weights are stored `[in, out]` (burn's row layout), so a `safetensors` checkpoint holds
+//! `x @ W + b` weights, the transpose of `torch.nn.Linear.weight`.
+
+mod activation;
+mod actor;
+mod critic;
+mod device;
+mod ofenet;
+mod policy;
+mod polyak;
+mod tensor;
+mod torso;
+
+pub use activation::Activation;
+pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
+pub use critic::TwinCritic;
+pub use device::{DeviceChoice, DeviceError, device};
+pub use ofenet::{Ofenet, OfenetConfig};
+pub use policy::Policy;
+pub use polyak::polyak;
+pub use tensor::{from_rows, to_vec};
+pub use torso::{Arch, Torso, TorsoConfig};
+
+pub use burn;

@@ -1,0 +1,97 @@
+use serde::{Deserialize, Serialize};
+
+/// A bounded box of `f32`, gymnasium's `Box` space for one flat vector.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BoxSpace {
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SpaceError {
+    #[error("expected a vector of length {expected}, got {got}")]
+    WrongLength { expected: usize, got: usize },
+    #[error("element {index} is not finite ({value})")]
+    NotFinite { index: usize, value: f32 },
+}
+
+impl BoxSpace {
+    /// The same bounds in every dimension.
+    pub fn uniform(dim: usize, low: f32, high: f32) -> Self {
+        Self {
+            low: vec![low; dim],
+            high: vec![high; dim],
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+
+    /// Checks length and finiteness; bounds are not enforced (envs clip, as gymnasium does).
+    pub fn validate(&self, x: &[f32]) -> Result<(), SpaceError> {
+        if x.len() != self.dim() {
+            return Err(SpaceError::WrongLength {
+                expected: self.dim(),
+                got: x.len(),
+            });
+        }
+        match x.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(SpaceError::NotFinite {
+                index,
+                value: x[index],
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Maps `u` in [-1, 1] (a tanh-squashed policy output) affinely onto the box.
+    pub fn from_unit(&self, u: &[f32], out: &mut [f32]) {
+        for (((o, &u), &lo), &hi) in out.iter_mut().zip(u).zip(&self.low).zip(&self.high) {
+            *o = lo + (u.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+        }
+    }
+
+    /// The inverse of [`BoxSpace::from_unit`].
+    pub fn to_unit(&self, x: &[f32], out: &mut [f32]) {
+        for (((o, &x), &lo), &hi) in out.iter_mut().zip(x).zip(&self.low).zip(&self.high) {
+            *o = (2.0 * (x - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validate_rejects_wrong_length_and_nan() {
+        let s = BoxSpace::uniform(2, -1.0, 1.0);
+        assert_eq!(
+            s.validate(&[0.0]),
+            Err(SpaceError::WrongLength {
+                expected: 2,
+                got: 1
+            })
+        );
+        assert!(matches!(
+            s.validate(&[0.0, f32::NAN]),
+            Err(SpaceError::NotFinite { index: 1, .. })
+        ));
+        assert_eq!(s.validate(&[5.0, -5.0]), Ok(()));
+    }
+
+    #[test]
+    fn unit_mapping_round_trips() {
+        let s = BoxSpace {
+            low: vec![-2.0, 0.0],
+            high: vec![2.0, 10.0],
+        };
+        let mut x = [0.0; 2];
+        s.from_unit(&[0.5, -1.0], &mut x);
+        assert_eq!(x, [1.0, 0.0]);
+        let mut u = [0.0; 2];
+        s.to_unit(&x, &mut u);
+        assert_eq!(u, [0.5, -1.0]);
+    }
+}
