@@ -15,12 +15,23 @@ pub enum Exploration {
     Gaussian { sigma: f32 },
 }
 
+/// The transitions of one step of every env: row `i` of each slice belongs to env `i`.
+pub struct Transitions<'a> {
+    /// Observations acted on.
+    pub obs: &'a [f32],
+    /// Actions taken, in `[-1, 1]`.
+    pub actions: &'a [f32],
+    /// Rewards, final next observations, terminated/truncated flags and finished episodes.
+    pub step: &'a VecStep,
+}
+
 /// Steps a [`VecEnv`] with a policy. Actions are produced in `[-1, 1]` (the networks' space,
 /// which the replay stores) and rescaled to the env's bounds only to step it.
 pub struct Collector {
     envs: VecEnv,
     exploration: Exploration,
     rng: StdRng,
+    obs: Vec<f32>,
     /// Unit-space actions of the last step, `n × act_dim`.
     actions: Vec<f32>,
     env_actions: Vec<f32>,
@@ -30,10 +41,12 @@ pub struct Collector {
 impl Collector {
     pub fn new(envs: VecEnv, exploration: Exploration, seed: u64) -> Self {
         let width = envs.len() * envs.spec().act_dim();
+        let obs = envs.obs().to_vec();
         Self {
             envs,
             exploration,
             rng: StdRng::seed_from_u64(seed),
+            obs,
             actions: vec![0.0; width],
             env_actions: vec![0.0; width],
             eps: vec![0.0; width],
@@ -49,14 +62,9 @@ impl Collector {
         self.envs.obs()
     }
 
-    /// The unit-space actions taken by the last [`Collector::step`].
-    pub fn actions(&self) -> &[f32] {
-        &self.actions
-    }
-
     /// One step of every env: uniform random actions without a policy (warm-up), else the
     /// policy with this collector's exploration.
-    pub fn step(&mut self, policy: Option<&Policy>) -> Result<&VecStep, EnvError> {
+    pub fn step(&mut self, policy: Option<&Policy>) -> Result<Transitions<'_>, EnvError> {
         match policy {
             None => {
                 for a in &mut self.actions {
@@ -85,6 +93,11 @@ impl Collector {
         for (u, x) in self.actions.chunks_exact(d).zip(self.env_actions.chunks_exact_mut(d)) {
             space.from_unit(u, x);
         }
-        self.envs.step(&self.env_actions)
+        self.obs.copy_from_slice(self.envs.obs());
+        Ok(Transitions {
+            step: self.envs.step(&self.env_actions)?,
+            obs: &self.obs,
+            actions: &self.actions,
+        })
     }
 }

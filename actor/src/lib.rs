@@ -6,5 +6,5 @@
 mod collector;
 mod evaluate;
 
-pub use collector::{Collector, Exploration};
+pub use collector::{Collector, Exploration, Transitions};
 pub use evaluate::{EvalResult, evaluate};

@@ -1,1 +1,22 @@
+//! The learner: SAC and TD3 on OFENet features, as in Kei Ota's thesis (Part I).
+//!
+//! Read in this order: [`config`] (every hyper-parameter), [`features`] (OFENet's auxiliary
+//! step), [`agent`] (networks, optimisers, the shared critic step), [`sac`] and [`td3`] (one
+//! update each, top to bottom), [`srank`], [`checkpoint`] (on-disk format), [`trainer`] (the
+//! single-process loop: the thesis' "w/o Ape-X" mode).
 
+pub mod agent;
+pub mod checkpoint;
+pub mod config;
+pub mod features;
+pub mod metrics;
+pub mod sac;
+pub mod srank;
+pub mod td3;
+#[cfg(test)]
+mod tests;
+pub mod trainer;
+
+pub use agent::{Agent, UpdateStats};
+pub use config::{Algo, ConfigError, TrainConfig};
+pub use trainer::{TrainError, TrainSummary, Trainer};

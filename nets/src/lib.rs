@@ -25,7 +25,7 @@ pub use critic::TwinCritic;
 pub use device::{DeviceChoice, DeviceError, device};
 pub use ofenet::{Ofenet, OfenetConfig};
 pub use policy::Policy;
-pub use polyak::polyak;
+pub use polyak::{polyak, stable_ids};
 pub use tensor::{from_rows, to_vec};
 pub use torso::{Arch, Torso, TorsoConfig};
 

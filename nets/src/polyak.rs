@@ -1,4 +1,4 @@
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 
 struct Collect(Vec<Tensor<1>>);
@@ -28,8 +28,8 @@ impl ModuleMapper for Track {
 }
 
 /// `θ' ← τ θ + (1 − τ) θ'` for every float parameter, matched by traversal order (the two
-/// modules must share one definition). BatchNorm running statistics are state, not
-/// parameters, so they are not tracked.
+/// modules must share one definition). BatchNorm running statistics are visited as floats by
+/// burn, so a target OFENet tracks them the same way.
 pub fn polyak<M: Module>(target: M, online: &M, tau: f64) -> M {
     let mut collect = Collect(Vec::new());
     online.visit(&mut collect);
@@ -37,6 +37,23 @@ pub fn polyak<M: Module>(target: M, online: &M, tau: f64) -> M {
         online: collect.0.into_iter(),
         tau,
     })
+}
+
+struct Renumber(u64);
+
+impl ModuleMapper for Renumber {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (_, tensor, mapper) = param.consume();
+        self.0 += 1;
+        Param::from_mapped_value(ParamId::from(self.0), tensor, mapper)
+    }
+}
+
+/// Gives the parameters ids `base + 1, base + 2, …` in traversal order. Optimiser state is keyed
+/// by parameter id, so a network rebuilt in another process from the same config gets the ids
+/// its saved optimiser state refers to.
+pub fn stable_ids<M: Module>(module: M, base: u64) -> M {
+    module.map(&mut Renumber(base))
 }
 
 #[cfg(test)]

@@ -21,7 +21,7 @@ pub enum Arch {
 
 /// Hidden layers of an actor, critic or OFENet branch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct TorsoConfig {
     pub arch: Arch,
     /// Width of each hidden layer (for DenseNet: units added per layer).
@@ -30,6 +30,19 @@ pub struct TorsoConfig {
     pub activation: Activation,
     /// BatchNorm after each linear layer, before the activation.
     pub batch_norm: bool,
+}
+
+impl Default for TorsoConfig {
+    /// The thesis' actor and critic (chapter 3): MLP-DenseNet, 2 layers of 2048, ReLU, no BN.
+    fn default() -> Self {
+        Self {
+            arch: Arch::Densenet,
+            units: 2048,
+            layers: 2,
+            activation: Activation::Relu,
+            batch_norm: false,
+        }
+    }
 }
 
 impl TorsoConfig {

@@ -30,16 +30,17 @@ pub struct Batch {
 
 /// Fixed-capacity FIFO ring of transitions, sampled uniformly with replacement.
 pub struct ReplayBuffer {
-    capacity: usize,
-    obs_dim: usize,
-    act_dim: usize,
-    obs: Vec<f32>,
-    action: Vec<f32>,
-    reward: Vec<f32>,
-    next_obs: Vec<f32>,
-    done: Vec<f32>,
-    len: usize,
-    head: usize,
+    pub(crate) capacity: usize,
+    pub(crate) obs_dim: usize,
+    pub(crate) act_dim: usize,
+    pub(crate) obs: Vec<f32>,
+    pub(crate) action: Vec<f32>,
+    pub(crate) reward: Vec<f32>,
+    pub(crate) next_obs: Vec<f32>,
+    pub(crate) done: Vec<f32>,
+    pub(crate) len: usize,
+    /// Slot the next push overwrites once full.
+    pub(crate) head: usize,
 }
 
 fn check(field: &'static str, x: &[f32], expected: usize) -> Result<(), ReplayError> {
@@ -82,6 +83,11 @@ impl ReplayBuffer {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// Stored observations in storage order, `len × obs_dim`.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
     }
 
     pub fn capacity(&self) -> usize {

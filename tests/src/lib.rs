@@ -1,1 +1,51 @@
+//! Helpers for tests that run the real binaries as separate processes.
 
+use std::path::PathBuf;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The `apex` binary next to this test executable (`target/<profile>/apex`).
+pub fn apex_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let profile_dir = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .expect("test executable lives in target/<profile>/deps");
+    let bin = profile_dir.join(format!("apex{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.exists(),
+        "{} is missing: run `cargo build --release --bins` before the tests",
+        bin.display()
+    );
+    bin
+}
+
+/// Runs `apex args…` to completion, killing it after `limit`.
+pub fn apex(args: &[&str], limit: Duration) -> Output {
+    let mut child = Command::new(apex_bin())
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn apex");
+    let deadline = Instant::now() + limit;
+    loop {
+        match child.try_wait().expect("wait for apex") {
+            Some(_) => return child.wait_with_output().expect("collect apex output"),
+            None if Instant::now() > deadline => {
+                let _ = child.kill();
+                let out = child.wait_with_output().expect("collect apex output");
+                panic!(
+                    "apex {args:?} ran past {limit:?}; stderr:\n{}",
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            None => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+}
+
+pub fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}

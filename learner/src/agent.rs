@@ -1,0 +1,275 @@
+//! The networks and optimisers of one agent, and the pieces SAC and TD3 share: batch upload,
+//! the critic regression step and target tracking.
+
+use crate::config::{Algo, TrainConfig};
+use crate::features::Features;
+use crate::srank::srank;
+use apex_nets::burn::module::{Module, Param};
+use apex_nets::burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use apex_nets::burn::tensor::{Device, Tensor};
+use apex_nets::{Actor, ActorKind, Policy, TwinCritic, from_rows, polyak, stable_ids, to_vec};
+use apex_replay::Batch;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+
+/// SAC's temperature, `α = exp(log_alpha)`, as a module so Adam and checkpoints treat it like
+/// any other parameter.
+#[derive(Module, Debug)]
+pub struct Temperature {
+    pub log_alpha: Param<Tensor<1>>,
+}
+
+/// Every network of an agent, grouped so one `safetensors` file holds them all under their
+/// field names (`actor.torso.layers.0.weight`, …). Targets are eval-mode snapshots.
+#[derive(Module, Debug)]
+pub struct Nets {
+    pub ofenet: Option<apex_nets::Ofenet>,
+    pub ofenet_target: Option<apex_nets::Ofenet>,
+    pub actor: Actor,
+    pub actor_target: Option<Actor>,
+    pub critic: TwinCritic,
+    pub critic_target: TwinCritic,
+    pub temperature: Option<Temperature>,
+}
+
+/// What one update reports.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    pub actor_loss: Option<f32>,
+    pub aux_loss: Option<f32>,
+    pub alpha: Option<f32>,
+    pub q_mean: f32,
+}
+
+/// A minibatch on the device; `not_done = 1 − terminated`.
+pub struct BatchTensors {
+    pub n: usize,
+    pub s: Tensor<2>,
+    pub a: Tensor<2>,
+    pub r: Tensor<2>,
+    pub s_next: Tensor<2>,
+    pub not_done: Tensor<2>,
+}
+
+// Parameter-id ranges (see `stable_ids`): each network keeps its ids across processes.
+const ACTOR_IDS: u64 = 2 << 40;
+const CRITIC_IDS: u64 = 3 << 40;
+const TEMPERATURE_IDS: u64 = 4 << 40;
+
+pub struct Agent {
+    pub(crate) cfg: TrainConfig,
+    pub(crate) obs_dim: usize,
+    pub(crate) act_dim: usize,
+    /// Plain device for data; parameters live on its autodiff twin.
+    pub(crate) data: Device,
+    pub(crate) features: Features,
+    pub(crate) actor: Actor,
+    pub(crate) actor_target: Option<Actor>,
+    pub(crate) critic: TwinCritic,
+    pub(crate) critic_target: TwinCritic,
+    pub(crate) temperature: Option<Temperature>,
+    pub(crate) opt_actor: ModuleOptimizer,
+    pub(crate) opt_critic: ModuleOptimizer,
+    pub(crate) opt_alpha: ModuleOptimizer,
+    pub(crate) rng: StdRng,
+    /// RL updates done (OFENet pre-training steps not counted).
+    pub grad_steps: u64,
+    /// OFENet auxiliary steps done, pre-training included.
+    pub aux_steps: u64,
+}
+
+impl Agent {
+    /// Fresh networks for `obs_dim`/`act_dim`, initialised from `cfg.seed`.
+    pub fn new(cfg: &TrainConfig, obs_dim: usize, act_dim: usize, data: Device) -> Self {
+        data.seed(cfg.seed);
+        let dev = data.clone().autodiff();
+        let ofe_cfg = cfg.use_ofenet.then_some(&cfg.ofenet);
+        let features = Features::new(ofe_cfg, obs_dim, act_dim, cfg.lr.ofenet, &dev);
+        let (zs, zsa) = match ofe_cfg {
+            Some(o) => (o.z_s_dim(obs_dim), o.z_sa_dim(obs_dim, act_dim)),
+            None => (obs_dim, obs_dim + act_dim),
+        };
+        let kind = match cfg.algo {
+            Algo::Sac => ActorKind::Gaussian,
+            Algo::Td3 => ActorKind::Deterministic,
+        };
+        let actor = stable_ids(Actor::new(kind, zs, act_dim, &cfg.actor, &dev), ACTOR_IDS);
+        let critic = stable_ids(TwinCritic::new(zsa, &cfg.critic, &dev), CRITIC_IDS);
+        let temperature = (cfg.algo == Algo::Sac).then(|| {
+            let log_alpha = Tensor::<1>::from_floats([cfg.sac.initial_alpha.ln() as f32], &dev);
+            stable_ids(
+                Temperature {
+                    log_alpha: Param::from_tensor(log_alpha),
+                },
+                TEMPERATURE_IDS,
+            )
+        });
+        Self {
+            obs_dim,
+            act_dim,
+            features,
+            actor_target: (cfg.algo == Algo::Td3).then(|| actor.valid()),
+            critic_target: critic.valid(),
+            actor,
+            critic,
+            temperature,
+            opt_actor: AdamConfig::new().init(),
+            opt_critic: AdamConfig::new().init(),
+            opt_alpha: AdamConfig::new().init(),
+            rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
+            grad_steps: 0,
+            aux_steps: 0,
+            data,
+            cfg: cfg.clone(),
+        }
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    pub fn uses_ofenet(&self) -> bool {
+        self.features.ofenet.is_some()
+    }
+
+    /// The inference snapshot actors act with.
+    pub fn policy(&self) -> Policy {
+        Policy::new(self.features.ofenet(), &self.actor)
+    }
+
+    pub(crate) fn tensors(&self, b: &Batch) -> BatchTensors {
+        let (n, d, a) = (b.n, self.obs_dim, self.act_dim);
+        let dev = &self.data;
+        let not_done: Vec<f32> = b.done.iter().map(|d| 1.0 - d).collect();
+        BatchTensors {
+            n,
+            s: from_rows(&b.obs, n, d, dev),
+            a: from_rows(&b.action, n, a, dev),
+            r: from_rows(&b.reward, n, 1, dev),
+            s_next: from_rows(&b.next_obs, n, d, dev),
+            not_done: from_rows(&not_done, n, 1, dev),
+        }
+    }
+
+    /// Standard normal noise, `n × act_dim`, from the agent's own generator.
+    pub(crate) fn randn(&mut self, n: usize) -> Tensor<2> {
+        let v: Vec<f32> = (0..n * self.act_dim)
+            .map(|_| StandardNormal.sample(&mut self.rng))
+            .collect();
+        from_rows(&v, n, self.act_dim, &self.data)
+    }
+
+    /// One OFENet auxiliary step alone (pre-training).
+    pub fn aux_update(&mut self, batch: &Batch) -> Option<f32> {
+        let t = self.tensors(batch);
+        let loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
+        self.aux_steps += u64::from(loss.is_some());
+        loss
+    }
+
+    /// One OFENet step then one RL step on the same batch, as the thesis' Algorithm 1.
+    pub fn update(&mut self, batch: &Batch) -> UpdateStats {
+        let t = self.tensors(batch);
+        let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
+        self.aux_steps += u64::from(aux_loss.is_some());
+        let view = self.features.view();
+        let mut stats = match self.cfg.algo {
+            Algo::Sac => crate::sac::update(self, &t, &view),
+            Algo::Td3 => crate::td3::update(self, &t, &view),
+        };
+        stats.aux_loss = aux_loss;
+        self.grad_steps += 1;
+        stats
+    }
+
+    /// `min_θ Σ_i (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½); returns the loss
+    /// and the mean of `Q1`.
+    pub(crate) fn critic_step(&mut self, z_sa: Tensor<2>, y: Tensor<2>) -> (f32, f32) {
+        let (q1, q2) = self.critic.forward(z_sa);
+        let q_mean = q1.clone().mean().into_scalar::<f32>();
+        let loss = (q1 - y.clone()).square().mean() + (q2 - y).square().mean();
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.critic);
+        self.critic = self
+            .opt_critic
+            .step(self.cfg.lr.critic, self.critic.clone(), grads);
+        (value, q_mean)
+    }
+
+    /// Target critics (and TD3's target actor) follow the online ones.
+    pub(crate) fn track_targets(&mut self) {
+        let tau = self.cfg.tau;
+        self.critic_target = polyak(self.critic_target.clone(), &self.critic, tau);
+        if let Some(t) = self.actor_target.take() {
+            self.actor_target = Some(polyak(t, &self.actor, tau));
+        }
+    }
+
+    /// `srank_δ` of `Q1`'s penultimate features on this batch (thesis §3.3.1).
+    pub fn srank(&self, batch: &Batch) -> usize {
+        let t = self.tensors(batch);
+        let view = self.features.view();
+        let phi = self
+            .critic
+            .valid()
+            .features(view.z_sa(view.z_s(t.s), t.a));
+        let [n, d] = phi.dims();
+        srank(&to_vec(phi), n, d, self.cfg.srank_delta)
+    }
+
+    /// The four Adam states, in the order `ofenet, actor, critic, alpha`.
+    pub(crate) fn optimizers(&self) -> [&ModuleOptimizer; 4] {
+        [
+            &self.features.optim,
+            &self.opt_actor,
+            &self.opt_critic,
+            &self.opt_alpha,
+        ]
+    }
+
+    /// Restores the states saved from [`Agent::optimizers`], same order.
+    pub(crate) fn load_optimizers<P>(
+        &mut self,
+        states: Vec<(P, Vec<u8>)>,
+    ) -> Result<(), (P, apex_nets::burn::store::RecordError)> {
+        let slots = [
+            &mut self.features.optim,
+            &mut self.opt_actor,
+            &mut self.opt_critic,
+            &mut self.opt_alpha,
+        ];
+        for (slot, (path, bytes)) in slots.into_iter().zip(states) {
+            let fresh = std::mem::replace(slot, AdamConfig::new().init());
+            *slot = fresh
+                .from_bytes(apex_nets::burn::tensor::Bytes::from_bytes_vec(bytes))
+                .map_err(|e| (path, e))?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn nets(&self) -> Nets {
+        Nets {
+            ofenet: self.features.ofenet.clone(),
+            ofenet_target: self.features.target.clone(),
+            actor: self.actor.clone(),
+            actor_target: self.actor_target.clone(),
+            critic: self.critic.clone(),
+            critic_target: self.critic_target.clone(),
+            temperature: self.temperature.clone(),
+        }
+    }
+
+    pub(crate) fn set_nets(&mut self, nets: Nets) {
+        self.features.ofenet = nets.ofenet;
+        self.features.target = nets.ofenet_target;
+        self.actor = nets.actor;
+        self.actor_target = nets.actor_target;
+        self.critic = nets.critic;
+        self.critic_target = nets.critic_target;
+        self.temperature = nets.temperature;
+    }
+}
+

@@ -1,0 +1,180 @@
+//! Checkpoints. A checkpoint is a directory:
+//!
+//! | file | content |
+//! |---|---|
+//! | `model.safetensors` | every network, keys = field paths (`actor.torso.layers.0.weight`, `critic_target.q1.out.bias`, `ofenet.phi_s.norms.0.running_mean`, …); Linear weights are `[in, out]`. Loads with `safetensors.torch.load_file`. |
+//! | `optim-{ofenet,actor,critic,alpha}.bpk` | burn's Adam states (burnpack), keyed by the stable parameter ids |
+//! | `replay.safetensors` | the replay buffer (format in `apex_replay::snapshot`) |
+//! | `state.json` | [`TrainState`]: counters, best return, the probe |
+//! | `config.toml` | the resolved [`TrainConfig`] |
+//!
+//! The probe is a few observations and the greedy actions the saved policy gives them; loading
+//! recomputes and compares them bit for bit, so a checkpoint that does not restore exactly the
+//! saved policy is refused. A checkpoint is written to `<dir>.tmp` and renamed into place.
+
+use crate::agent::Agent;
+use crate::config::{ConfigError, TrainConfig};
+use apex_nets::burn::store::{ModuleSnapshot, SafetensorsStore};
+use apex_nets::burn::tensor::Device;
+use apex_replay::ReplayBuffer;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Counters and bookkeeping that make `--resume` continue where the run stopped.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub env_steps: u64,
+    pub grad_steps: u64,
+    pub aux_steps: u64,
+    pub episodes: u64,
+    pub ofenet_pretrained: bool,
+    pub best_eval_return: Option<f64>,
+    /// Wall time of the run so far, summed over resumes.
+    pub wall_s: f64,
+    pub probe: Probe,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Probe {
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("checkpoint {path}: {reason}")]
+    Invalid { path: String, reason: String },
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Replay(#[from] apex_replay::SnapshotError),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn invalid(path: &Path, reason: impl ToString) -> CheckpointError {
+    CheckpointError::Invalid {
+        path: path.display().to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+const OPTIMS: [&str; 4] = ["ofenet", "actor", "critic", "alpha"];
+
+fn optim_file(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("optim-{name}.bpk"))
+}
+
+/// Writes a checkpoint of `agent`, `replay` and `state` to `dir`, replacing any there.
+pub fn save(
+    dir: &Path,
+    agent: &Agent,
+    replay: &ReplayBuffer,
+    state: &TrainState,
+) -> Result<(), CheckpointError> {
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mut store = SafetensorsStore::from_file(tmp.join("model.safetensors"))
+        .metadata("env_id", agent.config().env_id.clone());
+    agent
+        .nets()
+        .save_into(&mut store)
+        .map_err(|e| invalid(&tmp, e))?;
+    for (name, optim) in OPTIMS.iter().zip(agent.optimizers()) {
+        let bytes = optim.into_bytes().map_err(|e| invalid(&tmp, e))?;
+        std::fs::write(optim_file(&tmp, name), &bytes[..]).map_err(io(&tmp))?;
+    }
+    replay.save(&tmp.join("replay.safetensors"))?;
+    let json = serde_json::to_string_pretty(state).map_err(|e| invalid(&tmp, e))?;
+    std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
+    std::fs::write(tmp.join("config.toml"), agent.config().to_toml()).map_err(io(&tmp))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(io(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io(dir))
+}
+
+/// A restored checkpoint.
+pub struct Restored {
+    pub agent: Agent,
+    pub replay: ReplayBuffer,
+    pub state: TrainState,
+}
+
+/// Reads the resolved config of a checkpoint.
+pub fn config(dir: &Path) -> Result<TrainConfig, CheckpointError> {
+    Ok(TrainConfig::from_file(&dir.join("config.toml"))?)
+}
+
+/// Restores a checkpoint written by [`save`] and verifies its probe.
+pub fn load(
+    dir: &Path,
+    cfg: &TrainConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    data: Device,
+) -> Result<Restored, CheckpointError> {
+    let state: TrainState = {
+        let path = dir.join("state.json");
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        serde_json::from_str(&text).map_err(|e| invalid(&path, e))?
+    };
+    let mut agent = Agent::new(cfg, obs_dim, act_dim, data);
+    let model = dir.join("model.safetensors");
+    if !model.exists() {
+        return Err(invalid(&model, "missing"));
+    }
+    let mut nets = agent.nets();
+    let mut store = SafetensorsStore::from_file(&model);
+    let applied = nets.load_from(&mut store).map_err(|e| invalid(&model, e))?;
+    if !applied.missing.is_empty() || !applied.errors.is_empty() || !applied.unused.is_empty() {
+        return Err(invalid(
+            &model,
+            format!(
+                "does not match the configured networks (missing {:?}, unused {:?}, errors {:?})",
+                applied.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
+                applied.unused,
+                applied.errors
+            ),
+        ));
+    }
+    agent.set_nets(nets);
+    let mut optims = Vec::with_capacity(OPTIMS.len());
+    for name in OPTIMS {
+        let path = optim_file(dir, name);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        optims.push((path, bytes));
+    }
+    agent.load_optimizers(optims).map_err(|(p, e)| invalid(&p, e))?;
+    agent.grad_steps = state.grad_steps;
+    agent.aux_steps = state.aux_steps;
+    let replay = ReplayBuffer::load(&dir.join("replay.safetensors"), obs_dim, act_dim)?;
+    if !state.probe.obs.is_empty() {
+        let actions = agent.policy().act(&state.probe.obs, None);
+        if actions != state.probe.actions {
+            return Err(invalid(
+                dir,
+                "the restored policy does not reproduce the saved probe actions",
+            ));
+        }
+    }
+    Ok(Restored {
+        agent,
+        replay,
+        state,
+    })
+}

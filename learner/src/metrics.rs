@@ -1,0 +1,59 @@
+//! `metrics.jsonl` in the run directory: one JSON object per evaluation, appended and flushed so
+//! a crashed run keeps every line written before the crash.
+
+use serde::{Deserialize, Serialize};
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Record {
+    pub env_steps: u64,
+    pub grad_steps: u64,
+    pub aux_steps: u64,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    pub grad_steps_per_s: f64,
+    /// Mean return of the deterministic evaluation episodes.
+    pub eval_return: f64,
+    pub eval_return_std: f64,
+    /// Mean return of the training episodes finished since the last record.
+    pub train_return: Option<f64>,
+    pub episodes: u64,
+    /// `srank_δ` of the critic's penultimate features on one batch.
+    pub srank: usize,
+    pub critic_loss: Option<f32>,
+    pub actor_loss: Option<f32>,
+    pub aux_loss: Option<f32>,
+    pub alpha: Option<f32>,
+    pub q_mean: Option<f32>,
+}
+
+pub struct MetricsWriter {
+    out: BufWriter<File>,
+}
+
+impl MetricsWriter {
+    pub fn append(path: &Path) -> std::io::Result<Self> {
+        let file = OpenOptions::new().create(true).append(true).open(path)?;
+        Ok(Self {
+            out: BufWriter::new(file),
+        })
+    }
+
+    pub fn write(&mut self, record: &Record) -> std::io::Result<()> {
+        serde_json::to_writer(&mut self.out, record)?;
+        self.out.write_all(b"\n")?;
+        self.out.flush()
+    }
+}
+
+/// Reads every record of a `metrics.jsonl`.
+pub fn read(path: &Path) -> std::io::Result<Vec<Record>> {
+    std::fs::read_to_string(path)?
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).map_err(std::io::Error::other))
+        .collect()
+}

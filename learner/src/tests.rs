@@ -1,0 +1,79 @@
+//! Properties of one update that the method relies on.
+
+use crate::config::{Algo, TrainConfig};
+use crate::features::tests::pendulum_replay;
+use crate::{Agent, sac, td3};
+use apex_nets::burn::module::{Module, ModuleVisitor, Param};
+use apex_nets::burn::tensor::{Device, Tensor};
+use apex_nets::to_vec;
+use apex_replay::Batch;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+struct Flatten(Vec<f32>);
+
+impl ModuleVisitor for Flatten {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.extend(to_vec(param.val()));
+    }
+}
+
+fn params<M: Module>(m: &M) -> Vec<f32> {
+    let mut f = Flatten(Vec::new());
+    m.visit(&mut f);
+    f.0
+}
+
+fn agent_and_batch(algo: Algo) -> (Agent, Batch) {
+    let mut cfg = TrainConfig::preset("Pendulum-v1");
+    cfg.algo = algo;
+    cfg.td3.policy_delay = 1;
+    let agent = Agent::new(&cfg, 3, 1, Device::flex());
+    let mut batch = Batch::default();
+    pendulum_replay(100)
+        .sample(64, &mut StdRng::seed_from_u64(2), &mut batch)
+        .unwrap();
+    (agent, batch)
+}
+
+#[test]
+fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
+    for algo in [Algo::Sac, Algo::Td3] {
+        let (mut agent, batch) = agent_and_batch(algo);
+        let ofenet = params(agent.features.ofenet().unwrap());
+        let (actor, critic) = (params(&agent.actor), params(&agent.critic));
+        let t = agent.tensors(&batch);
+        let view = agent.features.view();
+        let stats = match algo {
+            Algo::Sac => sac::update(&mut agent, &t, &view),
+            Algo::Td3 => td3::update(&mut agent, &t, &view),
+        };
+        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_some());
+        assert_eq!(params(agent.features.ofenet().unwrap()), ofenet, "{algo:?}");
+        assert_ne!(params(&agent.actor), actor, "{algo:?}: actor did not move");
+        assert_ne!(params(&agent.critic), critic, "{algo:?}: critics did not move");
+    }
+}
+
+#[test]
+fn the_aux_step_moves_ofenet_only() {
+    let (mut agent, batch) = agent_and_batch(Algo::Sac);
+    let ofenet = params(agent.features.ofenet().unwrap());
+    let (actor, critic) = (params(&agent.actor), params(&agent.critic));
+    agent.aux_update(&batch).unwrap();
+    assert_ne!(params(agent.features.ofenet().unwrap()), ofenet);
+    assert_eq!((params(&agent.actor), params(&agent.critic)), (actor, critic));
+}
+
+#[test]
+fn targets_trail_the_online_critics() {
+    let (mut agent, batch) = agent_and_batch(Algo::Sac);
+    for _ in 0..5 {
+        agent.update(&batch);
+    }
+    let online = params(&agent.critic);
+    let target = params(&agent.critic_target);
+    assert_ne!(online, target, "targets must lag");
+    let gap: f32 = online.iter().zip(&target).map(|(a, b)| (a - b).abs()).sum();
+    assert!(gap.is_finite() && gap > 0.0);
+}

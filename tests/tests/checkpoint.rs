@@ -1,0 +1,81 @@
+//! A checkpoint written by one `apex train` process restores, in other processes, to exactly the
+//! policy that was saved, and `--resume` continues the run's counters.
+
+use apex_learner::checkpoint::{self, TrainState};
+use apex_learner::metrics;
+use apex_tests::{apex, text};
+use std::path::Path;
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(300);
+
+fn state(run: &Path) -> TrainState {
+    let s = std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap();
+    serde_json::from_str(&s).unwrap()
+}
+
+#[test]
+fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let train = [
+        "train", "--steps", "1500", "--seed", "3", "--run-dir", run_s, "--quiet",
+    ];
+    let out = apex(&train, LIMIT);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let first = state(&run);
+    assert_eq!(first.env_steps, 1500);
+    assert!(first.grad_steps > 0 && first.probe.obs.len() == 8 * 3);
+
+    // This test process is a new process: load and act on the probe observations.
+    let ckpt = run.join("checkpoint");
+    let cfg = checkpoint::config(&ckpt).unwrap();
+    let restored = checkpoint::load(&ckpt, &cfg, 3, 1, apex_nets::device(cfg.device).unwrap())
+        .expect("checkpoint loads and its probe verifies");
+    let actions = restored.agent.policy().act(&first.probe.obs, None);
+    assert_eq!(
+        actions.iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
+        first.probe.actions.iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
+        "restored actions must be bit-identical"
+    );
+
+    // And so does a third process, twice, with the same returns.
+    let eval = ["eval", "--run-dir", run_s, "--episodes", "3"];
+    let (a, b) = (apex(&eval, LIMIT), apex(&eval, LIMIT));
+    assert!(a.status.success(), "{}", text(&a.stderr));
+    assert!(text(&a.stdout).contains("probe verified"), "{}", text(&a.stdout));
+    assert_eq!(text(&a.stdout), text(&b.stdout));
+
+    let resume = ["train", "--resume", run_s, "--steps", "2500", "--quiet"];
+    let out = apex(&resume, LIMIT);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let second = state(&run);
+    assert_eq!(second.env_steps, 2500);
+    assert_eq!(second.grad_steps, first.grad_steps + 1000, "one update per env step");
+    assert!(second.episodes > first.episodes && second.wall_s > first.wall_s);
+    let records = metrics::read(&run.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = records.iter().map(|r| r.env_steps).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "metrics continue: {steps:?}");
+    assert_eq!(steps.last(), Some(&2500));
+}
+
+#[test]
+fn a_damaged_checkpoint_is_refused_with_a_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let out = apex(&["train", "--steps", "300", "--run-dir", run_s, "--quiet"], LIMIT);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let state_path = run.join("checkpoint/state.json");
+    let mut s: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    s.probe.actions[0] += 0.5;
+    std::fs::write(&state_path, serde_json::to_string(&s).unwrap()).unwrap();
+    let out = apex(&["eval", "--run-dir", run_s], LIMIT);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("probe"), "{}", text(&out.stderr));
+    std::fs::remove_file(run.join("checkpoint/model.safetensors")).unwrap();
+    let out = apex(&["train", "--resume", run_s, "--quiet"], LIMIT);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("model.safetensors"), "{}", text(&out.stderr));
+}
