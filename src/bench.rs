@@ -82,7 +82,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
             let batch = Batch {
                 n: BATCH,
                 obs: normal(&mut rng, BATCH * OBS),
-                action: (0..BATCH * ACT).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                action: (0..BATCH * ACT)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect(),
                 reward: normal(&mut rng, BATCH),
                 next_obs: normal(&mut rng, BATCH * OBS),
                 done: vec![0.0; BATCH],

@@ -9,7 +9,11 @@ use serde::de::{DeserializeOwned, IntoDeserializer, value::Error as DeError};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "apex", version, about = "Ape-X training service for continuous control (OFENet + MLP-DenseNet SAC/TD3)")]
+#[command(
+    name = "apex",
+    version,
+    about = "Ape-X training service for continuous control (OFENet + MLP-DenseNet SAC/TD3)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -168,7 +172,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     let episodes = args.episodes.unwrap_or(cfg.eval_episodes);
     let seed = args.seed.unwrap_or(cfg.seed + 1_000_000);
     let id = cfg.env_id.clone();
-    let r = apex_actor::evaluate(&restored.agent.policy(), || apex_envs::make(&id), episodes, seed)?;
+    let r = apex_actor::evaluate(
+        &restored.agent.policy(),
+        || apex_envs::make(&id),
+        episodes,
+        seed,
+    )?;
     println!(
         "{} {:?}: mean return {:.1} ± {:.1} over {} episodes (checkpoint at {} env steps, probe verified)",
         cfg.env_id,
@@ -182,7 +191,10 @@ fn eval(args: EvalArgs) -> Result<()> {
 }
 
 fn envs() {
-    println!("{:<28} {:>7} {:>7} {:>10}  available", "id", "obs", "act", "time limit");
+    println!(
+        "{:<28} {:>7} {:>7} {:>10}  available",
+        "id", "obs", "act", "time limit"
+    );
     for spec in apex_envs::available() {
         println!(
             "{:<28} {:>7} {:>7} {:>10}  yes",

@@ -90,7 +90,11 @@ impl Collector {
         }
         let space = &self.envs.spec().action_space;
         let d = space.dim();
-        for (u, x) in self.actions.chunks_exact(d).zip(self.env_actions.chunks_exact_mut(d)) {
+        for (u, x) in self
+            .actions
+            .chunks_exact(d)
+            .zip(self.env_actions.chunks_exact_mut(d))
+        {
             space.from_unit(u, x);
         }
         self.obs.copy_from_slice(self.envs.obs());

@@ -36,9 +36,5 @@ pub fn evaluate(
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    Ok(EvalResult {
-        mean,
-        std,
-        returns,
-    })
+    Ok(EvalResult { mean, std, returns })
 }

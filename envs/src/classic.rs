@@ -104,12 +104,12 @@ impl Env for Pendulum {
             .ok_or_else(|| EnvError::NotReset(self.spec.env_id.clone()))?;
         // `u` stays float32 until it meets float64 state, as in NumPy.
         let u = action[0].clamp(-Self::MAX_TORQUE, Self::MAX_TORQUE);
-        let costs = angle_normalize(th).powi(2)
-            + 0.1 * thdot * thdot
-            + f64::from(0.001f32 * (u * u));
+        let costs =
+            angle_normalize(th).powi(2) + 0.1 * thdot * thdot + f64::from(0.001f32 * (u * u));
         let u = f64::from(u);
         let newthdot = (thdot
-            + (3.0 * Self::G / (2.0 * Self::L) * th.sin() + 3.0 / (Self::M * Self::L * Self::L) * u)
+            + (3.0 * Self::G / (2.0 * Self::L) * th.sin()
+                + 3.0 / (Self::M * Self::L * Self::L) * u)
                 * Self::DT)
             .clamp(-Self::MAX_SPEED, Self::MAX_SPEED);
         let newth = th + newthdot * Self::DT;
@@ -332,7 +332,11 @@ mod tests {
             env.step(&[0.0], &mut [0.0; 2]),
             Err(EnvError::BadObsBuffer { .. })
         ));
-        assert_eq!(env.state(), before, "a rejected action must not move the state");
+        assert_eq!(
+            env.state(),
+            before,
+            "a rejected action must not move the state"
+        );
         let mut car = MountainCarContinuous::new();
         car.reset(Some(1), &mut [0.0; 2]).unwrap();
         assert!(car.step(&[f32::INFINITY], &mut [0.0; 2]).is_err());

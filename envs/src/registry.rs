@@ -57,7 +57,10 @@ mod tests {
     fn unknown_id_names_itself_and_the_choices() {
         let err = make("Pendulum-v9").err().unwrap();
         let text = err.to_string();
-        assert!(text.contains("Pendulum-v9") && text.contains("Pendulum-v1"), "{text}");
+        assert!(
+            text.contains("Pendulum-v9") && text.contains("Pendulum-v1"),
+            "{text}"
+        );
     }
 
     #[test]

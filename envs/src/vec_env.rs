@@ -33,7 +33,9 @@ impl VecEnv {
         seed: u64,
         mut make: impl FnMut() -> Result<Box<dyn Env>, EnvError>,
     ) -> Result<Self, EnvError> {
-        let envs = (0..n.max(1)).map(|_| make()).collect::<Result<Vec<_>, _>>()?;
+        let envs = (0..n.max(1))
+            .map(|_| make())
+            .collect::<Result<Vec<_>, _>>()?;
         let spec = envs[0].spec().clone();
         let (n, d) = (envs.len(), spec.obs_dim());
         let mut v = Self {
@@ -51,7 +53,10 @@ impl VecEnv {
             spec,
         };
         for (i, env) in v.envs.iter_mut().enumerate() {
-            env.reset(Some(seed.wrapping_add(i as u64)), &mut v.obs[i * d..(i + 1) * d])?;
+            env.reset(
+                Some(seed.wrapping_add(i as u64)),
+                &mut v.obs[i * d..(i + 1) * d],
+            )?;
         }
         Ok(v)
     }
@@ -107,7 +112,9 @@ impl VecEnv {
             self.lengths[i] += 1;
             let obs = &mut self.obs[i * d..(i + 1) * d];
             if out.terminated || out.truncated {
-                self.step.finished.push((i, self.returns[i], self.lengths[i]));
+                self.step
+                    .finished
+                    .push((i, self.returns[i], self.lengths[i]));
                 self.returns[i] = 0.0;
                 self.lengths[i] = 0;
                 env.reset(None, obs)?;

@@ -14,6 +14,11 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
 
+/// Adam as in PyTorch and the SAC/TD3 reference code (ε = 1e-8; burn's default is 1e-5).
+pub(crate) fn adam() -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(1e-8).init()
+}
+
 /// SAC's temperature, `α = exp(log_alpha)`, as a module so Adam and checkpoints treat it like
 /// any other parameter.
 #[derive(Module, Debug)]
@@ -116,9 +121,9 @@ impl Agent {
             actor,
             critic,
             temperature,
-            opt_actor: AdamConfig::new().init(),
-            opt_critic: AdamConfig::new().init(),
-            opt_alpha: AdamConfig::new().init(),
+            opt_actor: adam(),
+            opt_critic: adam(),
+            opt_alpha: adam(),
             rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
             grad_steps: 0,
             aux_steps: 0,
@@ -212,10 +217,7 @@ impl Agent {
     pub fn srank(&self, batch: &Batch) -> usize {
         let t = self.tensors(batch);
         let view = self.features.view();
-        let phi = self
-            .critic
-            .valid()
-            .features(view.z_sa(view.z_s(t.s), t.a));
+        let phi = self.critic.valid().features(view.z_sa(view.z_s(t.s), t.a));
         let [n, d] = phi.dims();
         srank(&to_vec(phi), n, d, self.cfg.srank_delta)
     }
@@ -242,7 +244,7 @@ impl Agent {
             &mut self.opt_alpha,
         ];
         for (slot, (path, bytes)) in slots.into_iter().zip(states) {
-            let fresh = std::mem::replace(slot, AdamConfig::new().init());
+            let fresh = std::mem::replace(slot, adam());
             *slot = fresh
                 .from_bytes(apex_nets::burn::tensor::Bytes::from_bytes_vec(bytes))
                 .map_err(|e| (path, e))?;
@@ -272,4 +274,3 @@ impl Agent {
         self.temperature = nets.temperature;
     }
 }
-

@@ -159,7 +159,9 @@ pub fn load(
         let bytes = std::fs::read(&path).map_err(io(&path))?;
         optims.push((path, bytes));
     }
-    agent.load_optimizers(optims).map_err(|(p, e)| invalid(&p, e))?;
+    agent
+        .load_optimizers(optims)
+        .map_err(|(p, e)| invalid(&p, e))?;
     agent.grad_steps = state.grad_steps;
     agent.aux_steps = state.aux_steps;
     let replay = ReplayBuffer::load(&dir.join("replay.safetensors"), obs_dim, act_dim)?;

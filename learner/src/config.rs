@@ -333,7 +333,12 @@ mod tests {
         assert!(cfg.validate().unwrap_err().to_string().contains("`gamma`"));
         let mut cfg = TrainConfig::default();
         cfg.critic.units = 0;
-        assert!(cfg.validate().unwrap_err().to_string().contains("critic.units"));
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("critic.units")
+        );
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! What the agent sees: OFENet features `z_s`, `z_sa` (thesis §2.3), or the raw `s` and `[s, a]`
 //! when OFENet is off.
 
+use crate::agent::adam;
 use apex_nets::burn::module::Module;
-use apex_nets::burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use apex_nets::burn::optim::{GradientsParams, ModuleOptimizer};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::{Ofenet, OfenetConfig, polyak, stable_ids};
 
@@ -33,7 +34,7 @@ impl Features {
         Self {
             target: tau.and(ofenet.as_ref().map(Module::valid)),
             ofenet,
-            optim: AdamConfig::new().init(),
+            optim: adam(),
             lr,
             tau,
         }
@@ -126,7 +127,13 @@ pub(crate) mod tests {
             for i in 0..4 {
                 let next = &s.next_obs[i * 3..(i + 1) * 3];
                 replay
-                    .push(&obs[i * 3..(i + 1) * 3], &unit[i..=i], s.reward[i], next, false)
+                    .push(
+                        &obs[i * 3..(i + 1) * 3],
+                        &unit[i..=i],
+                        s.reward[i],
+                        next,
+                        false,
+                    )
                     .unwrap();
             }
         }

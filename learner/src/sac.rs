@@ -21,10 +21,8 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
     let z_s_next = f.target_z_s(t.s_next.clone());
     let eps = agent.randn(t.n);
     let (a_next, logp_next) = agent.actor.valid().sample(z_s_next.clone(), eps);
-    let v_next = agent
-        .critic_target
-        .min_q(f.target_z_sa(z_s_next, a_next))
-        - logp_next.mul_scalar(alpha);
+    let v_next =
+        agent.critic_target.min_q(f.target_z_sa(z_s_next, a_next)) - logp_next.mul_scalar(alpha);
     let y = t.r.clone() + t.not_done.clone() * v_next.mul_scalar(gamma);
     let (critic_loss, q_mean) = agent.critic_step(z_sa, y);
 

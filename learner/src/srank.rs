@@ -42,7 +42,10 @@ mod tests {
     fn rank_one_and_rotated() {
         // u vᵀ has one non-zero singular value whatever u and v are.
         let (u, v) = ([1.0f32, -2.0, 0.5, 3.0, 1.5], [0.3f32, 0.7, -1.1]);
-        let phi: Vec<f32> = u.iter().flat_map(|a| v.iter().map(move |b| a * b)).collect();
+        let phi: Vec<f32> = u
+            .iter()
+            .flat_map(|a| v.iter().map(move |b| a * b))
+            .collect();
         assert_eq!(srank(&phi, 5, 3, 0.01), 1);
         // A rotation of diag(1, 1) keeps both singular values.
         let (c, s) = (0.6f32, 0.8f32);

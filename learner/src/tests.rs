@@ -51,7 +51,11 @@ fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
         assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_some());
         assert_eq!(params(agent.features.ofenet().unwrap()), ofenet, "{algo:?}");
         assert_ne!(params(&agent.actor), actor, "{algo:?}: actor did not move");
-        assert_ne!(params(&agent.critic), critic, "{algo:?}: critics did not move");
+        assert_ne!(
+            params(&agent.critic),
+            critic,
+            "{algo:?}: critics did not move"
+        );
     }
 }
 
@@ -62,7 +66,10 @@ fn the_aux_step_moves_ofenet_only() {
     let (actor, critic) = (params(&agent.actor), params(&agent.critic));
     agent.aux_update(&batch).unwrap();
     assert_ne!(params(agent.features.ofenet().unwrap()), ofenet);
-    assert_eq!((params(&agent.actor), params(&agent.critic)), (actor, critic));
+    assert_eq!(
+        (params(&agent.actor), params(&agent.critic)),
+        (actor, critic)
+    );
 }
 
 #[test]

@@ -87,10 +87,18 @@ impl Trainer {
     pub fn new(cfg: TrainConfig, run_dir: &Path) -> Result<Self, TrainError> {
         cfg.validate()?;
         let spec = make(&cfg.env_id)?.spec().clone();
-        if let Some(&d) = cfg.ofenet.target_dims.iter().find(|&&d| d >= spec.obs_dim()) {
+        if let Some(&d) = cfg
+            .ofenet
+            .target_dims
+            .iter()
+            .find(|&&d| d >= spec.obs_dim())
+        {
             return Err(ConfigError::Invalid {
                 key: "ofenet.target_dims",
-                reason: format!("dimension {d} is outside the {}-dim observation", spec.obs_dim()),
+                reason: format!(
+                    "dimension {d} is outside the {}-dim observation",
+                    spec.obs_dim()
+                ),
             }
             .into());
         }
@@ -133,7 +141,13 @@ impl Trainer {
             spec.act_dim(),
             device(cfg.device)?,
         )?;
-        let mut t = Self::assemble(cfg, run_dir, restored.agent, restored.replay, restored.state)?;
+        let mut t = Self::assemble(
+            cfg,
+            run_dir,
+            restored.agent,
+            restored.replay,
+            restored.state,
+        )?;
         t.policy = (t.state.env_steps >= t.cfg.random_steps as u64).then(|| t.agent.policy());
         Ok(t)
     }
@@ -239,7 +253,9 @@ impl Trainer {
     fn step(&mut self) -> Result<(), TrainError> {
         let acting = self.state.env_steps >= self.cfg.random_steps as u64;
         let (d, a) = (self.agent.obs_dim, self.agent.act_dim);
-        let t = self.collector.step(if acting { self.policy.as_ref() } else { None })?;
+        let t = self
+            .collector
+            .step(if acting { self.policy.as_ref() } else { None })?;
         for i in 0..t.step.reward.len() {
             self.replay.push(
                 &t.obs[i * d..(i + 1) * d],
@@ -279,7 +295,9 @@ impl Trainer {
                     .sample(self.cfg.batch_size, &mut self.rng, &mut self.batch)?;
                 last = self.agent.aux_update(&self.batch);
             }
-            tracing::info!(steps = self.cfg.ofenet_pretrain_steps, aux_loss = ?last, "OFENet pre-trained");
+            let steps = self.cfg.ofenet_pretrain_steps;
+            self.progress
+                .suspend(|| tracing::info!(steps, aux_loss = ?last, "OFENet pre-trained"));
         }
         self.state.ofenet_pretrained = true;
         Ok(())
@@ -324,18 +342,25 @@ impl Trainer {
         let path = self.run_dir.join("metrics.jsonl");
         self.metrics.write(&record).map_err(io(&path))?;
         self.last_eval_return = Some(result.mean);
-        let best = self.state.best_eval_return.map_or(result.mean, |b| b.max(result.mean));
+        let best = self
+            .state
+            .best_eval_return
+            .map_or(result.mean, |b| b.max(result.mean));
         self.state.best_eval_return = Some(best);
-        self.progress
-            .set_message(format!("return {:.1} (best {best:.1}) srank {srank}", result.mean));
-        tracing::info!(
-            env_steps = record.env_steps,
-            grad_steps = record.grad_steps,
-            eval_return = format!("{:.1} ± {:.1}", result.mean, result.std),
-            srank,
-            steps_per_s = format!("{:.0}", record.env_steps_per_s),
-            "evaluation"
-        );
+        self.progress.set_message(format!(
+            "return {:.1} (best {best:.1}) srank {srank}",
+            result.mean
+        ));
+        self.progress.suspend(|| {
+            tracing::info!(
+                env_steps = record.env_steps,
+                grad_steps = record.grad_steps,
+                eval_return = format!("{:.1} ± {:.1}", result.mean, result.std),
+                srank,
+                steps_per_s = format!("{:.0}", record.env_steps_per_s),
+                "evaluation"
+            )
+        });
         Ok(())
     }
 
@@ -350,7 +375,12 @@ impl Trainer {
         let mut state = self.state.clone();
         state.wall_s = self.wall_s();
         state.probe = Probe { obs, actions };
-        checkpoint::save(&self.run_dir.join("checkpoint"), &self.agent, &self.replay, &state)?;
+        checkpoint::save(
+            &self.run_dir.join("checkpoint"),
+            &self.agent,
+            &self.replay,
+            &state,
+        )?;
         Ok(())
     }
 }

@@ -91,7 +91,9 @@ impl Actor {
         };
         let a = activation::tanh(mean + log_std.clone().exp() * eps.clone());
         let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-        let log_prob = eps.square().mul_scalar(-0.5) - log_std - half_log_2pi
+        let log_prob = eps.square().mul_scalar(-0.5)
+            - log_std
+            - half_log_2pi
             - (a.clone().square().neg().add_scalar(1.0 + 1e-6)).log();
         (a, log_prob.sum_dim(1))
     }

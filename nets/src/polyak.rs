@@ -5,7 +5,8 @@ struct Collect(Vec<Tensor<1>>);
 
 impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.0.push(param.val().without_autodiff().flatten(0, D - 1));
+        self.0
+            .push(param.val().without_autodiff().flatten(0, D - 1));
     }
 }
 

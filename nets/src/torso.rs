@@ -69,7 +69,9 @@ impl TorsoConfig {
             })
             .collect();
         let norms = match self.batch_norm {
-            true => (0..self.layers).map(|_| BatchNormConfig::new(u).init(device)).collect(),
+            true => (0..self.layers)
+                .map(|_| BatchNormConfig::new(u).init(device))
+                .collect(),
             false => Vec::new(),
         };
         Torso {
@@ -168,7 +170,9 @@ mod tests {
     fn densenet_keeps_its_input_as_the_first_columns() {
         let dev = Device::flex();
         let x = Tensor::<2>::random([3, 4], burn::tensor::Distribution::Normal(0.0, 1.0), &dev);
-        let y = cfg(Arch::Densenet, 6, 2, false).init(4, &dev).forward(x.clone());
+        let y = cfg(Arch::Densenet, 6, 2, false)
+            .init(4, &dev)
+            .forward(x.clone());
         let head = crate::to_vec(y.slice([0..3, 0..4]));
         assert_eq!(head, crate::to_vec(x));
     }

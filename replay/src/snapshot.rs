@@ -90,7 +90,9 @@ impl ReplayBuffer {
         let (capacity, head) = (number("capacity")?, number("head")?);
         let st = SafeTensors::deserialize(&buf).map_err(|e| invalid(e.to_string()))?;
         let column = |name: &str, width: Option<usize>| -> Result<Vec<f32>, SnapshotError> {
-            let t = st.tensor(name).map_err(|e| invalid(format!("{name}: {e}")))?;
+            let t = st
+                .tensor(name)
+                .map_err(|e| invalid(format!("{name}: {e}")))?;
             let shape_ok = match width {
                 Some(w) => t.shape().len() == 2 && t.shape()[1] == w,
                 None => t.shape().len() == 1,
@@ -162,9 +164,11 @@ mod tests {
         assert_eq!((back.len(), back.capacity(), back.head), (5, 5, 2));
         assert_eq!(back.reward, r.reward);
         // The next push must evict the oldest (2.0), as the original would.
-        back.push(&[9.0, 9.0], &[9.0], 9.0, &[9.0, 9.0], false).unwrap();
+        back.push(&[9.0, 9.0], &[9.0], 9.0, &[9.0, 9.0], false)
+            .unwrap();
         let mut b = Batch::default();
-        back.sample(500, &mut StdRng::seed_from_u64(0), &mut b).unwrap();
+        back.sample(500, &mut StdRng::seed_from_u64(0), &mut b)
+            .unwrap();
         assert!(!b.reward.contains(&2.0) && b.reward.contains(&9.0));
     }
 
@@ -173,7 +177,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.safetensors");
         let mut r = ReplayBuffer::new(3, 2, 1).unwrap();
-        r.push(&[0.0, 0.0], &[0.0], 0.0, &[0.0, 0.0], false).unwrap();
+        r.push(&[0.0, 0.0], &[0.0], 0.0, &[0.0, 0.0], false)
+            .unwrap();
         r.save(&path).unwrap();
         let err = ReplayBuffer::load(&path, 3, 1).err().unwrap();
         assert!(err.to_string().contains("obs"), "{err}");

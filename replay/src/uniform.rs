@@ -138,15 +138,23 @@ impl ReplayBuffer {
         }
         let (d, a) = (self.obs_dim, self.act_dim);
         out.n = n;
-        for v in [&mut out.obs, &mut out.action, &mut out.reward, &mut out.next_obs, &mut out.done] {
+        for v in [
+            &mut out.obs,
+            &mut out.action,
+            &mut out.reward,
+            &mut out.next_obs,
+            &mut out.done,
+        ] {
             v.clear();
         }
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
             out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
-            out.action.extend_from_slice(&self.action[i * a..(i + 1) * a]);
+            out.action
+                .extend_from_slice(&self.action[i * a..(i + 1) * a]);
             out.reward.push(self.reward[i]);
-            out.next_obs.extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
+            out.next_obs
+                .extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
             out.done.push(self.done[i]);
         }
         Ok(())
@@ -163,7 +171,8 @@ mod tests {
         let mut r = ReplayBuffer::new(cap, 2, 1).unwrap();
         for i in 0..n {
             let x = i as f32;
-            r.push(&[x, x], &[x], x, &[x + 1.0, x + 1.0], i % 7 == 0).unwrap();
+            r.push(&[x, x], &[x], x, &[x + 1.0, x + 1.0], i.is_multiple_of(7))
+                .unwrap();
         }
         r
     }
@@ -173,7 +182,8 @@ mod tests {
         let r = filled(10, 25);
         assert_eq!(r.len(), 10);
         let mut b = Batch::default();
-        r.sample(2000, &mut StdRng::seed_from_u64(0), &mut b).unwrap();
+        r.sample(2000, &mut StdRng::seed_from_u64(0), &mut b)
+            .unwrap();
         let min = b.reward.iter().cloned().fold(f32::INFINITY, f32::min);
         let max = b.reward.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
         assert_eq!((min, max), (15.0, 24.0), "only the newest 10 remain");
@@ -189,7 +199,14 @@ mod tests {
             assert_eq!(&b.obs[2 * k..2 * k + 2], &[x, x]);
             assert_eq!(b.action[k], x);
             assert_eq!(b.next_obs[2 * k], x + 1.0);
-            assert_eq!(b.done[k], if (x as usize) % 7 == 0 { 1.0 } else { 0.0 });
+            assert_eq!(
+                b.done[k],
+                if (x as usize).is_multiple_of(7) {
+                    1.0
+                } else {
+                    0.0
+                }
+            );
         }
     }
 
@@ -198,7 +215,8 @@ mod tests {
         // chi-square over 10 equally likely slots, 9 dof: 99.9th percentile is 27.9.
         let r = filled(10, 10);
         let mut b = Batch::default();
-        r.sample(20_000, &mut StdRng::seed_from_u64(2), &mut b).unwrap();
+        r.sample(20_000, &mut StdRng::seed_from_u64(2), &mut b)
+            .unwrap();
         let mut counts = [0f64; 10];
         for &x in &b.reward {
             counts[x as usize] += 1.0;
@@ -216,15 +234,24 @@ mod tests {
         ));
         assert!(matches!(
             r.push(&[0.0, 0.0], &[f32::NAN], 0.0, &[0.0, 0.0], false),
-            Err(ReplayError::NotFinite { field: "action", .. })
+            Err(ReplayError::NotFinite {
+                field: "action",
+                ..
+            })
         ));
         assert!(matches!(
             r.push(&[0.0, 0.0], &[0.0], f32::INFINITY, &[0.0, 0.0], false),
-            Err(ReplayError::NotFinite { field: "reward", .. })
+            Err(ReplayError::NotFinite {
+                field: "reward",
+                ..
+            })
         ));
         assert_eq!(r.len(), 0);
         let mut b = Batch::default();
         assert!(r.sample(1, &mut StdRng::seed_from_u64(0), &mut b).is_err());
-        assert_eq!(ReplayBuffer::new(0, 1, 1).err(), Some(ReplayError::ZeroCapacity));
+        assert_eq!(
+            ReplayBuffer::new(0, 1, 1).err(),
+            Some(ReplayError::ZeroCapacity)
+        );
     }
 }

@@ -20,7 +20,14 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
     let train = [
-        "train", "--steps", "1500", "--seed", "3", "--run-dir", run_s, "--quiet",
+        "train",
+        "--steps",
+        "1500",
+        "--seed",
+        "3",
+        "--run-dir",
+        run_s,
+        "--quiet",
     ];
     let out = apex(&train, LIMIT);
     assert!(out.status.success(), "{}", text(&out.stderr));
@@ -36,7 +43,12 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
     let actions = restored.agent.policy().act(&first.probe.obs, None);
     assert_eq!(
         actions.iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
-        first.probe.actions.iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
+        first
+            .probe
+            .actions
+            .iter()
+            .map(|a| a.to_bits())
+            .collect::<Vec<_>>(),
         "restored actions must be bit-identical"
     );
 
@@ -44,7 +56,11 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
     let eval = ["eval", "--run-dir", run_s, "--episodes", "3"];
     let (a, b) = (apex(&eval, LIMIT), apex(&eval, LIMIT));
     assert!(a.status.success(), "{}", text(&a.stderr));
-    assert!(text(&a.stdout).contains("probe verified"), "{}", text(&a.stdout));
+    assert!(
+        text(&a.stdout).contains("probe verified"),
+        "{}",
+        text(&a.stdout)
+    );
     assert_eq!(text(&a.stdout), text(&b.stdout));
 
     let resume = ["train", "--resume", run_s, "--steps", "2500", "--quiet"];
@@ -52,11 +68,18 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
     assert!(out.status.success(), "{}", text(&out.stderr));
     let second = state(&run);
     assert_eq!(second.env_steps, 2500);
-    assert_eq!(second.grad_steps, first.grad_steps + 1000, "one update per env step");
+    assert_eq!(
+        second.grad_steps,
+        first.grad_steps + 1000,
+        "one update per env step"
+    );
     assert!(second.episodes > first.episodes && second.wall_s > first.wall_s);
     let records = metrics::read(&run.join("metrics.jsonl")).unwrap();
     let steps: Vec<u64> = records.iter().map(|r| r.env_steps).collect();
-    assert!(steps.windows(2).all(|w| w[0] < w[1]), "metrics continue: {steps:?}");
+    assert!(
+        steps.windows(2).all(|w| w[0] < w[1]),
+        "metrics continue: {steps:?}"
+    );
     assert_eq!(steps.last(), Some(&2500));
 }
 
@@ -65,10 +88,14 @@ fn a_damaged_checkpoint_is_refused_with_a_reason() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
-    let out = apex(&["train", "--steps", "300", "--run-dir", run_s, "--quiet"], LIMIT);
+    let out = apex(
+        &["train", "--steps", "300", "--run-dir", run_s, "--quiet"],
+        LIMIT,
+    );
     assert!(out.status.success(), "{}", text(&out.stderr));
     let state_path = run.join("checkpoint/state.json");
-    let mut s: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    let mut s: TrainState =
+        serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
     s.probe.actions[0] += 0.5;
     std::fs::write(&state_path, serde_json::to_string(&s).unwrap()).unwrap();
     let out = apex(&["eval", "--run-dir", run_s], LIMIT);
@@ -77,5 +104,9 @@ fn a_damaged_checkpoint_is_refused_with_a_reason() {
     std::fs::remove_file(run.join("checkpoint/model.safetensors")).unwrap();
     let out = apex(&["train", "--resume", run_s, "--quiet"], LIMIT);
     assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("model.safetensors"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("model.safetensors"),
+        "{}",
+        text(&out.stderr)
+    );
 }

@@ -10,7 +10,10 @@ fn fails_with(args: &[&str], needle: &str) {
     let out = apex(args, LIMIT);
     assert!(!out.status.success(), "apex {args:?} should fail");
     let err = text(&out.stderr);
-    assert!(err.contains(needle), "apex {args:?}: expected `{needle}` in:\n{err}");
+    assert!(
+        err.contains(needle),
+        "apex {args:?}: expected `{needle}` in:\n{err}"
+    );
 }
 
 #[test]
@@ -18,8 +21,14 @@ fn bad_flags_and_configs_name_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("r");
     let run_s = run.to_str().unwrap();
-    fails_with(&["train", "--env", "Pendulum-v9", "--run-dir", run_s], "Pendulum-v9");
-    fails_with(&["train", "--units", "0", "--run-dir", run_s], "actor.units");
+    fails_with(
+        &["train", "--env", "Pendulum-v9", "--run-dir", run_s],
+        "Pendulum-v9",
+    );
+    fails_with(
+        &["train", "--units", "0", "--run-dir", run_s],
+        "actor.units",
+    );
     fails_with(&["train", "--units=-3", "--run-dir", run_s], "--units");
     fails_with(&["train", "--algo", "ppo", "--run-dir", run_s], "ppo");
     fails_with(&["train", "--arch", "cnn", "--run-dir", run_s], "cnn");
@@ -28,9 +37,15 @@ fn bad_flags_and_configs_name_the_problem() {
     fails_with(&["train", "--config", cfg.to_str().unwrap()], "width");
     std::fs::write(&cfg, "gamma = 2.0\n").unwrap();
     fails_with(&["train", "--config", cfg.to_str().unwrap()], "gamma");
-    fails_with(&["train", "--config", "/nonexistent/run.toml"], "/nonexistent/run.toml");
+    fails_with(
+        &["train", "--config", "/nonexistent/run.toml"],
+        "/nonexistent/run.toml",
+    );
     fails_with(&["eval", "--run-dir", "/nonexistent/run"], "checkpoint");
-    fails_with(&["train", "--resume", dir.path().to_str().unwrap()], "no checkpoint");
+    fails_with(
+        &["train", "--resume", dir.path().to_str().unwrap()],
+        "no checkpoint",
+    );
 }
 
 #[test]
@@ -38,11 +53,17 @@ fn an_existing_run_is_never_overwritten() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("r");
     let run_s = run.to_str().unwrap();
-    let out = apex(&["train", "--steps", "200", "--run-dir", run_s, "--quiet"], LIMIT);
+    let out = apex(
+        &["train", "--steps", "200", "--run-dir", run_s, "--quiet"],
+        LIMIT,
+    );
     assert!(out.status.success(), "{}", text(&out.stderr));
     let before = std::fs::read(run.join("checkpoint/model.safetensors")).unwrap();
     fails_with(&["train", "--steps", "200", "--run-dir", run_s], "--resume");
-    assert_eq!(std::fs::read(run.join("checkpoint/model.safetensors")).unwrap(), before);
+    assert_eq!(
+        std::fs::read(run.join("checkpoint/model.safetensors")).unwrap(),
+        before
+    );
 }
 
 #[test]
@@ -50,5 +71,8 @@ fn envs_lists_the_registry() {
     let out = apex(&["envs"], LIMIT);
     assert!(out.status.success());
     let s = text(&out.stdout);
-    assert!(s.contains("Pendulum-v1") && s.contains("MountainCarContinuous-v0"), "{s}");
+    assert!(
+        s.contains("Pendulum-v1") && s.contains("MountainCarContinuous-v0"),
+        "{s}"
+    );
 }
