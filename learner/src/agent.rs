@@ -1,11 +1,11 @@
 //! The networks and optimisers of one agent, and the pieces SAC and TD3 share: batch upload,
 //! the critic regression step and target tracking.
 
+use crate::adam::{Adam, AdamConfig};
 use crate::config::{Algo, TrainConfig};
 use crate::features::Features;
 use crate::srank::srank;
 use apex_nets::burn::module::{Module, Param};
-use apex_nets::burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::{Actor, ActorKind, Policy, TwinCritic, from_rows, polyak, stable_ids, to_vec};
 use apex_replay::Batch;
@@ -13,11 +13,6 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
-
-/// Adam as in PyTorch and the SAC/TD3 reference code (ε = 1e-8; burn's default is 1e-5).
-pub(crate) fn adam() -> ModuleOptimizer {
-    AdamConfig::new().with_epsilon(1e-8).init()
-}
 
 /// SAC's temperature, `α = exp(log_alpha)`, as a module so Adam and checkpoints treat it like
 /// any other parameter.
@@ -76,9 +71,9 @@ pub struct Agent {
     pub(crate) critic: TwinCritic,
     pub(crate) critic_target: TwinCritic,
     pub(crate) temperature: Option<Temperature>,
-    pub(crate) opt_actor: ModuleOptimizer,
-    pub(crate) opt_critic: ModuleOptimizer,
-    pub(crate) opt_alpha: ModuleOptimizer,
+    pub(crate) opt_actor: Adam,
+    pub(crate) opt_critic: Adam,
+    pub(crate) opt_alpha: Adam,
     pub(crate) rng: StdRng,
     /// RL updates done (OFENet pre-training steps not counted).
     pub grad_steps: u64,
@@ -121,9 +116,9 @@ impl Agent {
             actor,
             critic,
             temperature,
-            opt_actor: adam(),
-            opt_critic: adam(),
-            opt_alpha: adam(),
+            opt_actor: Adam::new(AdamConfig::default()),
+            opt_critic: Adam::new(AdamConfig::default()),
+            opt_alpha: Adam::new(AdamConfig::default()),
             rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
             grad_steps: 0,
             aux_steps: 0,
@@ -197,7 +192,7 @@ impl Agent {
         let q_mean = q1.clone().mean().into_scalar::<f32>();
         let loss = (q1 - y.clone()).square().mean() + (q2 - y).square().mean();
         let value = loss.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(loss.backward(), &self.critic);
+        let grads = loss.backward();
         self.critic = self
             .opt_critic
             .step(self.cfg.lr.critic, self.critic.clone(), grads);
@@ -222,34 +217,24 @@ impl Agent {
         srank(&to_vec(phi), n, d, self.cfg.srank_delta)
     }
 
-    /// The four Adam states, in the order `ofenet, actor, critic, alpha`.
-    pub(crate) fn optimizers(&self) -> [&ModuleOptimizer; 4] {
+    /// The four Adam states, named as in a checkpoint.
+    pub(crate) fn optimizers(&self) -> [(&'static str, &Adam); 4] {
         [
-            &self.features.optim,
-            &self.opt_actor,
-            &self.opt_critic,
-            &self.opt_alpha,
+            ("ofenet", &self.features.optim),
+            ("actor", &self.opt_actor),
+            ("critic", &self.opt_critic),
+            ("alpha", &self.opt_alpha),
         ]
     }
 
-    /// Restores the states saved from [`Agent::optimizers`], same order.
-    pub(crate) fn load_optimizers<P>(
-        &mut self,
-        states: Vec<(P, Vec<u8>)>,
-    ) -> Result<(), (P, apex_nets::burn::store::RecordError)> {
-        let slots = [
+    /// Mutable access in the order of [`Agent::optimizers`].
+    pub(crate) fn optimizers_mut(&mut self) -> [&mut Adam; 4] {
+        [
             &mut self.features.optim,
             &mut self.opt_actor,
             &mut self.opt_critic,
             &mut self.opt_alpha,
-        ];
-        for (slot, (path, bytes)) in slots.into_iter().zip(states) {
-            let fresh = std::mem::replace(slot, adam());
-            *slot = fresh
-                .from_bytes(apex_nets::burn::tensor::Bytes::from_bytes_vec(bytes))
-                .map_err(|e| (path, e))?;
-        }
-        Ok(())
+        ]
     }
 
     pub(crate) fn nets(&self) -> Nets {

@@ -3,7 +3,7 @@
 //! | file | content |
 //! |---|---|
 //! | `model.safetensors` | every network, keys = field paths (`actor.torso.layers.0.weight`, `critic_target.q1.out.bias`, `ofenet.phi_s.norms.0.running_mean`, …); Linear weights are `[in, out]`. Loads with `safetensors.torch.load_file`. |
-//! | `optim-{ofenet,actor,critic,alpha}.bpk` | burn's Adam states (burnpack), keyed by the stable parameter ids |
+//! | `optim-{ofenet,actor,critic,alpha}.safetensors` | Adam moments per parameter id (format in `adam.rs`) |
 //! | `replay.safetensors` | the replay buffer (format in `apex_replay::snapshot`) |
 //! | `state.json` | [`TrainState`]: counters, best return, the probe |
 //! | `config.toml` | the resolved [`TrainConfig`] |
@@ -12,6 +12,7 @@
 //! recomputes and compares them bit for bit, so a checkpoint that does not restore exactly the
 //! saved policy is refused. A checkpoint is written to `<dir>.tmp` and renamed into place.
 
+use crate::adam::{Adam, AdamConfig};
 use crate::agent::Agent;
 use crate::config::{ConfigError, TrainConfig};
 use apex_nets::burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -54,6 +55,8 @@ pub enum CheckpointError {
     Config(#[from] ConfigError),
     #[error(transparent)]
     Replay(#[from] apex_replay::SnapshotError),
+    #[error(transparent)]
+    Optimiser(#[from] crate::adam::AdamStateError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -73,7 +76,7 @@ fn invalid(path: &Path, reason: impl ToString) -> CheckpointError {
 const OPTIMS: [&str; 4] = ["ofenet", "actor", "critic", "alpha"];
 
 fn optim_file(dir: &Path, name: &str) -> PathBuf {
-    dir.join(format!("optim-{name}.bpk"))
+    dir.join(format!("optim-{name}.safetensors"))
 }
 
 /// Writes a checkpoint of `agent`, `replay` and `state` to `dir`, replacing any there.
@@ -94,9 +97,8 @@ pub fn save(
         .nets()
         .save_into(&mut store)
         .map_err(|e| invalid(&tmp, e))?;
-    for (name, optim) in OPTIMS.iter().zip(agent.optimizers()) {
-        let bytes = optim.into_bytes().map_err(|e| invalid(&tmp, e))?;
-        std::fs::write(optim_file(&tmp, name), &bytes[..]).map_err(io(&tmp))?;
+    for (name, optim) in agent.optimizers() {
+        optim.save(&optim_file(&tmp, name))?;
     }
     replay.save(&tmp.join("replay.safetensors"))?;
     let json = serde_json::to_string_pretty(state).map_err(|e| invalid(&tmp, e))?;
@@ -153,15 +155,19 @@ pub fn load(
         ));
     }
     agent.set_nets(nets);
-    let mut optims = Vec::with_capacity(OPTIMS.len());
-    for name in OPTIMS {
+    let nets = agent.nets();
+    for (name, slot) in OPTIMS.into_iter().zip(agent.optimizers_mut()) {
         let path = optim_file(dir, name);
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
-        optims.push((path, bytes));
+        let adam = Adam::load(AdamConfig::default(), &path)?;
+        let fits = match name {
+            "ofenet" => nets.ofenet.as_ref().map_or(Ok(()), |o| adam.check(o)),
+            "actor" => adam.check(&nets.actor),
+            "critic" => adam.check(&nets.critic),
+            _ => nets.temperature.as_ref().map_or(Ok(()), |t| adam.check(t)),
+        };
+        fits.map_err(|reason| invalid(&path, reason))?;
+        *slot = adam;
     }
-    agent
-        .load_optimizers(optims)
-        .map_err(|(p, e)| invalid(&p, e))?;
     agent.grad_steps = state.grad_steps;
     agent.aux_steps = state.aux_steps;
     let replay = ReplayBuffer::load(&dir.join("replay.safetensors"), obs_dim, act_dim)?;

@@ -1,9 +1,8 @@
 //! What the agent sees: OFENet features `z_s`, `z_sa` (thesis §2.3), or the raw `s` and `[s, a]`
 //! when OFENet is off.
 
-use crate::agent::adam;
+use crate::adam::{Adam, AdamConfig};
 use apex_nets::burn::module::Module;
-use apex_nets::burn::optim::{GradientsParams, ModuleOptimizer};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::{Ofenet, OfenetConfig, polyak, stable_ids};
 
@@ -13,7 +12,7 @@ pub struct Features {
     pub(crate) ofenet: Option<Ofenet>,
     /// Eval-mode snapshot tracking `ofenet` with Polyak rate `tau`.
     pub(crate) target: Option<Ofenet>,
-    pub(crate) optim: ModuleOptimizer,
+    pub(crate) optim: Adam,
     lr: f64,
     tau: Option<f64>,
 }
@@ -34,7 +33,7 @@ impl Features {
         Self {
             target: tau.and(ofenet.as_ref().map(Module::valid)),
             ofenet,
-            optim: adam(),
+            optim: Adam::new(AdamConfig::default()),
             lr,
             tau,
         }
@@ -45,8 +44,7 @@ impl Features {
         let ofenet = self.ofenet.take()?;
         let loss = ofenet.aux_loss(s.clone(), a.clone(), s_next.clone());
         let value = loss.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(loss.backward(), &ofenet);
-        let ofenet = self.optim.step(self.lr, ofenet, grads);
+        let ofenet = self.optim.step(self.lr, ofenet, loss.backward());
         if let (Some(target), Some(tau)) = (self.target.take(), self.tau) {
             self.target = Some(polyak(target, &ofenet, tau));
         }

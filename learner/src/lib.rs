@@ -1,10 +1,11 @@
 //! The learner: SAC and TD3 on OFENet features, as in Kei Ota's thesis (Part I).
 //!
 //! Read in this order: [`config`] (every hyper-parameter), [`features`] (OFENet's auxiliary
-//! step), [`agent`] (networks, optimisers, the shared critic step), [`sac`] and [`td3`] (one
+//! step), [`agent`] (networks, optimisers, the shared critic step), [`adam`], [`sac`] and [`td3`] (one
 //! update each, top to bottom), [`srank`], [`checkpoint`] (on-disk format), [`trainer`] (the
 //! single-process loop: the thesis' "w/o Ape-X" mode).
 
+pub mod adam;
 pub mod agent;
 pub mod checkpoint;
 pub mod config;

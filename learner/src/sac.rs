@@ -4,7 +4,6 @@
 use crate::agent::{Agent, BatchTensors, UpdateStats};
 use crate::features::FeatureView;
 use apex_nets::burn::module::Module;
-use apex_nets::burn::optim::GradientsParams;
 
 pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateStats {
     let gamma = agent.cfg.gamma;
@@ -34,7 +33,7 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
     let q = critic.min_q(f.z_sa(z_s, a));
     let actor_loss = (logp.clone().mul_scalar(alpha) - q).mean();
     let actor_loss_value = actor_loss.clone().into_scalar::<f32>();
-    let grads = GradientsParams::from_grads(actor_loss.backward(), &agent.actor);
+    let grads = actor_loss.backward();
     agent.actor = agent
         .opt_actor
         .step(agent.cfg.lr.actor, agent.actor.clone(), grads);
@@ -49,7 +48,7 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
         let temperature = agent.temperature.take().expect("checked above");
         let logp = logp.without_autodiff().add_scalar(target_entropy).mean();
         let loss = -(temperature.log_alpha.val() * logp).mean();
-        let grads = GradientsParams::from_grads(loss.backward(), &temperature);
+        let grads = loss.backward();
         agent.temperature = Some(agent.opt_alpha.step(agent.cfg.lr.alpha, temperature, grads));
     }
 

@@ -3,7 +3,6 @@
 
 use crate::agent::{Agent, BatchTensors, UpdateStats};
 use crate::features::FeatureView;
-use apex_nets::burn::optim::GradientsParams;
 
 pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateStats {
     let c = agent.cfg.td3.clone();
@@ -35,7 +34,7 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
         let (q1, _) = critic.forward(f.z_sa(z_s, a));
         let loss = -q1.mean();
         actor_loss = Some(loss.clone().into_scalar::<f32>());
-        let grads = GradientsParams::from_grads(loss.backward(), &agent.actor);
+        let grads = loss.backward();
         agent.actor = agent
             .opt_actor
             .step(agent.cfg.lr.actor, agent.actor.clone(), grads);

@@ -1,0 +1,311 @@
+//! Adam (Kingma & Ba 2015) with the whole update fused into one pass over each parameter.
+//!
+//! burn's Adam spends a dozen elementwise tensor ops (each allocating) per parameter per step;
+//! on the CPU that was a fifth of an OFENet + SAC update. Here each parameter is read into host
+//! memory once, `m`, `v` and `θ` are updated in one loop, and the result goes back as one tensor.
+//! On a GPU device the read and write are a device round trip per step.
+//!
+//! State format (in a checkpoint's `optim-<name>.safetensors`): for a parameter with id `ID`
+//! (decimal, see `apex_nets::stable_ids`), F32 tensors `ID.m` and `ID.v` shaped like the
+//! parameter, and metadata `ID.t` (steps taken), `format = "apex-adam"`, `version = "1"`.
+
+use apex_nets::burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use apex_nets::burn::tensor::{Gradients, Tensor, TensorData};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+const FORMAT: &str = "apex-adam";
+const VERSION: &str = "1";
+
+/// Hyper-parameters as in PyTorch and the SAC/TD3 reference code.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamConfig {
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+struct Moments {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AdamStateError {
+    #[error("optimiser state {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("optimiser state {path}: {reason}")]
+    Invalid { path: String, reason: String },
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Adam {
+    cfg: AdamConfig,
+    moments: HashMap<u64, Moments>,
+}
+
+struct Step<'a> {
+    adam: &'a mut Adam,
+    grads: Gradients,
+    lr: f32,
+}
+
+impl ModuleMapper for Step<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let Some(grad) = param.val().grad_remove(&mut self.grads) else {
+            return param;
+        };
+        let (id, value, mapper) = param.consume();
+        let shape = value.dims();
+        let device = value.device();
+        let mut theta = apex_nets::to_vec(value.without_autodiff());
+        let g = apex_nets::to_vec(grad);
+        let Adam { cfg, moments } = &mut *self.adam;
+        let s = moments.entry(id.val()).or_insert_with(|| Moments {
+            m: vec![0.0; g.len()],
+            v: vec![0.0; g.len()],
+            t: 0,
+        });
+        s.t += 1;
+        // θ ← θ − lr · m̂ / (√v̂ + ε), with m̂ = m / (1 − β₁ᵗ), v̂ = v / (1 − β₂ᵗ).
+        let (b1, b2) = (cfg.beta1, cfg.beta2);
+        let step = self.lr / (1.0 - b1.powi(s.t));
+        let v_scale = 1.0 / (1.0 - b2.powi(s.t)).sqrt();
+        for (((p, &g), m), v) in theta.iter_mut().zip(&g).zip(&mut s.m).zip(&mut s.v) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= step * *m / (v.sqrt() * v_scale + cfg.eps);
+        }
+        let tensor = Tensor::from_data(TensorData::new(theta, shape), &device).require_grad();
+        Param::from_mapped_value(id, tensor, mapper)
+    }
+}
+
+impl Adam {
+    pub fn new(cfg: AdamConfig) -> Self {
+        Self {
+            cfg,
+            moments: HashMap::new(),
+        }
+    }
+
+    /// One step on every parameter of `module` that has a gradient in `grads`.
+    pub fn step<M: Module>(&mut self, lr: f64, module: M, grads: Gradients) -> M {
+        module.map(&mut Step {
+            adam: self,
+            grads,
+            lr: lr as f32,
+        })
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), AdamStateError> {
+        let invalid = |reason: String| AdamStateError::Invalid {
+            path: path.display().to_string(),
+            reason,
+        };
+        let ordered: BTreeMap<_, _> = self.moments.iter().collect();
+        let mut bufs = Vec::new();
+        let mut meta = HashMap::from([
+            ("format".to_string(), FORMAT.to_string()),
+            ("version".to_string(), VERSION.to_string()),
+        ]);
+        for (id, s) in &ordered {
+            meta.insert(format!("{id}.t"), s.t.to_string());
+            bufs.push((format!("{id}.m"), bytes(&s.m)));
+            bufs.push((format!("{id}.v"), bytes(&s.v)));
+        }
+        let views = bufs
+            .iter()
+            .map(|(name, data)| {
+                TensorView::new(Dtype::F32, vec![data.len() / 4], data)
+                    .map(|v| (name.as_str(), v))
+                    .map_err(|e| invalid(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let out = safetensors::serialize(views, Some(meta)).map_err(|e| invalid(e.to_string()))?;
+        std::fs::write(path, out).map_err(|source| AdamStateError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    pub fn load(cfg: AdamConfig, path: &Path) -> Result<Self, AdamStateError> {
+        let invalid = |reason: String| AdamStateError::Invalid {
+            path: path.display().to_string(),
+            reason,
+        };
+        let buf = std::fs::read(path).map_err(|source| AdamStateError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let (_, header) = SafeTensors::read_metadata(&buf).map_err(|e| invalid(e.to_string()))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        if meta.get("format").map(String::as_str) != Some(FORMAT)
+            || meta.get("version").map(String::as_str) != Some(VERSION)
+        {
+            return Err(invalid(format!("not an {FORMAT} v{VERSION} file")));
+        }
+        let st = SafeTensors::deserialize(&buf).map_err(|e| invalid(e.to_string()))?;
+        let mut moments = HashMap::new();
+        for (key, t) in &meta {
+            let Some(id) = key.strip_suffix(".t") else {
+                continue;
+            };
+            let read = |name: String| -> Result<Vec<f32>, AdamStateError> {
+                let view = st
+                    .tensor(&name)
+                    .map_err(|e| invalid(format!("{name}: {e}")))?;
+                if view.dtype() != Dtype::F32 {
+                    return Err(invalid(format!("{name} is not F32")));
+                }
+                Ok(floats(view.data()))
+            };
+            let s = Moments {
+                m: read(format!("{id}.m"))?,
+                v: read(format!("{id}.v"))?,
+                t: t.parse()
+                    .map_err(|_| invalid(format!("{key} is not a step count")))?,
+            };
+            let id: u64 = id
+                .parse()
+                .map_err(|_| invalid(format!("{key}: bad parameter id")))?;
+            if s.m.len() != s.v.len() || s.m.iter().chain(&s.v).any(|x| !x.is_finite()) {
+                return Err(invalid(format!(
+                    "moments of parameter {id} are inconsistent"
+                )));
+            }
+            moments.insert(id, s);
+        }
+        Ok(Self { cfg, moments })
+    }
+}
+
+struct Sizes(Vec<(u64, usize)>);
+
+impl ModuleVisitor for Sizes {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push((param.id.val(), param.shape().num_elements()));
+    }
+}
+
+impl Adam {
+    /// Checks that every saved moment belongs to a parameter of `module` with its size; the
+    /// fused loop would otherwise silently update a prefix.
+    pub fn check<M: Module>(&self, module: &M) -> Result<(), String> {
+        let mut sizes = Sizes(Vec::new());
+        module.visit(&mut sizes);
+        let sizes: HashMap<u64, usize> = sizes.0.into_iter().collect();
+        for (id, s) in &self.moments {
+            match sizes.get(id) {
+                Some(&n) if n == s.m.len() => {}
+                Some(&n) => {
+                    return Err(format!(
+                        "parameter {id} has {n} values, its moments {}",
+                        s.m.len()
+                    ));
+                }
+                None => return Err(format!("no parameter {id} in the network")),
+            }
+        }
+        Ok(())
+    }
+}
+
+fn bytes(x: &[f32]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn floats(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use apex_nets::burn::nn::LinearConfig;
+    use apex_nets::burn::tensor::Device;
+
+    /// The same steps as `torch.optim.Adam(lr=0.1)` on `f(w) = Σ w²` from `w = [1, -2]`:
+    /// the first step moves each weight by `lr` against its gradient's sign.
+    #[test]
+    fn matches_the_reference_update() {
+        let dev = Device::flex().autodiff();
+        let mut m = W {
+            w: Param::from_tensor(Tensor::<1>::from_floats([1.0f32, -2.0], &dev)),
+        };
+        let mut adam = Adam::new(AdamConfig::default());
+        let mut seen = Vec::new();
+        for _ in 0..3 {
+            let grads = m.w.val().square().sum().backward();
+            m = adam.step(0.1, m, grads);
+            seen.push(apex_nets::to_vec(m.w.val()));
+        }
+        // Step 1: m̂ = g, v̂ = g², update = lr · sign(g).
+        assert!(
+            (seen[0][0] - 0.9).abs() < 1e-6 && (seen[0][1] + 1.9).abs() < 1e-6,
+            "{seen:?}"
+        );
+        // Steps 2 and 3 (worked out with the same formulas in f64).
+        let mut r = [1.0f64, -2.0];
+        let (mut m, mut v) = ([0.0f64; 2], [0.0f64; 2]);
+        for t in 1..=3 {
+            for i in 0..2 {
+                let g = 2.0 * r[i];
+                m[i] = 0.9 * m[i] + 0.1 * g;
+                v[i] = 0.999 * v[i] + 0.001 * g * g;
+                let mh = m[i] / (1.0 - 0.9f64.powi(t));
+                let vh = v[i] / (1.0 - 0.999f64.powi(t));
+                r[i] -= 0.1 * mh / (vh.sqrt() + 1e-8);
+            }
+        }
+        assert!(
+            (f64::from(seen[2][0]) - r[0]).abs() < 1e-5,
+            "{seen:?} vs {r:?}"
+        );
+        assert!((f64::from(seen[2][1]) - r[1]).abs() < 1e-5);
+    }
+
+    #[derive(Module, Debug)]
+    struct W {
+        w: Param<Tensor<1>>,
+    }
+
+    #[test]
+    fn state_round_trips_and_is_checked_against_the_network() {
+        let dev = Device::flex().autodiff();
+        let net = apex_nets::stable_ids(LinearConfig::new(3, 2).init(&dev), 100);
+        let x = Tensor::<2>::ones([4, 3], &dev);
+        let mut adam = Adam::new(AdamConfig::default());
+        let grads = net.forward(x).sum().backward();
+        let net = adam.step(1e-3, net, grads);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("adam.safetensors");
+        adam.save(&path).unwrap();
+        let back = Adam::load(AdamConfig::default(), &path).unwrap();
+        assert_eq!(back.moments, adam.moments);
+        back.check(&net).unwrap();
+        let other = apex_nets::stable_ids(LinearConfig::new(4, 2).init(&dev), 100);
+        assert!(back.check(&other).is_err());
+        std::fs::write(&path, b"garbage").unwrap();
+        assert!(Adam::load(AdamConfig::default(), &path).is_err());
+    }
+}
