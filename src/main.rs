@@ -170,6 +170,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     let restored = checkpoint::load(&dir, &cfg, spec.obs_dim(), spec.act_dim(), data)
         .with_context(|| format!("loading {}", dir.display()))?;
     let episodes = args.episodes.unwrap_or(cfg.eval_episodes);
+    if episodes == 0 {
+        bail!("--episodes must be positive");
+    }
     let seed = args.seed.unwrap_or(cfg.seed + 1_000_000);
     let id = cfg.env_id.clone();
     let r = apex_actor::evaluate(

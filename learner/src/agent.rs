@@ -189,7 +189,7 @@ impl Agent {
     /// and the mean of `Q1`.
     pub(crate) fn critic_step(&mut self, z_sa: Tensor<2>, y: Tensor<2>) -> (f32, f32) {
         let (q1, q2) = self.critic.forward(z_sa);
-        let q_mean = q1.clone().mean().into_scalar::<f32>();
+        let q_mean = q1.clone().without_autodiff().mean().into_scalar::<f32>();
         let loss = (q1 - y.clone()).square().mean() + (q2 - y).square().mean();
         let value = loss.clone().into_scalar::<f32>();
         let grads = loss.backward();
