@@ -186,7 +186,7 @@ impl Trainer {
     pub fn with_progress(mut self) -> Self {
         let bar = ProgressBar::new(self.cfg.total_steps as u64);
         let style = ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} steps, {per_sec}, ETA {eta} {msg}",
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps, ETA {eta} {msg}",
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar());
         bar.set_style(style);
@@ -212,15 +212,17 @@ impl Trainer {
             0 => u64::MAX,
             c => (self.state.env_steps / c + 1) * c,
         };
-        tracing::info!(
-            run_dir = %self.run_dir.display(),
-            env = %self.cfg.env_id,
-            algo = ?self.cfg.algo,
-            ofenet = self.cfg.use_ofenet,
-            from_step = self.state.env_steps,
-            total,
-            "training"
-        );
+        self.progress.suspend(|| {
+            tracing::info!(
+                run_dir = %self.run_dir.display(),
+                env = %self.cfg.env_id,
+                algo = ?self.cfg.algo,
+                ofenet = self.cfg.use_ofenet,
+                from_step = self.state.env_steps,
+                total,
+                "training"
+            )
+        });
         while self.state.env_steps < total {
             self.step()?;
             self.progress.set_position(self.state.env_steps);
@@ -234,7 +236,7 @@ impl Trainer {
             }
         }
         self.checkpoint()?;
-        self.progress.finish();
+        self.progress.finish_and_clear();
         Ok(TrainSummary {
             run_dir: self.run_dir.clone(),
             env_steps: self.state.env_steps,
@@ -348,8 +350,8 @@ impl Trainer {
             .map_or(result.mean, |b| b.max(result.mean));
         self.state.best_eval_return = Some(best);
         self.progress.set_message(format!(
-            "return {:.1} (best {best:.1}) srank {srank}",
-            result.mean
+            "{:.0} steps/s, return {:.1} (best {best:.1}), srank {srank}",
+            record.env_steps_per_s, result.mean
         ));
         self.progress.suspend(|| {
             tracing::info!(
