@@ -5,13 +5,13 @@
 //! memory once, `m`, `v` and `θ` are updated in one loop, and the result goes back as one tensor.
 //! On a GPU device the read and write are a device round trip per step.
 //!
-//! State format (in a checkpoint's `optim-<name>.safetensors`): for a parameter with id `ID`
-//! (decimal, see `apex_nets::stable_ids`), F32 tensors `ID.m` and `ID.v` shaped like the
-//! parameter, and metadata `ID.t` (steps taken), `format = "apex-adam"`, `version = "1"`.
+//! State format (a checkpoint's `optim-<name>.safetensors`, an `apex_proto::tensor_file`): for a
+//! parameter with id `ID` (decimal, see `apex_nets::stable_ids`), flat F32 tensors `ID.m` and
+//! `ID.v`, and metadata `ID.t` (steps taken), `format = "apex-adam"`, `version = "1"`.
 
 use apex_nets::burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Gradients, Tensor, TensorData};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use apex_proto::tensor_file::{self, FileError, Named};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -41,18 +41,6 @@ struct Moments {
     m: Vec<f32>,
     v: Vec<f32>,
     t: i32,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum AdamStateError {
-    #[error("optimiser state {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("optimiser state {path}: {reason}")]
-    Invalid { path: String, reason: String },
 }
 
 #[derive(Clone, Debug, Default)]
@@ -115,83 +103,45 @@ impl Adam {
         })
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), AdamStateError> {
-        let invalid = |reason: String| AdamStateError::Invalid {
-            path: path.display().to_string(),
-            reason,
-        };
+    pub fn save(&self, path: &Path) -> Result<(), FileError> {
         let ordered: BTreeMap<_, _> = self.moments.iter().collect();
-        let mut bufs = Vec::new();
-        let mut meta = HashMap::from([
-            ("format".to_string(), FORMAT.to_string()),
-            ("version".to_string(), VERSION.to_string()),
-        ]);
-        for (id, s) in &ordered {
-            meta.insert(format!("{id}.t"), s.t.to_string());
-            bufs.push((format!("{id}.m"), bytes(&s.m)));
-            bufs.push((format!("{id}.v"), bytes(&s.v)));
-        }
-        let views = bufs
+        let meta: Vec<(String, String)> = ordered
             .iter()
-            .map(|(name, data)| {
-                TensorView::new(Dtype::F32, vec![data.len() / 4], data)
-                    .map(|v| (name.as_str(), v))
-                    .map_err(|e| invalid(e.to_string()))
+            .map(|(id, s)| (format!("{id}.t"), s.t.to_string()))
+            .collect();
+        let tensors: Vec<Named<'_>> = ordered
+            .iter()
+            .flat_map(|(id, s)| {
+                [
+                    (format!("{id}.m"), vec![s.m.len()], &s.m[..]),
+                    (format!("{id}.v"), vec![s.v.len()], &s.v[..]),
+                ]
             })
-            .collect::<Result<Vec<_>, _>>()?;
-        let out = safetensors::serialize(views, Some(meta)).map_err(|e| invalid(e.to_string()))?;
-        std::fs::write(path, out).map_err(|source| AdamStateError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+            .collect();
+        tensor_file::save(path, FORMAT, VERSION, &meta, &tensors)
     }
 
-    pub fn load(cfg: AdamConfig, path: &Path) -> Result<Self, AdamStateError> {
-        let invalid = |reason: String| AdamStateError::Invalid {
-            path: path.display().to_string(),
-            reason,
-        };
-        let buf = std::fs::read(path).map_err(|source| AdamStateError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        let (_, header) = SafeTensors::read_metadata(&buf).map_err(|e| invalid(e.to_string()))?;
-        let meta = header.metadata().clone().unwrap_or_default();
-        if meta.get("format").map(String::as_str) != Some(FORMAT)
-            || meta.get("version").map(String::as_str) != Some(VERSION)
-        {
-            return Err(invalid(format!("not an {FORMAT} v{VERSION} file")));
-        }
-        let st = SafeTensors::deserialize(&buf).map_err(|e| invalid(e.to_string()))?;
+    pub fn load(cfg: AdamConfig, path: &Path) -> Result<Self, FileError> {
+        let mut f = tensor_file::load(path, FORMAT, VERSION)?;
+        let ids: Vec<String> = f
+            .meta
+            .keys()
+            .filter_map(|k| k.strip_suffix(".t").map(str::to_string))
+            .collect();
         let mut moments = HashMap::new();
-        for (key, t) in &meta {
-            let Some(id) = key.strip_suffix(".t") else {
-                continue;
-            };
-            let read = |name: String| -> Result<Vec<f32>, AdamStateError> {
-                let view = st
-                    .tensor(&name)
-                    .map_err(|e| invalid(format!("{name}: {e}")))?;
-                if view.dtype() != Dtype::F32 {
-                    return Err(invalid(format!("{name} is not F32")));
-                }
-                Ok(floats(view.data()))
-            };
+        for id in ids {
             let s = Moments {
-                m: read(format!("{id}.m"))?,
-                v: read(format!("{id}.v"))?,
-                t: t.parse()
-                    .map_err(|_| invalid(format!("{key} is not a step count")))?,
+                t: f.meta(&format!("{id}.t"))?,
+                m: f.take(&format!("{id}.m"))?.1,
+                v: f.take(&format!("{id}.v"))?.1,
             };
-            let id: u64 = id
-                .parse()
-                .map_err(|_| invalid(format!("{key}: bad parameter id")))?;
-            if s.m.len() != s.v.len() || s.m.iter().chain(&s.v).any(|x| !x.is_finite()) {
-                return Err(invalid(format!(
-                    "moments of parameter {id} are inconsistent"
-                )));
+            let Ok(key) = id.parse::<u64>() else {
+                return Err(f.invalid(format!("`{id}` is not a parameter id")));
+            };
+            if s.m.len() != s.v.len() {
+                return Err(f.invalid(format!("moments of parameter {id} differ in length")));
             }
-            moments.insert(id, s);
+            moments.insert(key, s);
         }
         Ok(Self { cfg, moments })
     }
@@ -226,16 +176,6 @@ impl Adam {
         }
         Ok(())
     }
-}
-
-fn bytes(x: &[f32]) -> Vec<u8> {
-    x.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
-fn floats(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
 }
 
 #[cfg(test)]

@@ -54,9 +54,7 @@ pub enum CheckpointError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     #[error(transparent)]
-    Replay(#[from] apex_replay::SnapshotError),
-    #[error(transparent)]
-    Optimiser(#[from] crate::adam::AdamStateError),
+    File(#[from] apex_proto::FileError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {

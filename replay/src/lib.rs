@@ -4,5 +4,4 @@
 mod snapshot;
 mod uniform;
 
-pub use snapshot::SnapshotError;
 pub use uniform::{Batch, ReplayBuffer, ReplayError};

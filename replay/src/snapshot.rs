@@ -1,118 +1,51 @@
 //! On-disk snapshot of a [`ReplayBuffer`], so a resumed run trains on the data it had.
 //!
-//! Format: one `safetensors` file with five F32 tensors in storage order — `obs` and `next_obs`
+//! Format (an `apex_proto::tensor_file`): F32 tensors in storage order — `obs` and `next_obs`
 //! `[len, obs_dim]`, `action` `[len, act_dim]`, `reward` and `done` `[len]` — and metadata
 //! `format = "apex-replay-uniform"`, `version = "1"`, `capacity`, `head` (the slot the next
 //! push overwrites).
 
 use crate::ReplayBuffer;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
-use std::collections::HashMap;
+use apex_proto::tensor_file::{self, FileError};
 use std::path::Path;
 
 const FORMAT: &str = "apex-replay-uniform";
 const VERSION: &str = "1";
 
-#[derive(Debug, thiserror::Error)]
-pub enum SnapshotError {
-    #[error("replay snapshot {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("replay snapshot {path}: {reason}")]
-    Invalid { path: String, reason: String },
-}
-
-fn bytes(x: &[f32]) -> Vec<u8> {
-    x.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
 impl ReplayBuffer {
-    pub fn save(&self, path: &Path) -> Result<(), SnapshotError> {
-        let invalid = |reason: String| SnapshotError::Invalid {
-            path: path.display().to_string(),
-            reason,
-        };
+    pub fn save(&self, path: &Path) -> Result<(), FileError> {
         let (n, d, a) = (self.len, self.obs_dim, self.act_dim);
-        let cols: [(&str, Vec<u8>, Vec<usize>); 5] = [
-            ("obs", bytes(&self.obs), vec![n, d]),
-            ("action", bytes(&self.action), vec![n, a]),
-            ("reward", bytes(&self.reward), vec![n]),
-            ("next_obs", bytes(&self.next_obs), vec![n, d]),
-            ("done", bytes(&self.done), vec![n]),
-        ];
-        let views = cols
-            .iter()
-            .map(|(name, data, shape)| {
-                TensorView::new(Dtype::F32, shape.clone(), data)
-                    .map(|v| (*name, v))
-                    .map_err(|e| invalid(e.to_string()))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = HashMap::from([
-            ("format".to_string(), FORMAT.to_string()),
-            ("version".to_string(), VERSION.to_string()),
+        let meta = [
             ("capacity".to_string(), self.capacity.to_string()),
             ("head".to_string(), self.head.to_string()),
-        ]);
-        let buf = safetensors::serialize(views, Some(meta)).map_err(|e| invalid(e.to_string()))?;
-        std::fs::write(path, buf).map_err(|source| SnapshotError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        ];
+        let columns = [
+            ("obs".to_string(), vec![n, d], &self.obs[..]),
+            ("action".to_string(), vec![n, a], &self.action[..]),
+            ("reward".to_string(), vec![n], &self.reward[..]),
+            ("next_obs".to_string(), vec![n, d], &self.next_obs[..]),
+            ("done".to_string(), vec![n], &self.done[..]),
+        ];
+        tensor_file::save(path, FORMAT, VERSION, &meta, &columns)
     }
 
     /// Loads a snapshot written by [`ReplayBuffer::save`] for the given dims; anything else in
     /// the file (other dims, a foreign format, non-finite values) is an error.
-    pub fn load(path: &Path, obs_dim: usize, act_dim: usize) -> Result<Self, SnapshotError> {
-        let invalid = |reason: String| SnapshotError::Invalid {
-            path: path.display().to_string(),
-            reason,
-        };
-        let buf = std::fs::read(path).map_err(|source| SnapshotError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        let (_, header) = SafeTensors::read_metadata(&buf).map_err(|e| invalid(e.to_string()))?;
-        let meta = header.metadata().clone().unwrap_or_default();
-        if meta.get("format").map(String::as_str) != Some(FORMAT)
-            || meta.get("version").map(String::as_str) != Some(VERSION)
-        {
-            return Err(invalid(format!("not an {FORMAT} v{VERSION} file")));
-        }
-        let number = |key: &str| -> Result<usize, SnapshotError> {
-            meta.get(key)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| invalid(format!("metadata `{key}` missing or not a number")))
-        };
-        let (capacity, head) = (number("capacity")?, number("head")?);
-        let st = SafeTensors::deserialize(&buf).map_err(|e| invalid(e.to_string()))?;
-        let column = |name: &str, width: Option<usize>| -> Result<Vec<f32>, SnapshotError> {
-            let t = st
-                .tensor(name)
-                .map_err(|e| invalid(format!("{name}: {e}")))?;
-            let shape_ok = match width {
-                Some(w) => t.shape().len() == 2 && t.shape()[1] == w,
-                None => t.shape().len() == 1,
+    pub fn load(path: &Path, obs_dim: usize, act_dim: usize) -> Result<Self, FileError> {
+        let mut f = tensor_file::load(path, FORMAT, VERSION)?;
+        let (capacity, head): (usize, usize) = (f.meta("capacity")?, f.meta("head")?);
+        let mut column = |name: &str, width: Option<usize>| -> Result<Vec<f32>, FileError> {
+            let (shape, data) = f.take(name)?;
+            let fits = match width {
+                Some(w) => shape.len() == 2 && shape[1] == w,
+                None => shape.len() == 1,
             };
-            if t.dtype() != Dtype::F32 || !shape_ok {
-                return Err(invalid(format!(
-                    "{name}: {:?} {:?} does not match obs_dim {obs_dim}, act_dim {act_dim}",
-                    t.dtype(),
-                    t.shape()
+            if !fits {
+                return Err(f.invalid(format!(
+                    "{name} has shape {shape:?}, which does not fit obs_dim {obs_dim}, act_dim {act_dim}"
                 )));
             }
-            let v: Vec<f32> = t
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(invalid(format!("{name} holds non-finite values")));
-            }
-            Ok(v)
+            Ok(data)
         };
         let r = ReplayBuffer {
             obs: column("obs", Some(obs_dim))?,
@@ -136,7 +69,7 @@ impl ReplayBuffer {
             && head < capacity
             && (len == capacity || head == len);
         if !consistent {
-            return Err(invalid(format!(
+            return Err(f.invalid(format!(
                 "inconsistent columns: {len} rows, capacity {capacity}, head {head}"
             )));
         }
