@@ -10,7 +10,8 @@
 //!
 //! The probe is a few observations and the greedy actions the saved policy gives them; loading
 //! recomputes and compares them bit for bit, so a checkpoint that does not restore exactly the
-//! saved policy is refused. A checkpoint is written to `<dir>.tmp` and renamed into place.
+//! saved policy is refused. A checkpoint is written to `<dir>.tmp` and renamed into place; the
+//! one it replaces stays as `<dir>.old` until then.
 
 use crate::adam::{Adam, AdamConfig};
 use crate::agent::Agent;
@@ -102,10 +103,27 @@ pub fn save(
     let json = serde_json::to_string_pretty(state).map_err(|e| invalid(&tmp, e))?;
     std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
     std::fs::write(tmp.join("config.toml"), agent.config().to_toml()).map_err(io(&tmp))?;
+    // Never a moment without a complete checkpoint on disk: the previous one is kept as
+    // `<dir>.old` until the new one is in place.
+    let old = previous(dir);
     if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(io(dir))?;
+        // `dir` is complete, so an `.old` beside it is stale.
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        std::fs::rename(dir, &old).map_err(io(dir))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io(dir))
+    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+/// Where [`save`] keeps the previous checkpoint while it swaps in a new one; a run killed in
+/// between resumes from there.
+pub fn previous(dir: &Path) -> PathBuf {
+    dir.with_extension("old")
 }
 
 /// A restored checkpoint.

@@ -124,9 +124,14 @@ impl Trainer {
 
     /// Continues the run in `run_dir` from its checkpoint; `total_steps` extends it.
     pub fn resume(run_dir: &Path, total_steps: Option<usize>) -> Result<Self, TrainError> {
-        let dir = run_dir.join("checkpoint");
+        let mut dir = run_dir.join("checkpoint");
         if !dir.join("state.json").exists() {
-            return Err(TrainError::NoCheckpoint(run_dir.display().to_string()));
+            // A run killed while swapping checkpoints left the previous one complete.
+            dir = checkpoint::previous(&dir);
+            if !dir.join("state.json").exists() {
+                return Err(TrainError::NoCheckpoint(run_dir.display().to_string()));
+            }
+            tracing::warn!(checkpoint = %dir.display(), "resuming from the previous checkpoint");
         }
         let mut cfg = checkpoint::config(&dir)?;
         if let Some(steps) = total_steps {

@@ -110,3 +110,27 @@ fn a_damaged_checkpoint_is_refused_with_a_reason() {
         text(&out.stderr)
     );
 }
+
+#[test]
+fn a_run_killed_while_swapping_checkpoints_resumes_from_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let out = apex(
+        &["train", "--steps", "300", "--run-dir", run_s, "--quiet"],
+        LIMIT,
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    // The state `checkpoint::save` is in between its two renames.
+    std::fs::rename(run.join("checkpoint"), run.join("checkpoint.old")).unwrap();
+    let out = apex(
+        &["train", "--resume", run_s, "--steps", "600", "--quiet"],
+        LIMIT,
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert_eq!(state(&run).env_steps, 600);
+    assert!(
+        !run.join("checkpoint.old").exists(),
+        "the old copy is removed once replaced"
+    );
+}
