@@ -49,3 +49,22 @@ pub fn apex(args: &[&str], limit: Duration) -> Output {
 pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
+
+/// A finished `apex train --steps N` run (default preset) in a fresh temporary directory; the
+/// run directory is `<tempdir>/run`.
+pub fn short_run(steps: usize) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let run = dir.path().join("run");
+    let steps = steps.to_string();
+    let args = [
+        "train",
+        "--steps",
+        &steps,
+        "--run-dir",
+        run.to_str().expect("utf-8 path"),
+        "--quiet",
+    ];
+    let out = apex(&args, Duration::from_secs(300));
+    assert!(out.status.success(), "apex {args:?}: {}", text(&out.stderr));
+    (dir, run)
+}

@@ -3,7 +3,7 @@
 
 use apex_learner::checkpoint::{self, TrainState};
 use apex_learner::metrics;
-use apex_tests::{apex, text};
+use apex_tests::{apex, short_run, text};
 use std::path::Path;
 use std::time::Duration;
 
@@ -85,14 +85,8 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
 
 #[test]
 fn a_damaged_checkpoint_is_refused_with_a_reason() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
+    let (_dir, run) = short_run(300);
     let run_s = run.to_str().unwrap();
-    let out = apex(
-        &["train", "--steps", "300", "--run-dir", run_s, "--quiet"],
-        LIMIT,
-    );
-    assert!(out.status.success(), "{}", text(&out.stderr));
     let state_path = run.join("checkpoint/state.json");
     let mut s: TrainState =
         serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
@@ -113,14 +107,8 @@ fn a_damaged_checkpoint_is_refused_with_a_reason() {
 
 #[test]
 fn a_run_killed_while_swapping_checkpoints_resumes_from_the_previous_one() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
+    let (_dir, run) = short_run(300);
     let run_s = run.to_str().unwrap();
-    let out = apex(
-        &["train", "--steps", "300", "--run-dir", run_s, "--quiet"],
-        LIMIT,
-    );
-    assert!(out.status.success(), "{}", text(&out.stderr));
     // The state `checkpoint::save` is in between its two renames.
     std::fs::rename(run.join("checkpoint"), run.join("checkpoint.old")).unwrap();
     let out = apex(

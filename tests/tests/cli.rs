@@ -1,7 +1,7 @@
 //! Bad input to the command line gets a clear error naming the problem, and no run directory
 //! content is lost.
 
-use apex_tests::{apex, text};
+use apex_tests::{apex, short_run, text};
 use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(60);
@@ -50,14 +50,8 @@ fn bad_flags_and_configs_name_the_problem() {
 
 #[test]
 fn an_existing_run_is_never_overwritten() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("r");
+    let (_dir, run) = short_run(200);
     let run_s = run.to_str().unwrap();
-    let out = apex(
-        &["train", "--steps", "200", "--run-dir", run_s, "--quiet"],
-        LIMIT,
-    );
-    assert!(out.status.success(), "{}", text(&out.stderr));
     let before = std::fs::read(run.join("checkpoint/model.safetensors")).unwrap();
     fails_with(&["train", "--steps", "200", "--run-dir", run_s], "--resume");
     assert_eq!(
