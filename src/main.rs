@@ -160,20 +160,17 @@ fn train(args: TrainArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let dir = args.run_dir.join("checkpoint");
-    if !dir.exists() {
+    let Some(dir) = checkpoint::find(&args.run_dir) else {
         bail!("{} has no checkpoint/", args.run_dir.display());
-    }
-    let cfg = checkpoint::config(&dir)?;
-    let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
-    let data = apex_nets::device(cfg.device)?;
-    let restored = checkpoint::load(&dir, &cfg, spec.obs_dim(), spec.act_dim(), data)
-        .with_context(|| format!("loading {}", dir.display()))?;
+    };
+    let restored =
+        checkpoint::restore(&dir).with_context(|| format!("loading {}", dir.display()))?;
+    let cfg = &restored.cfg;
     let episodes = args.episodes.unwrap_or(cfg.eval_episodes);
     if episodes == 0 {
         bail!("--episodes must be positive");
     }
-    let seed = args.seed.unwrap_or(cfg.seed + 1_000_000);
+    let seed = args.seed.unwrap_or(cfg.eval_seed());
     let id = cfg.env_id.clone();
     let r = apex_actor::evaluate(
         &restored.agent.policy(),

@@ -54,6 +54,9 @@ pub struct BatchTensors {
     pub not_done: Tensor<2>,
 }
 
+/// Names of the agent's optimisers, as their checkpoint files are named.
+pub(crate) const OPTIMISERS: [&str; 4] = ["ofenet", "actor", "critic", "alpha"];
+
 // Parameter-id ranges (see `stable_ids`): each network keeps its ids across processes.
 const ACTOR_IDS: u64 = 2 << 40;
 const CRITIC_IDS: u64 = 3 << 40;
@@ -217,17 +220,16 @@ impl Agent {
         srank(&to_vec(phi), n, d, self.cfg.srank_delta)
     }
 
-    /// The four Adam states, named as in a checkpoint.
-    pub(crate) fn optimizers(&self) -> [(&'static str, &Adam); 4] {
+    /// The Adam states, in the order of [`OPTIMISERS`].
+    pub(crate) fn optimizers(&self) -> [&Adam; 4] {
         [
-            ("ofenet", &self.features.optim),
-            ("actor", &self.opt_actor),
-            ("critic", &self.opt_critic),
-            ("alpha", &self.opt_alpha),
+            &self.features.optim,
+            &self.opt_actor,
+            &self.opt_critic,
+            &self.opt_alpha,
         ]
     }
 
-    /// Mutable access in the order of [`Agent::optimizers`].
     pub(crate) fn optimizers_mut(&mut self) -> [&mut Adam; 4] {
         [
             &mut self.features.optim,

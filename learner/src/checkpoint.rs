@@ -14,7 +14,7 @@
 //! one it replaces stays as `<dir>.old` until then.
 
 use crate::adam::{Adam, AdamConfig};
-use crate::agent::Agent;
+use crate::agent::{Agent, OPTIMISERS};
 use crate::config::{ConfigError, TrainConfig};
 use apex_nets::burn::store::{ModuleSnapshot, SafetensorsStore};
 use apex_nets::burn::tensor::Device;
@@ -56,6 +56,10 @@ pub enum CheckpointError {
     Config(#[from] ConfigError),
     #[error(transparent)]
     File(#[from] apex_proto::FileError),
+    #[error(transparent)]
+    Env(#[from] apex_envs::EnvError),
+    #[error(transparent)]
+    Device(#[from] apex_nets::DeviceError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -71,8 +75,6 @@ fn invalid(path: &Path, reason: impl ToString) -> CheckpointError {
         reason: reason.to_string(),
     }
 }
-
-const OPTIMS: [&str; 4] = ["ofenet", "actor", "critic", "alpha"];
 
 fn optim_file(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("optim-{name}.safetensors"))
@@ -96,7 +98,7 @@ pub fn save(
         .nets()
         .save_into(&mut store)
         .map_err(|e| invalid(&tmp, e))?;
-    for (name, optim) in agent.optimizers() {
+    for (name, optim) in OPTIMISERS.iter().zip(agent.optimizers()) {
         optim.save(&optim_file(&tmp, name))?;
     }
     replay.save(&tmp.join("replay.safetensors"))?;
@@ -128,9 +130,33 @@ pub fn previous(dir: &Path) -> PathBuf {
 
 /// A restored checkpoint.
 pub struct Restored {
+    pub cfg: TrainConfig,
     pub agent: Agent,
     pub replay: ReplayBuffer,
     pub state: TrainState,
+}
+
+/// The checkpoint of a run directory: `checkpoint/`, or the previous one that [`save`] kept if a
+/// kill interrupted the swap.
+pub fn find(run_dir: &Path) -> Option<PathBuf> {
+    let dir = run_dir.join("checkpoint");
+    if dir.join("state.json").exists() {
+        return Some(dir);
+    }
+    let old = previous(&dir);
+    old.join("state.json").exists().then(|| {
+        tracing::warn!(checkpoint = %old.display(), "using the previous checkpoint");
+        old
+    })
+}
+
+/// Restores a checkpoint with the config, env spec and device it records.
+pub fn restore(dir: &Path) -> Result<Restored, CheckpointError> {
+    let cfg = config(dir)?;
+    cfg.validate()?;
+    let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
+    let data = apex_nets::device(cfg.device)?;
+    load(dir, &cfg, spec.obs_dim(), spec.act_dim(), data)
 }
 
 /// Reads the resolved config of a checkpoint.
@@ -171,17 +197,12 @@ pub fn load(
         ));
     }
     agent.set_nets(nets);
+    // Parameter ids are unique across the agent's networks, so every state checks against all.
     let nets = agent.nets();
-    for (name, slot) in OPTIMS.into_iter().zip(agent.optimizers_mut()) {
+    for (name, slot) in OPTIMISERS.iter().zip(agent.optimizers_mut()) {
         let path = optim_file(dir, name);
         let adam = Adam::load(AdamConfig::default(), &path)?;
-        let fits = match name {
-            "ofenet" => nets.ofenet.as_ref().map_or(Ok(()), |o| adam.check(o)),
-            "actor" => adam.check(&nets.actor),
-            "critic" => adam.check(&nets.critic),
-            _ => nets.temperature.as_ref().map_or(Ok(()), |t| adam.check(t)),
-        };
-        fits.map_err(|reason| invalid(&path, reason))?;
+        adam.check(&nets).map_err(|reason| invalid(&path, reason))?;
         *slot = adam;
     }
     agent.grad_steps = state.grad_steps;
@@ -197,6 +218,7 @@ pub fn load(
         }
     }
     Ok(Restored {
+        cfg: cfg.clone(),
         agent,
         replay,
         state,

@@ -219,6 +219,12 @@ impl TrainConfig {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# unserialisable config: {e}\n"))
     }
 
+    /// First seed of the evaluation episodes: offset from the run seed so evaluation never
+    /// replays a training episode, and fixed so every evaluation of a run sees the same starts.
+    pub fn eval_seed(&self) -> u64 {
+        self.seed.wrapping_add(1_000_000)
+    }
+
     /// How the trainer's collector explores.
     pub fn exploration(&self) -> Exploration {
         match self.algo {

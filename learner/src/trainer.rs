@@ -60,8 +60,6 @@ pub struct TrainSummary {
     pub wall_s: f64,
 }
 
-/// Offset of evaluation seeds from the run seed, so evaluation never replays training episodes.
-const EVAL_SEED_OFFSET: u64 = 1_000_000;
 const PROBE_ROWS: usize = 8;
 
 pub struct Trainer {
@@ -124,28 +122,14 @@ impl Trainer {
 
     /// Continues the run in `run_dir` from its checkpoint; `total_steps` extends it.
     pub fn resume(run_dir: &Path, total_steps: Option<usize>) -> Result<Self, TrainError> {
-        let mut dir = run_dir.join("checkpoint");
-        if !dir.join("state.json").exists() {
-            // A run killed while swapping checkpoints left the previous one complete.
-            dir = checkpoint::previous(&dir);
-            if !dir.join("state.json").exists() {
-                return Err(TrainError::NoCheckpoint(run_dir.display().to_string()));
-            }
-            tracing::warn!(checkpoint = %dir.display(), "resuming from the previous checkpoint");
-        }
-        let mut cfg = checkpoint::config(&dir)?;
+        let dir = checkpoint::find(run_dir)
+            .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
+        let restored = checkpoint::restore(&dir)?;
+        let mut cfg = restored.cfg.clone();
         if let Some(steps) = total_steps {
             cfg.total_steps = steps;
         }
         cfg.validate()?;
-        let spec = make(&cfg.env_id)?.spec().clone();
-        let restored = checkpoint::load(
-            &dir,
-            &cfg,
-            spec.obs_dim(),
-            spec.act_dim(),
-            device(cfg.device)?,
-        )?;
         let mut t = Self::assemble(
             cfg,
             run_dir,
@@ -317,7 +301,7 @@ impl Trainer {
             &policy,
             || make(&id),
             self.cfg.eval_episodes,
-            self.cfg.seed.wrapping_add(EVAL_SEED_OFFSET),
+            self.cfg.eval_seed(),
         )?;
         self.replay
             .sample(self.cfg.batch_size, &mut self.rng, &mut self.batch)?;
