@@ -357,9 +357,8 @@ impl Trainer {
 
     /// Writes `checkpoint/` with a probe of the current policy.
     pub fn checkpoint(&mut self) -> Result<(), TrainError> {
-        let d = self.agent.obs_dim;
         let rows = self.replay.len().min(PROBE_ROWS);
-        let obs = self.replay.observations()[..rows * d].to_vec();
+        let obs = self.replay.first_observations(rows);
         let actions = self.agent.policy().act(&obs, None);
         self.state.grad_steps = self.agent.grad_steps;
         self.state.aux_steps = self.agent.aux_steps;

@@ -1,12 +1,15 @@
-//! Everything that crosses an apex process boundary. Today: the spaces of an environment, the
-//! run spec that the learner, actors and checkpoints agree on, and the versioned tensor files
-//! that on-disk state is written in. Transport codecs and message
-//! framing arrive with the distributed mode; they will live here too, never in a transport crate.
+//! Everything that crosses an apex process boundary: the spaces of an environment, the run
+//! spec that every process and checkpoint agrees on, the wire format of the messages between
+//! processes ([`wire`]), the names of the services that carry them ([`services`]), and the
+//! versioned tensor files that on-disk state is written in. No transport code lives here.
 
+pub mod services;
 mod space;
 mod spec;
 pub mod tensor_file;
+pub mod wire;
 
+pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};
 pub use spec::RunSpec;
 pub use tensor_file::FileError;

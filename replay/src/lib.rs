@@ -1,7 +1,30 @@
-//! Experience replay. The uniform FIFO buffer here serves the single-process trainer; the
-//! prioritized replay server of the distributed mode will live beside it.
+//! Experience replay: the uniform FIFO buffer of the single-process trainer, and the
+//! prioritized replay with its rate limiter that the `apex-replay` server is built on.
 
+mod error;
+mod prioritized;
+mod rate_limiter;
 mod snapshot;
+mod storage;
+mod tree;
 mod uniform;
 
-pub use uniform::{Batch, ReplayBuffer, ReplayError};
+pub use error::ReplayError;
+pub use prioritized::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, UpdateOutcome};
+pub use rate_limiter::{RateLimiter, RateLimiterConfig};
+pub use storage::{Batch, Rows, Transition};
+pub use uniform::ReplayBuffer;
+
+/// Starts loading the cache line at the start of `x`; only a hint. Sampling reads scattered
+/// tree nodes and records: issuing every load of a pass before using any overlaps their misses.
+#[inline(always)]
+fn prefetch<T>(x: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is in the x86_64 baseline; a prefetch never faults and changes no memory.
+    unsafe {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        _mm_prefetch::<_MM_HINT_T0>(x.as_ptr().cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = x;
+}

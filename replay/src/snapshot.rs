@@ -5,7 +5,8 @@
 //! `format = "apex-replay-uniform"`, `version = "1"`, `capacity`, `head` (the slot the next
 //! push overwrites).
 
-use crate::ReplayBuffer;
+use crate::storage::Storage;
+use crate::{Batch, ReplayBuffer};
 use apex_proto::tensor_file::{self, FileError};
 use std::path::Path;
 
@@ -14,17 +15,19 @@ const VERSION: &str = "1";
 
 impl ReplayBuffer {
     pub fn save(&self, path: &Path) -> Result<(), FileError> {
-        let (n, d, a) = (self.len, self.obs_dim, self.act_dim);
+        let s = &self.cols;
+        let (n, d, a) = (s.len, s.obs_dim, s.act_dim);
         let meta = [
-            ("capacity".to_string(), self.capacity.to_string()),
-            ("head".to_string(), self.head.to_string()),
+            ("capacity".to_string(), s.capacity.to_string()),
+            ("head".to_string(), s.head.to_string()),
         ];
+        let c = s.columns();
         let columns = [
-            ("obs".to_string(), vec![n, d], &self.obs[..]),
-            ("action".to_string(), vec![n, a], &self.action[..]),
-            ("reward".to_string(), vec![n], &self.reward[..]),
-            ("next_obs".to_string(), vec![n, d], &self.next_obs[..]),
-            ("done".to_string(), vec![n], &self.done[..]),
+            ("obs".to_string(), vec![n, d], &c.obs[..]),
+            ("action".to_string(), vec![n, a], &c.action[..]),
+            ("reward".to_string(), vec![n], &c.reward[..]),
+            ("next_obs".to_string(), vec![n, d], &c.next_obs[..]),
+            ("done".to_string(), vec![n], &c.done[..]),
         ];
         tensor_file::save(path, FORMAT, VERSION, &meta, &columns)
     }
@@ -47,17 +50,13 @@ impl ReplayBuffer {
             }
             Ok(data)
         };
-        let r = ReplayBuffer {
+        let r = Batch {
             obs: column("obs", Some(obs_dim))?,
             action: column("action", Some(act_dim))?,
             reward: column("reward", None)?,
             next_obs: column("next_obs", Some(obs_dim))?,
             done: column("done", None)?,
-            len: 0,
-            capacity,
-            obs_dim,
-            act_dim,
-            head,
+            n: 0,
         };
         let len = r.reward.len();
         let consistent = r.obs.len() == len * obs_dim
@@ -73,7 +72,9 @@ impl ReplayBuffer {
                 "inconsistent columns: {len} rows, capacity {capacity}, head {head}"
             )));
         }
-        Ok(ReplayBuffer { len, ..r })
+        let cols = Storage::from_columns(capacity, obs_dim, act_dim, &r, head)
+            .map_err(|e| f.invalid(e.to_string()))?;
+        Ok(ReplayBuffer { cols })
     }
 }
 
@@ -94,8 +95,8 @@ mod tests {
         }
         r.save(&path).unwrap();
         let mut back = ReplayBuffer::load(&path, 2, 1).unwrap();
-        assert_eq!((back.len(), back.capacity(), back.head), (5, 5, 2));
-        assert_eq!(back.reward, r.reward);
+        assert_eq!((back.len(), back.capacity(), back.cols.head), (5, 5, 2));
+        assert_eq!(back.cols.columns(), r.cols.columns());
         // The next push must evict the oldest (2.0), as the original would.
         back.push(&[9.0, 9.0], &[9.0], 9.0, &[9.0, 9.0], false)
             .unwrap();

@@ -1,97 +1,36 @@
+use crate::storage::{Storage, Transition};
+use crate::{Batch, ReplayError};
 use rand::Rng;
-
-#[derive(Debug, thiserror::Error, PartialEq)]
-pub enum ReplayError {
-    #[error("{field} has length {got}, expected {expected}")]
-    WrongLength {
-        field: &'static str,
-        expected: usize,
-        got: usize,
-    },
-    #[error("{field} holds a non-finite value at {index}; the transition was not stored")]
-    NotFinite { field: &'static str, index: usize },
-    #[error("cannot sample {want} transitions from a buffer holding {len}")]
-    TooFew { want: usize, len: usize },
-    #[error("capacity must be positive")]
-    ZeroCapacity,
-}
-
-/// A sampled minibatch, columnar and row-major: `obs` is `n × obs_dim`, and so on.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Batch {
-    pub n: usize,
-    pub obs: Vec<f32>,
-    pub action: Vec<f32>,
-    pub reward: Vec<f32>,
-    pub next_obs: Vec<f32>,
-    /// 1.0 where the episode terminated (no bootstrap), else 0.0. Truncation is not stored.
-    pub done: Vec<f32>,
-}
 
 /// Fixed-capacity FIFO ring of transitions, sampled uniformly with replacement.
 pub struct ReplayBuffer {
-    pub(crate) capacity: usize,
-    pub(crate) obs_dim: usize,
-    pub(crate) act_dim: usize,
-    pub(crate) obs: Vec<f32>,
-    pub(crate) action: Vec<f32>,
-    pub(crate) reward: Vec<f32>,
-    pub(crate) next_obs: Vec<f32>,
-    pub(crate) done: Vec<f32>,
-    pub(crate) len: usize,
-    /// Slot the next push overwrites once full.
-    pub(crate) head: usize,
-}
-
-fn check(field: &'static str, x: &[f32], expected: usize) -> Result<(), ReplayError> {
-    if x.len() != expected {
-        return Err(ReplayError::WrongLength {
-            field,
-            expected,
-            got: x.len(),
-        });
-    }
-    match x.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(ReplayError::NotFinite { field, index }),
-        None => Ok(()),
-    }
+    pub(crate) cols: Storage,
 }
 
 impl ReplayBuffer {
     pub fn new(capacity: usize, obs_dim: usize, act_dim: usize) -> Result<Self, ReplayError> {
-        if capacity == 0 {
-            return Err(ReplayError::ZeroCapacity);
-        }
-        // Grown on demand: a 1M-capacity buffer for a short run costs only what it holds.
         Ok(Self {
-            capacity,
-            obs_dim,
-            act_dim,
-            obs: Vec::new(),
-            action: Vec::new(),
-            reward: Vec::new(),
-            next_obs: Vec::new(),
-            done: Vec::new(),
-            len: 0,
-            head: 0,
+            cols: Storage::new(capacity, obs_dim, act_dim)?,
         })
     }
 
     pub fn len(&self) -> usize {
-        self.len
+        self.cols.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.len == 0
+        self.cols.len == 0
     }
 
-    /// Stored observations in storage order, `len × obs_dim`.
-    pub fn observations(&self) -> &[f32] {
-        &self.obs
+    /// The observations of the first `rows` stored transitions (storage order), row-major.
+    pub fn first_observations(&self, rows: usize) -> Vec<f32> {
+        let mut out = Batch::default();
+        self.cols.gather(0..rows.min(self.cols.len), &mut out);
+        out.obs
     }
 
     pub fn capacity(&self) -> usize {
-        self.capacity
+        self.cols.capacity
     }
 
     /// Stores one transition, evicting the oldest at capacity. Nothing is stored unless every
@@ -104,59 +43,26 @@ impl ReplayBuffer {
         next_obs: &[f32],
         terminated: bool,
     ) -> Result<(), ReplayError> {
-        check("obs", obs, self.obs_dim)?;
-        check("action", action, self.act_dim)?;
-        check("reward", &[reward], 1)?;
-        check("next_obs", next_obs, self.obs_dim)?;
-        let done = if terminated { 1.0 } else { 0.0 };
-        if self.len < self.capacity {
-            self.obs.extend_from_slice(obs);
-            self.action.extend_from_slice(action);
-            self.reward.push(reward);
-            self.next_obs.extend_from_slice(next_obs);
-            self.done.push(done);
-            self.len += 1;
-        } else {
-            let (i, d, a) = (self.head, self.obs_dim, self.act_dim);
-            self.obs[i * d..(i + 1) * d].copy_from_slice(obs);
-            self.action[i * a..(i + 1) * a].copy_from_slice(action);
-            self.reward[i] = reward;
-            self.next_obs[i * d..(i + 1) * d].copy_from_slice(next_obs);
-            self.done[i] = done;
-        }
-        self.head = (self.head + 1) % self.capacity;
+        let t = Transition {
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+        };
+        self.cols.validate(&t)?;
+        self.cols.push_unchecked(&t);
         Ok(())
     }
 
     /// Draws `n` transitions uniformly (with replacement) into `out`, reusing its allocations.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Batch) -> Result<(), ReplayError> {
-        if self.len == 0 || n == 0 {
-            return Err(ReplayError::TooFew {
-                want: n,
-                len: self.len,
-            });
+        let len = self.cols.len;
+        if len == 0 || n == 0 {
+            return Err(ReplayError::TooFew { want: n, len });
         }
-        let (d, a) = (self.obs_dim, self.act_dim);
-        out.n = n;
-        for v in [
-            &mut out.obs,
-            &mut out.action,
-            &mut out.reward,
-            &mut out.next_obs,
-            &mut out.done,
-        ] {
-            v.clear();
-        }
-        for _ in 0..n {
-            let i = rng.random_range(0..self.len);
-            out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
-            out.action
-                .extend_from_slice(&self.action[i * a..(i + 1) * a]);
-            out.reward.push(self.reward[i]);
-            out.next_obs
-                .extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
-            out.done.push(self.done[i]);
-        }
+        self.cols
+            .gather((0..n).map(|_| rng.random_range(0..len)), out);
         Ok(())
     }
 }

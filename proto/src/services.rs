@@ -1,0 +1,85 @@
+//! Names of the services a run opens, on any transport. Every name carries the run id, so two
+//! runs on one host (or one zenoh network) never exchange a message; the header's run hash
+//! ([`crate::wire::run_hash`]) catches anything that still gets through.
+
+/// A run id: 1–64 characters of `[A-Za-z0-9_-]`, so it is safe in file, service and key names.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct RunId(String);
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("run id {0:?} must be 1-64 characters of A-Z, a-z, 0-9, '_' or '-'")]
+pub struct BadRunId(pub String);
+
+impl RunId {
+    pub fn new(id: &str) -> Result<Self, BadRunId> {
+        let ok = (1..=64).contains(&id.len())
+            && id
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        if ok {
+            Ok(Self(id.to_string()))
+        } else {
+            Err(BadRunId(id.to_string()))
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    pub fn hash(&self) -> u64 {
+        crate::wire::run_hash(&self.0)
+    }
+
+    /// `apex/<run>/<service>`: transitions, weights, priorities, sample-request, sample-reply,
+    /// control.
+    pub fn service(&self, service: Service) -> String {
+        format!("apex/{}/{}", self.0, service.name())
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Service {
+    /// actors → replay: [`crate::wire::TransitionBatch`]
+    Transitions,
+    /// learner → actors: [`crate::wire::WeightSnapshot`]
+    Weights,
+    /// learner → replay: [`crate::wire::PriorityUpdate`]
+    Priorities,
+    /// learner → replay: [`crate::wire::SampleRequest`]
+    SampleRequest,
+    /// replay → learner: [`crate::wire::SampleReply`]
+    SampleReply,
+    /// anyone → anyone: [`crate::wire::Hello`], [`crate::wire::Heartbeat`]
+    Control,
+}
+
+impl Service {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Transitions => "transitions",
+            Self::Weights => "weights",
+            Self::Priorities => "priorities",
+            Self::SampleRequest => "sample-request",
+            Self::SampleReply => "sample-reply",
+            Self::Control => "control",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_carry_the_run_and_bad_ids_are_refused() {
+        let run = RunId::new("pendulum_0-a").unwrap();
+        assert_eq!(
+            run.service(Service::Transitions),
+            "apex/pendulum_0-a/transitions"
+        );
+        for bad in ["", "a/b", "has space", "dots.are.out", &"x".repeat(65)] {
+            assert!(RunId::new(bad).is_err(), "{bad:?}");
+        }
+    }
+}

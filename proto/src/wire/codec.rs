@@ -1,0 +1,142 @@
+//! Little-endian field writer and a bounds-checked reader: the only place that touches bytes.
+
+use super::WireError;
+
+pub(crate) struct Writer<'a> {
+    pub(crate) buf: &'a mut Vec<u8>,
+}
+
+impl Writer<'_> {
+    pub(crate) fn u8(&mut self, v: u8) {
+        self.buf.push(v);
+    }
+    pub(crate) fn u16(&mut self, v: u16) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub(crate) fn u32(&mut self, v: u32) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub(crate) fn u64(&mut self, v: u64) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub(crate) fn f64(&mut self, v: f64) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub(crate) fn f32s(&mut self, v: &[f32]) {
+        self.buf.reserve(v.len() * 4);
+        for x in v {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    pub(crate) fn u64s(&mut self, v: &[u64]) {
+        for x in v {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    pub(crate) fn bytes(&mut self, v: &[u8]) {
+        self.buf.extend_from_slice(v);
+    }
+}
+
+pub(crate) struct Reader<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Reader<'a> {
+    pub(crate) fn new(bytes: &'a [u8], pos: usize) -> Self {
+        Self { bytes, pos }
+    }
+
+    pub(crate) fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], WireError> {
+        let end = self.pos.checked_add(n).filter(|&e| e <= self.bytes.len());
+        let end = end.ok_or(WireError::Truncated {
+            field,
+            need: self.pos.saturating_add(n),
+            have: self.bytes.len(),
+        })?;
+        let s = &self.bytes[self.pos..end];
+        self.pos = end;
+        Ok(s)
+    }
+
+    fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], WireError> {
+        let mut a = [0u8; N];
+        a.copy_from_slice(self.take(N, field)?);
+        Ok(a)
+    }
+
+    pub(crate) fn u8(&mut self, field: &'static str) -> Result<u8, WireError> {
+        Ok(self.take(1, field)?[0])
+    }
+    pub(crate) fn u16(&mut self, field: &'static str) -> Result<u16, WireError> {
+        Ok(u16::from_le_bytes(self.array(field)?))
+    }
+    pub(crate) fn u32(&mut self, field: &'static str) -> Result<u32, WireError> {
+        Ok(u32::from_le_bytes(self.array(field)?))
+    }
+    pub(crate) fn u64(&mut self, field: &'static str) -> Result<u64, WireError> {
+        Ok(u64::from_le_bytes(self.array(field)?))
+    }
+    pub(crate) fn f64(&mut self, field: &'static str) -> Result<f64, WireError> {
+        Ok(f64::from_le_bytes(self.array(field)?))
+    }
+
+    /// `n` f32s that must all be finite.
+    pub(crate) fn finite_f32s(
+        &mut self,
+        n: usize,
+        field: &'static str,
+    ) -> Result<Vec<f32>, WireError> {
+        let len = n.checked_mul(4).ok_or(WireError::Insane {
+            field,
+            value: n as u64,
+        })?;
+        let raw = self.take(len, field)?;
+        let v: Vec<f32> = raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        match v.iter().position(|x| !x.is_finite()) {
+            Some(index) => Err(WireError::NotFinite { field, index }),
+            None => Ok(v),
+        }
+    }
+
+    pub(crate) fn u64s(&mut self, n: usize, field: &'static str) -> Result<Vec<u64>, WireError> {
+        let len = n.checked_mul(8).ok_or(WireError::Insane {
+            field,
+            value: n as u64,
+        })?;
+        Ok(self
+            .take(len, field)?
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect())
+    }
+
+    /// `n` flags that must each be 0 or 1.
+    pub(crate) fn flags(&mut self, n: usize, field: &'static str) -> Result<Vec<u8>, WireError> {
+        let raw = self.take(n, field)?;
+        match raw.iter().position(|&b| b > 1) {
+            Some(index) => Err(WireError::BadFlag {
+                field,
+                index,
+                value: raw[index],
+            }),
+            None => Ok(raw.to_vec()),
+        }
+    }
+
+    /// Every byte must have been read: a longer message is as wrong as a shorter one.
+    pub(crate) fn finish(self) -> Result<(), WireError> {
+        if self.pos == self.bytes.len() {
+            Ok(())
+        } else {
+            Err(WireError::TrailingBytes {
+                expected: self.pos,
+                got: self.bytes.len(),
+            })
+        }
+    }
+}

@@ -1,0 +1,233 @@
+//! The wire format of every message between apex processes, independent of the transport
+//! (iceoryx2 on one host, zenoh across hosts carry the same bytes).
+//!
+//! Every message starts with a 32-byte header, little-endian:
+//!
+//! | offset | size | field |
+//! |---|---|---|
+//! | 0 | 4 | magic `APXW` |
+//! | 4 | 2 | format version ([`VERSION`]) |
+//! | 6 | 1 | [`Kind`] |
+//! | 7 | 1 | reserved, 0 |
+//! | 8 | 8 | run id hash ([`run_hash`]): messages of another run are refused |
+//! | 16 | 4 | sender id (actor id; 0 for the learner and the replay) |
+//! | 20 | 4 | reserved, 0 |
+//! | 24 | 8 | sequence number, per sender and service, from 0 |
+//!
+//! The body layout of each kind is documented on its type. Decoding checks the header, that the
+//! length is exactly what the body declares, dims against the run, counts against limits, that
+//! every float is finite and every flag 0 or 1; it returns a [`WireError`] and never panics.
+
+mod codec;
+mod control;
+mod priorities;
+mod sample;
+mod transitions;
+mod weights;
+
+pub use control::{Heartbeat, Hello, Role};
+pub use priorities::PriorityUpdate;
+pub use sample::{SampleReply, SampleRequest};
+pub use transitions::TransitionBatch;
+pub use weights::WeightSnapshot;
+
+use codec::{Reader, Writer};
+
+pub const MAGIC: [u8; 4] = *b"APXW";
+pub const VERSION: u16 = 1;
+pub const HEADER_LEN: usize = 32;
+
+/// Largest count of rows any message may declare; a bigger one is refused before allocating.
+pub const MAX_ROWS: usize = 1 << 20;
+/// Largest weight snapshot accepted (1 GiB).
+pub const MAX_WEIGHT_BYTES: usize = 1 << 30;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Kind {
+    Transitions = 1,
+    Weights = 2,
+    Priorities = 3,
+    SampleRequest = 4,
+    SampleReply = 5,
+    Hello = 6,
+    Heartbeat = 7,
+}
+
+impl Kind {
+    fn from_u8(v: u8) -> Option<Self> {
+        Some(match v {
+            1 => Self::Transitions,
+            2 => Self::Weights,
+            3 => Self::Priorities,
+            4 => Self::SampleRequest,
+            5 => Self::SampleReply,
+            6 => Self::Hello,
+            7 => Self::Heartbeat,
+            _ => return None,
+        })
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum WireError {
+    #[error("truncated message: {field} needs {need} bytes, message has {have}")]
+    Truncated {
+        field: &'static str,
+        need: usize,
+        have: usize,
+    },
+    #[error("not an apex message (magic {0:02x?})")]
+    BadMagic([u8; 4]),
+    #[error("wire format version {got}, this build speaks {VERSION}")]
+    Version { got: u16 },
+    #[error("unknown message kind {0}")]
+    UnknownKind(u8),
+    #[error("expected a {expected:?} message, got {got:?}")]
+    WrongKind { expected: Kind, got: Kind },
+    #[error("message belongs to another run (run hash {got:#x}, this run {expected:#x})")]
+    WrongRun { expected: u64, got: u64 },
+    #[error("{field} is {got}, this run has {expected}")]
+    WrongDim {
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("{field} = {value} is out of range")]
+    Insane { field: &'static str, value: u64 },
+    #[error("{field} holds a non-finite value at row-major index {index}")]
+    NotFinite { field: &'static str, index: usize },
+    #[error("{field}[{index}] is negative")]
+    Negative { field: &'static str, index: usize },
+    #[error("weights are for other networks (config hash {got:#x}, this run {expected:#x})")]
+    OtherNetworks { expected: u64, got: u64 },
+    #[error("{field}[{index}] = {value}, a flag must be 0 or 1")]
+    BadFlag {
+        field: &'static str,
+        index: usize,
+        value: u8,
+    },
+    #[error("{field} has {got} entries, expected {expected}")]
+    Mismatch {
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("message is {got} bytes, its header and counts say {expected}")]
+    TrailingBytes { expected: usize, got: usize },
+}
+
+/// FNV-1a of the run id: a cheap, stable tag that keeps two runs on one host apart.
+pub fn run_hash(run_id: &str) -> u64 {
+    run_id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// The message header.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Header {
+    pub kind: Kind,
+    pub run: u64,
+    pub sender: u32,
+    pub seq: u64,
+}
+
+impl Header {
+    fn write(&self, w: &mut Writer) {
+        w.bytes(&MAGIC);
+        w.u16(VERSION);
+        w.u8(self.kind as u8);
+        w.u8(0);
+        w.u64(self.run);
+        w.u32(self.sender);
+        w.u32(0);
+        w.u64(self.seq);
+    }
+
+    /// Reads and checks the header of any message.
+    pub fn peek(bytes: &[u8]) -> Result<Self, WireError> {
+        let mut r = Reader::new(bytes, 0);
+        let magic = r.take(4, "magic")?;
+        if magic != MAGIC {
+            let mut m = [0u8; 4];
+            m.copy_from_slice(magic);
+            return Err(WireError::BadMagic(m));
+        }
+        let version = r.u16("version")?;
+        if version != VERSION {
+            return Err(WireError::Version { got: version });
+        }
+        let k = r.u8("kind")?;
+        let kind = Kind::from_u8(k).ok_or(WireError::UnknownKind(k))?;
+        r.u8("reserved")?;
+        let run = r.u64("run")?;
+        let sender = r.u32("sender")?;
+        r.u32("reserved")?;
+        let seq = r.u64("seq")?;
+        Ok(Self {
+            kind,
+            run,
+            sender,
+            seq,
+        })
+    }
+}
+
+/// What a receiver knows about its run, to check messages against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Expect {
+    pub run: u64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+/// Checks the header for `kind` and this run; returns it and a reader at the body.
+fn open<'a>(bytes: &'a [u8], kind: Kind, run: u64) -> Result<(Header, Reader<'a>), WireError> {
+    let h = Header::peek(bytes)?;
+    if h.kind != kind {
+        return Err(WireError::WrongKind {
+            expected: kind,
+            got: h.kind,
+        });
+    }
+    if h.run != run {
+        return Err(WireError::WrongRun {
+            expected: run,
+            got: h.run,
+        });
+    }
+    Ok((h, Reader::new(bytes, HEADER_LEN)))
+}
+
+fn start<'a>(buf: &'a mut Vec<u8>, header: &Header) -> Writer<'a> {
+    buf.clear();
+    let mut w = Writer { buf };
+    header.write(&mut w);
+    w
+}
+
+fn count(v: u32, field: &'static str) -> Result<usize, WireError> {
+    let n = v as usize;
+    if n == 0 || n > MAX_ROWS {
+        return Err(WireError::Insane {
+            field,
+            value: v as u64,
+        });
+    }
+    Ok(n)
+}
+
+fn dim(got: u16, expected: usize, field: &'static str) -> Result<usize, WireError> {
+    if got as usize != expected {
+        return Err(WireError::WrongDim {
+            field,
+            expected,
+            got: got as usize,
+        });
+    }
+    Ok(expected)
+}
+
+#[cfg(test)]
+pub(crate) mod tests;

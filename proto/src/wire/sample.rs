@@ -1,0 +1,148 @@
+use super::{Expect, Header, Kind, WireError, count, dim, open, start};
+
+/// Learner → replay: "send me `batches` minibatches of `batch_size`". Body: batch_size u32,
+/// batches u32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SampleRequest {
+    pub seq: u64,
+    pub batch_size: u32,
+    pub batches: u32,
+}
+
+/// Most minibatches one request may ask for.
+pub const MAX_BATCHES: u32 = 64;
+
+impl SampleRequest {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::SampleRequest,
+            run,
+            sender: 0,
+            seq: self.seq,
+        };
+        let mut w = start(buf, &header);
+        w.u32(self.batch_size);
+        w.u32(self.batches);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (h, mut r) = open(bytes, Kind::SampleRequest, run)?;
+        let batch_size = count(r.u32("batch_size")?, "batch_size")? as u32;
+        let batches = r.u32("batches")?;
+        if batches == 0 || batches > MAX_BATCHES {
+            return Err(WireError::Insane {
+                field: "batches",
+                value: batches as u64,
+            });
+        }
+        r.finish()?;
+        Ok(Self {
+            seq: h.seq,
+            batch_size,
+            batches,
+        })
+    }
+}
+
+/// Replay → learner: one prioritized minibatch. Body: count u32, obs_dim u16, act_dim u16,
+/// beta f64, keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
+/// next_obs f32 × n·d, done u8 × n (0 or 1; 1.0/0.0 once decoded). `seq` is the request's.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SampleReply {
+    pub seq: u64,
+    pub beta: f64,
+    pub keys: Vec<u64>,
+    pub weights: Vec<f32>,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub done: Vec<f32>,
+}
+
+impl SampleReply {
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    pub fn encode(
+        &self,
+        run: u64,
+        obs_dim: usize,
+        act_dim: usize,
+        buf: &mut Vec<u8>,
+    ) -> Result<(), WireError> {
+        let n = self.len();
+        let checks = [
+            ("weights", n, self.weights.len()),
+            ("obs", n * obs_dim, self.obs.len()),
+            ("action", n * act_dim, self.action.len()),
+            ("reward", n, self.reward.len()),
+            ("next_obs", n * obs_dim, self.next_obs.len()),
+            ("done", n, self.done.len()),
+        ];
+        for (field, expected, got) in checks {
+            if expected != got {
+                return Err(WireError::Mismatch {
+                    field,
+                    expected,
+                    got,
+                });
+            }
+        }
+        let header = Header {
+            kind: Kind::SampleReply,
+            run,
+            sender: 0,
+            seq: self.seq,
+        };
+        let mut w = start(buf, &header);
+        w.u32(n as u32);
+        w.u16(obs_dim as u16);
+        w.u16(act_dim as u16);
+        w.f64(self.beta);
+        w.u64s(&self.keys);
+        w.f32s(&self.weights);
+        w.f32s(&self.obs);
+        w.f32s(&self.action);
+        w.f32s(&self.reward);
+        w.f32s(&self.next_obs);
+        for &d in &self.done {
+            w.u8((d != 0.0) as u8);
+        }
+        Ok(())
+    }
+
+    pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Self, WireError> {
+        let (h, mut r) = open(bytes, Kind::SampleReply, expect.run)?;
+        let n = count(r.u32("count")?, "count")?;
+        let d = dim(r.u16("obs_dim")?, expect.obs_dim, "obs_dim")?;
+        let a = dim(r.u16("act_dim")?, expect.act_dim, "act_dim")?;
+        let beta = r.f64("beta")?;
+        let need = super::HEADER_LEN + 16 + n * (8 + 4 * (2 * d + a + 2) + 1);
+        if bytes.len() != need {
+            return Err(WireError::TrailingBytes {
+                expected: need,
+                got: bytes.len(),
+            });
+        }
+        let keys = r.u64s(n, "keys")?;
+        let reply = Self {
+            seq: h.seq,
+            beta,
+            keys,
+            weights: r.finite_f32s(n, "weights")?,
+            obs: r.finite_f32s(n * d, "obs")?,
+            action: r.finite_f32s(n * a, "action")?,
+            reward: r.finite_f32s(n, "reward")?,
+            next_obs: r.finite_f32s(n * d, "next_obs")?,
+            done: r.flags(n, "done")?.into_iter().map(f32::from).collect(),
+        };
+        r.finish()?;
+        Ok(reply)
+    }
+}

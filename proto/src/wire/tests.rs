@@ -1,0 +1,241 @@
+use super::*;
+
+const RUN: u64 = 0x1234;
+const EXPECT: Expect = Expect {
+    run: RUN,
+    obs_dim: 3,
+    act_dim: 1,
+};
+
+pub(crate) fn batch(n: usize, with_priority: bool) -> TransitionBatch {
+    let f = |k: usize, w: usize| (0..k * w).map(|i| i as f32 * 0.5 - 1.0).collect::<Vec<_>>();
+    TransitionBatch {
+        actor: 7,
+        seq: 42,
+        obs: f(n, 3),
+        action: f(n, 1),
+        reward: f(n, 1),
+        next_obs: f(n, 3),
+        terminated: (0..n).map(|i| (i % 3 == 0) as u8).collect(),
+        truncated: (0..n).map(|i| (i % 5 == 0) as u8).collect(),
+        priority: with_priority.then(|| (0..n).map(|i| i as f32).collect()),
+    }
+}
+
+fn encoded(b: &TransitionBatch) -> Vec<u8> {
+    let mut buf = Vec::new();
+    b.encode(RUN, 3, 1, &mut buf).unwrap();
+    buf
+}
+
+/// xorshift64*: the tests' own deterministic bytes.
+fn noise(seed: u64) -> impl FnMut() -> u64 {
+    let mut x = seed.max(1);
+    move || {
+        x ^= x >> 12;
+        x ^= x << 25;
+        x ^= x >> 27;
+        x.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+}
+
+#[test]
+fn every_message_round_trips() {
+    for p in [false, true] {
+        let b = batch(5, p);
+        assert_eq!(TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap(), b);
+    }
+    let mut buf = Vec::new();
+    let w = WeightSnapshot {
+        version: 9,
+        config_hash: 77,
+        safetensors: vec![1, 2, 3],
+    };
+    w.encode(RUN, &mut buf);
+    assert_eq!(WeightSnapshot::decode(&buf, RUN, 77).unwrap(), w);
+    assert_eq!(
+        WeightSnapshot::decode(&buf, RUN, 78).unwrap_err(),
+        WireError::OtherNetworks {
+            expected: 78,
+            got: 77
+        }
+    );
+    let u = PriorityUpdate {
+        seq: 3,
+        keys: vec![1, u64::MAX],
+        priorities: vec![0.5, 0.0],
+    };
+    u.encode(RUN, &mut buf).unwrap();
+    assert_eq!(PriorityUpdate::decode(&buf, RUN).unwrap(), u);
+    let q = SampleRequest {
+        seq: 4,
+        batch_size: 256,
+        batches: 2,
+    };
+    q.encode(RUN, &mut buf);
+    assert_eq!(SampleRequest::decode(&buf, RUN).unwrap(), q);
+    let s = SampleReply {
+        seq: 4,
+        beta: 0.4,
+        keys: vec![10, 11],
+        weights: vec![1.0, 0.5],
+        obs: vec![0.0; 6],
+        action: vec![0.1, 0.2],
+        reward: vec![-1.0, 2.0],
+        next_obs: vec![1.0; 6],
+        done: vec![0.0, 1.0],
+    };
+    s.encode(RUN, 3, 1, &mut buf).unwrap();
+    assert_eq!(SampleReply::decode(&buf, &EXPECT).unwrap(), s);
+    let h = Hello {
+        role: Role::Actor,
+        id: 2,
+        pid: 999,
+        spec_hash: 5,
+    };
+    h.encode(RUN, &mut buf);
+    assert_eq!(Hello::decode(&buf, RUN).unwrap(), h);
+    let hb = Heartbeat {
+        actor: 2,
+        seq: 8,
+        env_steps: 1000,
+        weight_version: 40,
+    };
+    hb.encode(RUN, &mut buf);
+    assert_eq!(Heartbeat::decode(&buf, RUN).unwrap(), hb);
+}
+
+#[test]
+fn wrong_run_dims_and_kinds_are_named() {
+    let bytes = encoded(&batch(4, false));
+    let other_run = Expect { run: 1, ..EXPECT };
+    assert!(matches!(
+        TransitionBatch::decode(&bytes, &other_run),
+        Err(WireError::WrongRun { .. })
+    ));
+    let wide = Expect {
+        obs_dim: 4,
+        ..EXPECT
+    };
+    assert_eq!(
+        TransitionBatch::decode(&bytes, &wide).unwrap_err(),
+        WireError::WrongDim {
+            field: "obs_dim",
+            expected: 4,
+            got: 3
+        }
+    );
+    assert!(matches!(
+        PriorityUpdate::decode(&bytes, RUN),
+        Err(WireError::WrongKind {
+            expected: Kind::Priorities,
+            got: Kind::Transitions
+        })
+    ));
+    // A sender cannot build a batch whose columns disagree.
+    let mut bad = batch(4, false);
+    bad.action.pop();
+    let err = bad.encode(RUN, 3, 1, &mut Vec::new()).unwrap_err();
+    assert!(err.to_string().contains("action"), "{err}");
+}
+
+#[test]
+fn nan_and_bad_flags_are_refused() {
+    let mut b = batch(4, true);
+    b.next_obs[5] = f32::NAN;
+    assert_eq!(
+        TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap_err(),
+        WireError::NotFinite {
+            field: "next_obs",
+            index: 5
+        }
+    );
+    let mut b = batch(4, true);
+    b.priority.as_mut().unwrap()[2] = -1.0;
+    assert_eq!(
+        TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap_err(),
+        WireError::Negative {
+            field: "priority",
+            index: 2
+        }
+    );
+    let mut bytes = encoded(&batch(4, false));
+    let last = bytes.len() - 1;
+    bytes[last] = 2;
+    assert!(matches!(
+        TransitionBatch::decode(&bytes, &EXPECT),
+        Err(WireError::BadFlag {
+            field: "truncated",
+            index: 3,
+            value: 2
+        })
+    ));
+}
+
+#[test]
+fn a_huge_count_is_refused_before_allocating() {
+    let mut bytes = encoded(&batch(2, false));
+    bytes[HEADER_LEN..HEADER_LEN + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    assert_eq!(
+        TransitionBatch::decode(&bytes, &EXPECT).unwrap_err(),
+        WireError::Insane {
+            field: "count",
+            value: u32::MAX as u64
+        }
+    );
+    bytes[HEADER_LEN..HEADER_LEN + 4].copy_from_slice(&1000u32.to_le_bytes());
+    assert!(matches!(
+        TransitionBatch::decode(&bytes, &EXPECT),
+        Err(WireError::TrailingBytes { .. })
+    ));
+}
+
+#[test]
+fn truncations_flips_and_noise_never_panic() {
+    let good = encoded(&batch(6, true));
+    for cut in 0..good.len() {
+        assert!(
+            TransitionBatch::decode(&good[..cut], &EXPECT).is_err(),
+            "prefix {cut}"
+        );
+    }
+    let mut longer = good.clone();
+    longer.push(0);
+    assert!(TransitionBatch::decode(&longer, &EXPECT).is_err());
+    let mut rnd = noise(1);
+    for _ in 0..20_000 {
+        let mut m = good.clone();
+        let i = rnd() as usize % m.len();
+        m[i] ^= 1 << (rnd() % 8);
+        // Either refused, or a valid batch of the same shape (a flipped value bit).
+        if let Ok(b) = TransitionBatch::decode(&m, &EXPECT) {
+            assert_eq!(b.len(), 6);
+        }
+    }
+    for len in [0, 1, 31, 32, 33, 44, 100, 4096] {
+        for _ in 0..200 {
+            let mut m: Vec<u8> = (0..len).map(|_| rnd() as u8).collect();
+            if len >= 8 && rnd().is_multiple_of(2) {
+                // Past the magic and version, to reach the body checks.
+                m[..4].copy_from_slice(&MAGIC);
+                m[4..6].copy_from_slice(&VERSION.to_le_bytes());
+                m[6] = 1 + (rnd() % 7) as u8;
+            }
+            let _ = TransitionBatch::decode(&m, &EXPECT);
+            let _ = SampleReply::decode(&m, &EXPECT);
+            let _ = PriorityUpdate::decode(&m, RUN);
+            let _ = WeightSnapshot::decode(&m, RUN, 0);
+            let _ = SampleRequest::decode(&m, RUN);
+            let _ = Hello::decode(&m, RUN);
+            let _ = Heartbeat::decode(&m, RUN);
+        }
+    }
+}
+
+#[test]
+fn run_hash_is_stable() {
+    // FNV-1a 64 test vectors.
+    assert_eq!(run_hash(""), 0xcbf2_9ce4_8422_2325);
+    assert_eq!(run_hash("a"), 0xaf63_dc4c_8601_ec8c);
+    assert_ne!(run_hash("run-1"), run_hash("run-2"));
+}

@@ -1,0 +1,53 @@
+use super::{Header, Kind, MAX_WEIGHT_BYTES, WireError, open, start};
+
+/// The learner's current weights. Body: version u64 (the learner's grad step), config hash
+/// u64 (of the network config, so an actor never loads weights for other networks), length
+/// u64, then that many bytes of a safetensors file (parsed by the receiver).
+#[derive(Clone, Debug, PartialEq)]
+pub struct WeightSnapshot {
+    pub version: u64,
+    pub config_hash: u64,
+    pub safetensors: Vec<u8>,
+}
+
+impl WeightSnapshot {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::Weights,
+            run,
+            sender: 0,
+            seq: self.version,
+        };
+        let mut w = start(buf, &header);
+        w.u64(self.version);
+        w.u64(self.config_hash);
+        w.u64(self.safetensors.len() as u64);
+        w.bytes(&self.safetensors);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64, config_hash: u64) -> Result<Self, WireError> {
+        let (_, mut r) = open(bytes, Kind::Weights, run)?;
+        let version = r.u64("version")?;
+        let hash = r.u64("config_hash")?;
+        if hash != config_hash {
+            return Err(WireError::OtherNetworks {
+                expected: config_hash,
+                got: hash,
+            });
+        }
+        let len = r.u64("length")?;
+        if len as usize > MAX_WEIGHT_BYTES {
+            return Err(WireError::Insane {
+                field: "length",
+                value: len,
+            });
+        }
+        let safetensors = r.take(len as usize, "safetensors")?.to_vec();
+        r.finish()?;
+        Ok(Self {
+            version,
+            config_hash,
+            safetensors,
+        })
+    }
+}

@@ -1,0 +1,554 @@
+//! Proportional prioritized replay (Schaul et al. 2016, as used by Ape-X): slot `i` is drawn
+//! with probability `P(i) = p_i^α / Σ_k p_k^α` and its loss is scaled by the importance weight
+//! `w_i = (N · P(i))^-β / max_k w_k`, with β annealed linearly to 1.
+//!
+//! Every stored transition has a *key*: its insertion number. Keys go back to the learner with
+//! a sample and come back with the new priorities; a key whose slot has been overwritten since
+//! (FIFO eviction) no longer matches and its update is ignored, so a slow learner can never
+//! re-prioritise a transition it did not see.
+
+use crate::storage::{Rows, Storage, Transition, check};
+use crate::tree::PriorityTree;
+use crate::{Batch, ReplayError};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of the prioritized replay; defaults are Ape-X's (Horgan et al. 2018).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PrioritizedConfig {
+    /// Transitions kept; the oldest is evicted beyond it.
+    pub capacity: usize,
+    /// Priority exponent α (0 = uniform).
+    pub alpha: f64,
+    /// Initial importance-sampling exponent β.
+    pub beta: f64,
+    /// Sampled batches over which β rises linearly to 1 (0 = keep β fixed).
+    pub beta_anneal_batches: u64,
+    /// Added to every priority so no transition becomes unsampleable.
+    pub eps: f64,
+}
+
+impl Default for PrioritizedConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 1_000_000,
+            alpha: 0.6,
+            beta: 0.4,
+            beta_anneal_batches: 100_000,
+            eps: 1e-6,
+        }
+    }
+}
+
+impl PrioritizedConfig {
+    pub fn validate(&self) -> Result<(), ReplayError> {
+        let bad = |key, reason: &str| {
+            Err(ReplayError::BadConfig {
+                key,
+                reason: reason.to_string(),
+            })
+        };
+        if self.capacity == 0 {
+            return Err(ReplayError::ZeroCapacity);
+        }
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return bad("alpha", "must lie in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.beta) {
+            return bad("beta", "must lie in [0, 1]");
+        }
+        if !(self.eps > 0.0 && self.eps.is_finite()) {
+            return bad("eps", "must be a positive number");
+        }
+        Ok(())
+    }
+}
+
+/// A prioritized minibatch: the transitions, their keys and importance weights.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PrioritizedBatch {
+    pub batch: Batch,
+    pub keys: Vec<u64>,
+    pub weights: Vec<f32>,
+    /// The β the weights were computed with.
+    pub beta: f64,
+}
+
+/// What a priority update did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UpdateOutcome {
+    pub applied: usize,
+    /// Keys whose transition was evicted since it was sampled.
+    pub stale: usize,
+}
+
+pub struct PrioritizedReplay {
+    cfg: PrioritizedConfig,
+    cols: Storage,
+    tree: PriorityTree,
+    /// Largest raw priority seen (1 before any): new transitions without one get it.
+    max_priority: f64,
+    inserted: u64,
+    sampled_batches: u64,
+    // Scratch for the batched descent.
+    targets: Vec<f64>,
+    slots: Vec<usize>,
+}
+
+impl PrioritizedReplay {
+    pub fn new(
+        cfg: PrioritizedConfig,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Self, ReplayError> {
+        cfg.validate()?;
+        Ok(Self {
+            cols: Storage::new(cfg.capacity, obs_dim, act_dim)?,
+            tree: PriorityTree::new(cfg.capacity),
+            max_priority: 1.0,
+            inserted: 0,
+            sampled_batches: 0,
+            targets: Vec::new(),
+            slots: Vec::new(),
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &PrioritizedConfig {
+        &self.cfg
+    }
+
+    pub fn len(&self) -> usize {
+        self.cols.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cols.len == 0
+    }
+
+    /// Transitions inserted since creation (evicted ones included).
+    pub fn inserted(&self) -> u64 {
+        self.inserted
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.cols.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.cols.act_dim
+    }
+
+    /// β after `sampled_batches` draws: linear from `beta` to 1.
+    pub fn beta(&self) -> f64 {
+        let c = &self.cfg;
+        if c.beta_anneal_batches == 0 {
+            return c.beta;
+        }
+        let frac = (self.sampled_batches as f64 / c.beta_anneal_batches as f64).min(1.0);
+        c.beta + (1.0 - c.beta) * frac
+    }
+
+    fn check_priority(index: usize, p: f32) -> Result<(), ReplayError> {
+        if p.is_finite() && p >= 0.0 {
+            Ok(())
+        } else {
+            Err(ReplayError::BadPriority { index, value: p })
+        }
+    }
+
+    /// `(p + eps)^α` of a raw priority, noting the largest seen.
+    fn scaled(&mut self, raw: f64) -> f64 {
+        let p = raw + self.cfg.eps;
+        self.max_priority = self.max_priority.max(p);
+        // f32 pow is twice as fast and priorities carry no more precision than that.
+        (p as f32).powf(self.cfg.alpha as f32) as f64
+    }
+
+    /// Stores one transition at `priority` (a raw |TD error|), or at the largest priority seen
+    /// so far when `None`; returns its key. Nothing is stored unless it is all finite.
+    pub fn insert(&mut self, t: &Transition, priority: Option<f32>) -> Result<u64, ReplayError> {
+        let rows = Rows {
+            obs: t.obs,
+            action: t.action,
+            reward: &[t.reward],
+            next_obs: t.next_obs,
+            terminated: &[t.terminated as u8],
+        };
+        let p = priority.map(|p| [p]);
+        self.insert_batch(&rows, p.as_ref().map(|p| &p[..]))
+    }
+
+    /// Stores `n` rows given as columns; all are validated before any is stored, so a batch
+    /// is taken whole or not at all. Returns the key of the first row.
+    pub fn insert_batch(
+        &mut self,
+        rows: &Rows,
+        priorities: Option<&[f32]>,
+    ) -> Result<u64, ReplayError> {
+        let (n, d, a) = (rows.reward.len(), self.cols.obs_dim, self.cols.act_dim);
+        check("obs", rows.obs, n * d)?;
+        check("action", rows.action, n * a)?;
+        check("reward", rows.reward, n)?;
+        check("next_obs", rows.next_obs, n * d)?;
+        if rows.terminated.len() != n {
+            return Err(ReplayError::WrongLength {
+                field: "terminated",
+                expected: n,
+                got: rows.terminated.len(),
+            });
+        }
+        if let Some(p) = priorities {
+            if p.len() != n {
+                return Err(ReplayError::WrongLength {
+                    field: "priority",
+                    expected: n,
+                    got: p.len(),
+                });
+            }
+            for (i, &v) in p.iter().enumerate() {
+                Self::check_priority(i, v)?;
+            }
+        }
+        let first = self.inserted;
+        // The ring wraps at most once per `capacity` rows: copy in chunks that do not wrap.
+        let mut done = 0;
+        while done < n {
+            let start = self.cols.head;
+            let m = (n - done).min(self.cols.capacity - start);
+            self.cols.push_rows(&rows.slice(done, done + m, d, a));
+            match priorities {
+                Some(p) => {
+                    let scaled: Vec<f64> = p[done..done + m]
+                        .iter()
+                        .map(|&x| self.scaled(x as f64))
+                        .collect();
+                    self.tree.set_range(start, scaled.into_iter());
+                }
+                None => {
+                    let v = self.scaled(self.max_priority - self.cfg.eps);
+                    self.tree.set_range(start, std::iter::repeat_n(v, m));
+                }
+            }
+            done += m;
+        }
+        self.inserted += n as u64;
+        Ok(first)
+    }
+
+    /// Draws `n` transitions proportionally to their priorities (stratified: one draw in each
+    /// of `n` equal slices of the total mass) into `out`, reusing its allocations.
+    pub fn sample(
+        &mut self,
+        n: usize,
+        rng: &mut impl Rng,
+        out: &mut PrioritizedBatch,
+    ) -> Result<(), ReplayError> {
+        let len = self.cols.len;
+        if len == 0 || n == 0 {
+            return Err(ReplayError::TooFew { want: n, len });
+        }
+        let total = self.tree.total();
+        let slice = total / n as f64;
+        self.targets.clear();
+        self.targets
+            .extend((0..n).map(|i| (i as f64 + rng.random::<f64>()) * slice));
+        self.tree.find_all(&mut self.targets, &mut self.slots);
+        let beta = self.beta();
+        // w_i / max_k w_k = (p_i / p_min)^-β: N and the total cancel.
+        let p_min = self.tree.min();
+        out.weights.clear();
+        out.weights.extend(
+            self.slots
+                .iter()
+                .map(|&s| ((self.tree.get(s) / p_min) as f32).powf(-beta as f32)),
+        );
+        // Slot s holds the newest key congruent to s modulo the capacity.
+        let (cap, head) = (self.cfg.capacity as u64, self.inserted);
+        out.keys.clear();
+        out.keys.extend(self.slots.iter().map(|&s| {
+            let s = s as u64;
+            let newest = head - 1;
+            newest - (newest + cap - s) % cap
+        }));
+        self.cols.gather(self.slots.iter().copied(), &mut out.batch);
+        out.beta = beta;
+        self.sampled_batches += 1;
+        Ok(())
+    }
+
+    /// Sets new raw priorities (|TD error|) for sampled keys. Keys of transitions evicted since
+    /// are counted as stale and ignored; a non-finite or negative priority rejects the whole
+    /// update before anything changes.
+    pub fn update_priorities(
+        &mut self,
+        keys: &[u64],
+        priorities: &[f32],
+    ) -> Result<UpdateOutcome, ReplayError> {
+        if keys.len() != priorities.len() {
+            return Err(ReplayError::WrongLength {
+                field: "priorities",
+                expected: keys.len(),
+                got: priorities.len(),
+            });
+        }
+        for (i, &p) in priorities.iter().enumerate() {
+            Self::check_priority(i, p)?;
+        }
+        let cap = self.cfg.capacity as u64;
+        let mut slots = std::mem::take(&mut self.slots);
+        let mut values = std::mem::take(&mut self.targets);
+        slots.clear();
+        values.clear();
+        for (&key, &p) in keys.iter().zip(priorities) {
+            if key < self.inserted && self.inserted - key <= cap {
+                slots.push((key % cap) as usize);
+                values.push(self.scaled(p as f64));
+            }
+        }
+        self.tree.set(&slots, values.iter().copied());
+        let outcome = UpdateOutcome {
+            applied: slots.len(),
+            stale: keys.len() - slots.len(),
+        };
+        (self.slots, self.targets) = (slots, values);
+        Ok(outcome)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand::rngs::StdRng;
+
+    fn cfg(capacity: usize, alpha: f64, beta: f64) -> PrioritizedConfig {
+        PrioritizedConfig {
+            capacity,
+            alpha,
+            beta,
+            beta_anneal_batches: 0,
+            eps: 1e-6,
+        }
+    }
+
+    /// Row `i` carries `i` in every column, so a sampled row tells which insertion it was.
+    fn insert_n(r: &mut PrioritizedReplay, n: usize, priority: impl Fn(usize) -> Option<f32>) {
+        for i in 0..n {
+            let x = r.inserted() as f32;
+            let t = Transition {
+                obs: &[x, x],
+                action: &[x],
+                reward: x,
+                next_obs: &[x + 1.0, x + 1.0],
+                terminated: false,
+            };
+            r.insert(&t, priority(i)).unwrap();
+        }
+    }
+
+    fn frequencies(r: &mut PrioritizedReplay, draws: usize) -> Vec<f64> {
+        let mut counts = vec![0f64; r.len()];
+        let mut out = PrioritizedBatch::default();
+        let mut rng = StdRng::seed_from_u64(7);
+        for _ in 0..draws / 100 {
+            r.sample(100, &mut rng, &mut out).unwrap();
+            for &k in &out.keys {
+                counts[k as usize] += 1.0;
+            }
+        }
+        counts
+    }
+
+    fn chi_square(counts: &[f64], probs: &[f64]) -> f64 {
+        let n: f64 = counts.iter().sum();
+        counts
+            .iter()
+            .zip(probs)
+            .map(|(c, p)| (c - n * p).powi(2) / (n * p))
+            .sum()
+    }
+
+    #[test]
+    fn sampling_frequencies_follow_priorities_to_the_alpha() {
+        // 99.9th percentile of chi-square with 4 dof: 18.47.
+        for alpha in [1.0, 0.6] {
+            let mut r = PrioritizedReplay::new(cfg(8, alpha, 0.4), 2, 1).unwrap();
+            let pri = [1.0f32, 2.0, 3.0, 4.0, 10.0];
+            insert_n(&mut r, 5, |i| Some(pri[i]));
+            let scaled: Vec<f64> = pri.iter().map(|&p| (p as f64).powf(alpha)).collect();
+            let total: f64 = scaled.iter().sum();
+            let probs: Vec<f64> = scaled.iter().map(|p| p / total).collect();
+            let counts = frequencies(&mut r, 50_000);
+            let chi2 = chi_square(&counts, &probs);
+            assert!(
+                chi2 < 18.47,
+                "alpha {alpha}: chi2 {chi2}, counts {counts:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn rows_keys_and_weights_belong_together() {
+        let mut r = PrioritizedReplay::new(cfg(16, 0.6, 0.5), 2, 1).unwrap();
+        insert_n(&mut r, 10, |i| Some(0.5 + i as f32));
+        let mut out = PrioritizedBatch::default();
+        r.sample(64, &mut StdRng::seed_from_u64(1), &mut out)
+            .unwrap();
+        let p = |k: u64| (0.5 + k as f64 + 1e-6).powf(0.6);
+        let p_min = p(0);
+        for (j, &k) in out.keys.iter().enumerate() {
+            let x = k as f32;
+            assert_eq!(out.batch.reward[j], x);
+            assert_eq!(&out.batch.obs[2 * j..2 * j + 2], &[x, x]);
+            // w = (N P(i))^-β / max w = (p_i / p_min)^-β
+            let want = (p(k) / p_min).powf(-0.5) as f32;
+            assert!(
+                (out.weights[j] - want).abs() < 1e-6,
+                "{} vs {want}",
+                out.weights[j]
+            );
+        }
+        assert!(out.weights.iter().all(|&w| w > 0.0 && w <= 1.0));
+    }
+
+    #[test]
+    fn beta_anneals_linearly_to_one() {
+        let mut r = PrioritizedReplay::new(
+            PrioritizedConfig {
+                beta_anneal_batches: 4,
+                ..cfg(8, 0.6, 0.4)
+            },
+            2,
+            1,
+        )
+        .unwrap();
+        insert_n(&mut r, 3, |_| None);
+        let mut out = PrioritizedBatch::default();
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut betas = Vec::new();
+        for _ in 0..6 {
+            r.sample(2, &mut rng, &mut out).unwrap();
+            betas.push(out.beta);
+        }
+        let want = [0.4, 0.55, 0.7, 0.85, 1.0, 1.0];
+        for (b, w) in betas.iter().zip(want) {
+            assert!((b - w).abs() < 1e-12, "{betas:?}");
+        }
+    }
+
+    #[test]
+    fn eviction_is_fifo_and_keys_stay_with_their_rows() {
+        let mut r = PrioritizedReplay::new(cfg(4, 0.6, 0.4), 2, 1).unwrap();
+        insert_n(&mut r, 10, |_| None);
+        assert_eq!((r.len(), r.inserted()), (4, 10));
+        let mut out = PrioritizedBatch::default();
+        r.sample(400, &mut StdRng::seed_from_u64(3), &mut out)
+            .unwrap();
+        for (j, &k) in out.keys.iter().enumerate() {
+            assert!((6..10).contains(&k), "key {k} was evicted");
+            assert_eq!(out.batch.reward[j], k as f32);
+        }
+    }
+
+    #[test]
+    fn updates_for_evicted_keys_are_ignored() {
+        let mut r = PrioritizedReplay::new(cfg(4, 1.0, 0.4), 2, 1).unwrap();
+        insert_n(&mut r, 4, |_| Some(1.0));
+        let mut out = PrioritizedBatch::default();
+        r.sample(4, &mut StdRng::seed_from_u64(0), &mut out)
+            .unwrap();
+        let sampled = out.keys.clone();
+        // While the learner computes, two new transitions overwrite keys 0 and 1.
+        insert_n(&mut r, 2, |_| Some(1.0));
+        let outcome = r
+            .update_priorities(&sampled, &vec![100.0; sampled.len()])
+            .unwrap();
+        let stale = sampled.iter().filter(|&&k| k < 2).count();
+        assert_eq!(outcome.stale, stale);
+        assert_eq!(outcome.applied, sampled.len() - stale);
+        // The new rows in slots 0 and 1 kept their own priority.
+        assert!((r.tree.get(0) - 1.0).abs() < 1e-5 && (r.tree.get(1) - 1.0).abs() < 1e-5);
+        assert_eq!(
+            r.update_priorities(&[99], &[1.0]).unwrap().stale,
+            1,
+            "never inserted"
+        );
+    }
+
+    #[test]
+    fn new_transitions_get_the_largest_priority_seen() {
+        let mut r = PrioritizedReplay::new(cfg(8, 1.0, 0.4), 2, 1).unwrap();
+        insert_n(&mut r, 2, |_| None);
+        assert!(
+            (r.tree.get(0) - 1.0).abs() < 1e-12,
+            "max priority starts at 1"
+        );
+        r.update_priorities(&[1], &[5.0]).unwrap();
+        insert_n(&mut r, 1, |_| None);
+        assert!((r.tree.get(2) - 5.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn bad_priorities_and_rows_change_nothing() {
+        let mut r = PrioritizedReplay::new(cfg(8, 0.6, 0.4), 2, 1).unwrap();
+        insert_n(&mut r, 2, |_| Some(1.0));
+        let before = r.tree.total();
+        for bad in [f32::NAN, -1.0, f32::INFINITY] {
+            let err = r.update_priorities(&[0, 1], &[2.0, bad]).unwrap_err();
+            assert!(
+                matches!(err, ReplayError::BadPriority { index: 1, .. }),
+                "{err}"
+            );
+        }
+        assert_eq!(r.tree.total(), before);
+        let rows = Rows {
+            obs: &[0.0, 0.0, 1.0, f32::NAN],
+            action: &[0.0, 1.0],
+            reward: &[0.0, 1.0],
+            next_obs: &[0.0; 4],
+            terminated: &[0, 1],
+        };
+        let err = r.insert_batch(&rows, None).unwrap_err();
+        assert_eq!(
+            err,
+            ReplayError::NotFinite {
+                field: "obs",
+                index: 3
+            }
+        );
+        let short = Rows {
+            terminated: &[0],
+            ..rows
+        };
+        assert!(r.insert_batch(&short, None).is_err());
+        assert_eq!((r.len(), r.inserted()), (2, 2), "a bad batch stores no row");
+        assert!(PrioritizedReplay::new(cfg(8, 1.5, 0.4), 2, 1).is_err());
+    }
+
+    #[test]
+    fn batches_insert_whole_with_their_priorities() {
+        let mut r = PrioritizedReplay::new(cfg(8, 1.0, 0.4), 1, 1).unwrap();
+        let rows = Rows {
+            obs: &[0.0, 1.0, 2.0],
+            action: &[0.0, 1.0, 2.0],
+            reward: &[0.0, 1.0, 2.0],
+            next_obs: &[1.0, 2.0, 3.0],
+            terminated: &[0, 0, 1],
+        };
+        assert_eq!(r.insert_batch(&rows, Some(&[0.0, 3.0, 1.0])).unwrap(), 0);
+        assert_eq!(r.insert_batch(&rows, None).unwrap(), 3);
+        assert_eq!(r.len(), 6);
+        assert!(
+            (r.tree.get(3) - 3.0).abs() < 1e-5,
+            "max priority after the first batch"
+        );
+        let mut out = PrioritizedBatch::default();
+        r.sample(50, &mut StdRng::seed_from_u64(0), &mut out)
+            .unwrap();
+        for (j, &k) in out.keys.iter().enumerate() {
+            assert_eq!(out.batch.done[j], if k % 3 == 2 { 1.0 } else { 0.0 });
+        }
+    }
+}

@@ -1,0 +1,44 @@
+//! `apex bench`: the timings the issues quote, printed as `RESULT apex <what> <size> <value>`
+//! lines in the same shape as the peers' scripts, so a driver (`scripts/bench-*`) can
+//! interleave apex with the peer and compare medians.
+
+mod nets;
+mod replay;
+
+use anyhow::Result;
+use clap::{Args, ValueEnum};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum What {
+    /// One OFENet + SAC update at batch 256.
+    Update,
+    /// Batch-32 action sampling through phi_s and the actor.
+    Infer,
+    /// Prioritized replay at capacity 1M: add, sample(256), update, sample+update cycles.
+    Replay,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    what: What,
+    /// Actor and critic width U.
+    #[arg(long, default_value_t = 256)]
+    units: usize,
+    /// Timed repetitions; each prints one RESULT line.
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Calls per repetition.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// Untimed calls first.
+    #[arg(long, default_value_t = 5)]
+    warmup: usize,
+}
+
+pub fn run(args: BenchArgs) -> Result<()> {
+    match args.what {
+        What::Update => nets::update(&args),
+        What::Infer => nets::infer(&args),
+        What::Replay => replay::run(&args),
+    }
+}

@@ -1,0 +1,104 @@
+//! Network timings against `torch_ofe_sac_update.py`: one OFENet + SAC update, and batch-32
+//! inference (`scripts/bench-update` interleaves the two).
+
+use super::BenchArgs;
+use anyhow::Result;
+use apex_learner::{Agent, TrainConfig};
+use apex_nets::{Activation, Arch, OfenetConfig, TorsoConfig};
+use apex_replay::Batch;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use std::time::Instant;
+
+// The peer's problem size (`torch_ofe_sac_update.py`): HalfCheetah-like dims, batch 256.
+const OBS: usize = 17;
+const ACT: usize = 6;
+const BATCH: usize = 256;
+const INFER_BATCH: usize = 32;
+
+/// The peer's exact networks: OFENet 8×30 Swish DenseNet without BatchNorm, SAC actor and
+/// critics as 2×U ReLU MLPs, Adam 3e-4 everywhere.
+fn peer_config(units: usize) -> TrainConfig {
+    let mlp = TorsoConfig {
+        arch: Arch::Mlp,
+        units,
+        layers: 2,
+        activation: Activation::Relu,
+        batch_norm: false,
+    };
+    TrainConfig {
+        batch_size: BATCH,
+        ofenet: OfenetConfig {
+            layers: 8,
+            total_units: 240,
+            activation: Activation::Swish,
+            batch_norm: false,
+            target_dims: Vec::new(),
+            target_tau: None,
+        },
+        actor: mlp.clone(),
+        critic: mlp,
+        ..TrainConfig::default()
+    }
+}
+
+fn normal(rng: &mut StdRng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| StandardNormal.sample(rng)).collect()
+}
+
+fn agent(units: usize) -> Result<Agent> {
+    let cfg = peer_config(units);
+    Ok(Agent::new(&cfg, OBS, ACT, apex_nets::device(cfg.device)?))
+}
+
+pub fn update(args: &BenchArgs) -> Result<()> {
+    let mut agent = agent(args.units)?;
+    let mut rng = StdRng::seed_from_u64(0);
+    let batch = Batch {
+        n: BATCH,
+        obs: normal(&mut rng, BATCH * OBS),
+        action: (0..BATCH * ACT)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect(),
+        reward: normal(&mut rng, BATCH),
+        next_obs: normal(&mut rng, BATCH * OBS),
+        done: vec![0.0; BATCH],
+    };
+    for _ in 0..args.warmup {
+        agent.update(&batch);
+    }
+    for _ in 0..args.reps {
+        let t = Instant::now();
+        let mut loss = 0.0;
+        for _ in 0..args.steps {
+            loss = agent.update(&batch).critic_loss;
+        }
+        let ms = t.elapsed().as_secs_f64() * 1e3 / args.steps as f64;
+        println!("RESULT apex update {} {ms:.4} loss={loss:.4}", args.units);
+    }
+    Ok(())
+}
+
+pub fn infer(args: &BenchArgs) -> Result<()> {
+    let agent = agent(args.units)?;
+    let mut rng = StdRng::seed_from_u64(0);
+    let policy = agent.policy();
+    let obs = normal(&mut rng, INFER_BATCH * OBS);
+    let act = |rng: &mut StdRng| {
+        let eps = normal(rng, INFER_BATCH * ACT);
+        policy.act(&obs, Some(&eps))
+    };
+    for _ in 0..args.warmup * 10 {
+        act(&mut rng);
+    }
+    for _ in 0..args.reps {
+        let t = Instant::now();
+        for _ in 0..args.steps {
+            std::hint::black_box(act(&mut rng));
+        }
+        let us = t.elapsed().as_secs_f64() * 1e6 / args.steps as f64;
+        println!("RESULT apex infer {} {us:.3}", args.units);
+    }
+    Ok(())
+}
