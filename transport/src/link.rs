@@ -1,0 +1,411 @@
+use crate::{TransportConfig, TransportError, ipc};
+use apex_proto::wire::Role;
+use apex_proto::{RunId, Service};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use std::time::{Duration, Instant};
+
+type Ipc = ipc::Service;
+
+/// Limits of one service, from the run's [`TransportConfig`].
+struct Qos {
+    publishers: usize,
+    subscribers: usize,
+    /// Messages queued per publisher–subscriber connection.
+    buffer: usize,
+    /// Newest messages a late subscriber receives on connecting.
+    history: usize,
+    /// Full queue: overwrite the oldest message (newest-wins data) or make the sender wait.
+    overwrite: bool,
+    /// Role woken after each message, if any.
+    wakes: Option<Role>,
+}
+
+fn qos(service: Service, c: &TransportConfig) -> Qos {
+    let q = |publishers, subscribers, buffer, history, overwrite, wakes| Qos {
+        publishers,
+        subscribers,
+        buffer,
+        history,
+        overwrite,
+        wakes,
+    };
+    // "+ 2" leaves room for a tool (a test, `apex bench`) beside the run's own processes.
+    match service {
+        Service::Transitions => q(
+            c.max_actors + 2,
+            2,
+            c.transition_queue,
+            0,
+            false,
+            Some(Role::Replay),
+        ),
+        // Actors only ever want the newest weights: a one-deep queue that the learner
+        // overwrites, and a history of one so a restarted actor gets them on connecting.
+        Service::Weights => q(2, c.max_actors + 2, 1, 1, true, None),
+        Service::Priorities => q(2, 2, c.priority_queue, 0, false, Some(Role::Replay)),
+        Service::SampleRequest => q(2, 2, 16, 0, false, Some(Role::Replay)),
+        Service::SampleReply => q(2, 2, c.sample_queue, 0, false, Some(Role::Learner)),
+        // Hellos and heartbeats must never block an actor; a lost heartbeat is harmless.
+        Service::Control => q(c.max_actors + 4, 2, 64, 0, true, Some(Role::Replay)),
+    }
+}
+
+fn role_name(role: Role) -> &'static str {
+    match role {
+        Role::Replay => "replay",
+        Role::Learner => "learner",
+        Role::Actor => "actor",
+    }
+}
+
+/// One process's attachment to a run's services.
+pub struct Link {
+    node: Node<Ipc>,
+    run: RunId,
+    cfg: TransportConfig,
+}
+
+impl Link {
+    /// Joins the run as `name` (shown by iceoryx2's tools), first removing what processes of
+    /// this host that died without cleaning up left behind.
+    pub fn new(run: &RunId, cfg: &TransportConfig, name: &str) -> Result<Self, TransportError> {
+        let node_name = NodeName::new(name).map_err(|e| ipc("node name")(&e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            // Signals are the binaries' business (clean shutdown with a final checkpoint).
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(|e| ipc("create node")(&e))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        tracing::debug!(?cleaned, "cleaned up dead iceoryx2 nodes");
+        Ok(Self {
+            node,
+            run: run.clone(),
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn run(&self) -> &RunId {
+        &self.run
+    }
+
+    fn service_name(&self, what: &str) -> Result<ServiceName, TransportError> {
+        let name = format!("apex/{}/{what}", self.run.as_str());
+        ServiceName::new(&name).map_err(|e| ipc(format!("service name {name}"))(&e))
+    }
+
+    fn pubsub(
+        &self,
+        service: Service,
+    ) -> Result<(PubSubFactory<Ipc, [u8], ()>, Qos), TransportError> {
+        let q = qos(service, &self.cfg);
+        let name = self.service_name(service.name())?;
+        let factory = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(q.publishers)
+            .max_subscribers(q.subscribers)
+            .max_nodes(self.cfg.max_actors + 8)
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(q.history)
+            .enable_safe_overflow(q.overwrite)
+            .open_or_create()
+            .map_err(|e| ipc(format!("open {}", service.name()))(&e))?;
+        Ok((factory, q))
+    }
+
+    fn event(&self, role: Role) -> Result<EventFactory<Ipc>, TransportError> {
+        let name = self.service_name(&format!("wake-{}", role_name(role)))?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(self.cfg.max_actors + 8)
+            .max_listeners(4)
+            .max_nodes(self.cfg.max_actors + 8)
+            .open_or_create()
+            .map_err(|e| ipc(format!("open wake-{}", role_name(role)))(&e))
+    }
+
+    /// A sender of `service`'s messages.
+    pub fn sender(&self, service: Service) -> Result<Sender, TransportError> {
+        let (factory, q) = self.pubsub(service)?;
+        let strategy = if q.overwrite {
+            BackpressureStrategy::DiscardData
+        } else {
+            BackpressureStrategy::RetryUntilDelivered
+        };
+        let publisher = factory
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(|e| ipc(format!("publisher on {}", service.name()))(&e))?;
+        let notifier = match q.wakes {
+            Some(role) => Some(
+                self.event(role)?
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| ipc("notifier")(&e))?,
+            ),
+            None => None,
+        };
+        Ok(Sender {
+            service,
+            factory,
+            publisher,
+            notifier,
+            overwrite: q.overwrite,
+        })
+    }
+
+    /// A receiver of `service`'s messages.
+    pub fn receiver(&self, service: Service) -> Result<Receiver, TransportError> {
+        let (factory, q) = self.pubsub(service)?;
+        let subscriber = factory
+            .subscriber_builder()
+            .buffer_size(q.buffer)
+            .history_request(q.history)
+            .create()
+            .map_err(|e| ipc(format!("subscriber on {}", service.name()))(&e))?;
+        Ok(Receiver {
+            service,
+            subscriber,
+        })
+    }
+
+    /// The event that senders to `role` notify.
+    pub fn wake(&self, role: Role) -> Result<Wake, TransportError> {
+        let listener = self
+            .event(role)?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc("listener")(&e))?;
+        Ok(Wake { listener })
+    }
+}
+
+pub struct Sender {
+    service: Service,
+    factory: PubSubFactory<Ipc, [u8], ()>,
+    publisher: Publisher<Ipc, [u8], ()>,
+    notifier: Option<Notifier<Ipc>>,
+    overwrite: bool,
+}
+
+impl Sender {
+    /// Receivers connected now.
+    pub fn receivers(&self) -> usize {
+        self.factory.dynamic_config().number_of_subscribers()
+    }
+
+    /// Waits until at least `n` receivers are connected, so nothing sent after it is lost.
+    pub fn wait_for_receivers(&self, n: usize, timeout: Duration) -> Result<(), TransportError> {
+        let start = Instant::now();
+        while self.receivers() < n {
+            if start.elapsed() > timeout {
+                return Err(TransportError::NoReceiver {
+                    service: self.service.name().to_string(),
+                    waited_ms: start.elapsed().as_millis(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.refresh()
+    }
+
+    /// Connects receivers that appeared since the last send; a new receiver of a service
+    /// with history (weights) gets the newest message now rather than at the next send.
+    pub fn refresh(&self) -> Result<(), TransportError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| ipc("update connections")(&e))
+    }
+
+    /// Sends one message (copied once, into shared memory) and wakes its receiver; returns
+    /// how many receivers got it. On a queue that must not lose data, a message no receiver
+    /// took is sent again until one does: iceoryx2 refuses delivery while the receiver has not
+    /// yet completed its side of a new connection (it does so on its next receive), which
+    /// would otherwise drop the first batches of every actor. Gives up with
+    /// [`TransportError::NoReceiver`] after `RESEND_TIMEOUT`.
+    pub fn send(&self, bytes: &[u8]) -> Result<usize, TransportError> {
+        let start = Instant::now();
+        loop {
+            let sample = self.publisher.loan_slice_uninit(bytes.len()).map_err(|e| {
+                ipc(format!(
+                    "loan {} bytes on {}",
+                    bytes.len(),
+                    self.service.name()
+                ))(&e)
+            })?;
+            let delivered = sample
+                .write_from_slice(bytes)
+                .send()
+                .map_err(|e| ipc(format!("send on {}", self.service.name()))(&e))?;
+            if let Some(n) = &self.notifier {
+                n.notify().map_err(|e| ipc("notify")(&e))?;
+            }
+            if delivered > 0 || self.overwrite {
+                return Ok(delivered);
+            }
+            if start.elapsed() > RESEND_TIMEOUT {
+                return Err(TransportError::NoReceiver {
+                    service: self.service.name().to_string(),
+                    waited_ms: start.elapsed().as_millis(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+}
+
+/// How long a message that must not be lost is re-sent while no receiver takes it.
+const RESEND_TIMEOUT: Duration = Duration::from_secs(10);
+
+pub struct Receiver {
+    service: Service,
+    subscriber: Subscriber<Ipc, [u8], ()>,
+}
+
+impl Receiver {
+    /// Hands every queued message to `f`, in place in shared memory; returns how many.
+    pub fn drain(&self, mut f: impl FnMut(&[u8])) -> Result<usize, TransportError> {
+        let mut n = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| ipc(format!("receive on {}", self.service.name()))(&e))?
+        {
+            f(sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Hands at most one queued message to `f`; returns whether there was one.
+    pub fn take_one(&self, f: impl FnOnce(&[u8])) -> Result<bool, TransportError> {
+        match self
+            .subscriber
+            .receive()
+            .map_err(|e| ipc(format!("receive on {}", self.service.name()))(&e))?
+        {
+            Some(sample) => {
+                f(sample.payload());
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+}
+
+/// Sleeps until a sender to this role notifies, or a timeout.
+pub struct Wake {
+    listener: Listener<Ipc>,
+}
+
+impl Wake {
+    /// Returns after the next notification (all pending ones are consumed) or `timeout`.
+    pub fn wait(&self, timeout: Duration) -> Result<(), TransportError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| ipc("wait")(&e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(tag: &str) -> RunId {
+        RunId::new(&format!("t{}-{tag}", std::process::id())).unwrap()
+    }
+
+    #[test]
+    fn batches_arrive_in_order_and_none_is_lost() {
+        let run = run("order");
+        let cfg = TransportConfig {
+            transition_queue: 4,
+            ..Default::default()
+        };
+        let replay = Link::new(&run, &cfg, "replay").unwrap();
+        let rx = replay.receiver(Service::Transitions).unwrap();
+        let wake = replay.wake(Role::Replay).unwrap();
+        let sender = std::thread::spawn(move || {
+            // Ports are not Send: the actor's side lives on its thread, as in its own process.
+            let actor = Link::new(&run, &cfg, "actor").unwrap();
+            let tx = actor.sender(Service::Transitions).unwrap();
+            tx.wait_for_receivers(1, Duration::from_secs(5)).unwrap();
+            // More than the queue holds: the sender must wait for the receiver, not drop.
+            for i in 0u32..200 {
+                tx.send(&i.to_le_bytes().repeat(1 + i as usize % 50))
+                    .unwrap();
+            }
+        });
+        let mut got = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while got.len() < 200 && Instant::now() < deadline {
+            wake.wait(Duration::from_millis(50)).unwrap();
+            rx.drain(|b| got.push(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+                .unwrap();
+        }
+        sender.join().unwrap();
+        assert_eq!(got, (0..200).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn weights_subscribers_see_only_the_newest() {
+        let run = run("weights");
+        let cfg = TransportConfig::default();
+        let learner = Link::new(&run, &cfg, "learner").unwrap();
+        let actor = Link::new(&run, &cfg, "actor").unwrap();
+        let tx = learner.sender(Service::Weights).unwrap();
+        let early = actor.receiver(Service::Weights).unwrap();
+        tx.wait_for_receivers(1, Duration::from_secs(5)).unwrap();
+        assert_eq!(
+            early.drain(|_| {}).unwrap(),
+            0,
+            "connects the receiving side"
+        );
+        for v in 1u8..=5 {
+            tx.send(&[v; 1000]).unwrap();
+        }
+        let mut seen = Vec::new();
+        early.drain(|b| seen.push(b[0])).unwrap();
+        assert_eq!(
+            seen,
+            vec![5],
+            "a one-deep overwriting queue keeps the newest"
+        );
+        // A subscriber that connects later (a restarted actor) gets the newest at once.
+        let late = actor.receiver(Service::Weights).unwrap();
+        let mut seen = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while seen.is_empty() && Instant::now() < deadline {
+            tx.refresh().unwrap();
+            late.drain(|b| seen.push(b[0])).unwrap();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(seen, vec![5]);
+    }
+
+    #[test]
+    fn waiting_for_a_receiver_that_never_comes_times_out() {
+        let run = run("nobody");
+        let link = Link::new(&run, &TransportConfig::default(), "actor").unwrap();
+        let tx = link.sender(Service::Transitions).unwrap();
+        let err = tx
+            .wait_for_receivers(1, Duration::from_millis(50))
+            .unwrap_err();
+        assert!(err.to_string().contains("transitions"), "{err}");
+    }
+}
