@@ -1,14 +1,17 @@
 //! Everything that crosses an apex process boundary: the spaces of an environment, the run
 //! spec that every process and checkpoint agrees on, the wire format of the messages between
-//! processes ([`wire`]), the names of the services that carry them ([`services`]), and the
-//! versioned tensor files that on-disk state is written in. No transport code lives here.
+//! processes ([`wire`]), the names of the services that carry them ([`services`]), the run
+//! directory every process reads ([`run_dir`]), and the versioned tensor files that on-disk
+//! state is written in. No transport code lives here.
 
+pub mod run_dir;
 pub mod services;
 mod space;
 mod spec;
 pub mod tensor_file;
 pub mod wire;
 
+pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};
 pub use spec::RunSpec;

@@ -23,6 +23,28 @@ impl RunId {
         }
     }
 
+    /// The run id of a run directory when none is given: its name, reduced to the characters
+    /// a run id allows.
+    pub fn of_dir(dir: &std::path::Path) -> Self {
+        let name = dir
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_default();
+        let id: String = name
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .take(64)
+            .collect();
+        Self(if id.is_empty() { "run".into() } else { id })
+    }
+
     pub fn as_str(&self) -> &str {
         &self.0
     }

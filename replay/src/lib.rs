@@ -1,9 +1,11 @@
 //! Experience replay: the uniform FIFO buffer of the single-process trainer, and the
-//! prioritized replay with its rate limiter that the `apex-replay` server is built on.
+//! prioritized replay with its rate limiter, and the `apex-replay` server built on them
+//! ([`server`]).
 
 mod error;
 mod prioritized;
 mod rate_limiter;
+pub mod server;
 mod snapshot;
 mod storage;
 mod tree;

@@ -12,6 +12,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use std::time::{Duration, Instant};
 
 type Ipc = ipc::Service;
+type BytesFactory = PubSubFactory<Ipc, [u8], ()>;
 
 /// Limits of one service, from the run's [`TransportConfig`].
 struct Qos {
@@ -101,10 +102,7 @@ impl Link {
         ServiceName::new(&name).map_err(|e| ipc(format!("service name {name}"))(&e))
     }
 
-    fn pubsub(
-        &self,
-        service: Service,
-    ) -> Result<(PubSubFactory<Ipc, [u8], ()>, Qos), TransportError> {
+    fn pubsub(&self, service: Service) -> Result<(BytesFactory, Qos), TransportError> {
         let q = qos(service, &self.cfg);
         let name = self.service_name(service.name())?;
         let factory = self
@@ -196,7 +194,7 @@ impl Link {
 
 pub struct Sender {
     service: Service,
-    factory: PubSubFactory<Ipc, [u8], ()>,
+    factory: BytesFactory,
     publisher: Publisher<Ipc, [u8], ()>,
     notifier: Option<Notifier<Ipc>>,
     overwrite: bool,
@@ -315,10 +313,12 @@ pub struct Wake {
 impl Wake {
     /// Returns after the next notification (all pending ones are consumed) or `timeout`.
     pub fn wait(&self, timeout: Duration) -> Result<(), TransportError> {
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .map(|_| ())
-            .map_err(|e| ipc("wait")(&e))
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(_) => Ok(()),
+            // A signal (Ctrl-C) cut the sleep short: the caller's stop flag decides what next.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc("wait")(&e)),
+        }
     }
 }
 

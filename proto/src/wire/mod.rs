@@ -117,6 +117,28 @@ pub enum WireError {
     TrailingBytes { expected: usize, got: usize },
 }
 
+impl WireError {
+    /// A short stable name of the problem, for metric labels (`rejected_total{reason=…}`).
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Self::Truncated { .. } => "truncated",
+            Self::BadMagic(_) => "bad_magic",
+            Self::Version { .. } => "version",
+            Self::UnknownKind(_) => "unknown_kind",
+            Self::WrongKind { .. } => "wrong_kind",
+            Self::WrongRun { .. } => "wrong_run",
+            Self::WrongDim { .. } => "wrong_dim",
+            Self::Insane { .. } => "out_of_range",
+            Self::NotFinite { .. } => "not_finite",
+            Self::Negative { .. } => "negative",
+            Self::OtherNetworks { .. } => "other_networks",
+            Self::BadFlag { .. } => "bad_flag",
+            Self::Mismatch { .. } => "mismatch",
+            Self::TrailingBytes { .. } => "length",
+        }
+    }
+}
+
 /// FNV-1a of the run id: a cheap, stable tag that keeps two runs on one host apart.
 pub fn run_hash(run_id: &str) -> u64 {
     run_id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {

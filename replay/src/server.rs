@@ -1,0 +1,321 @@
+//! The replay server of the distributed mode: takes transition batches from many actors,
+//! serves prioritized minibatches to one learner and applies its priority updates, all over
+//! the run's shared-memory services ([`apex_transport`]).
+//!
+//! One thread, woken by the senders' notifications (never busy-polling): each wake-up ingests
+//! queued transition batches while the rate limiter allows inserts (otherwise the batches stay
+//! queued and the actors wait: back-pressure, not loss), applies priority updates, records
+//! actor heartbeats, then answers sample requests while the limiter allows sampling. Every
+//! message is decoded and validated first; a bad one is counted under its reason and dropped,
+//! and the server carries on.
+
+use crate::{
+    PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
+    ReplayError, Rows,
+};
+use apex_proto::wire::{
+    Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReply, SampleRequest,
+    TransitionBatch, WireError,
+};
+use apex_proto::{RunId, Service};
+use apex_telemetry::{Counter, Gauge, Metrics};
+use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError, Wake};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// The replay server's part of the run config (`[prioritized]`, `[rate_limiter]`,
+/// `[transport]` of `config.toml`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    pub prioritized: PrioritizedConfig,
+    pub rate_limiter: RateLimiterConfig,
+    pub transport: TransportConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+}
+
+/// Longest sleep between two looks at the queues when nobody notifies.
+const IDLE_WAIT: Duration = Duration::from_millis(20);
+
+struct Io {
+    transitions: Receiver,
+    priorities: Receiver,
+    requests: Receiver,
+    control: Receiver,
+    replies: Sender,
+    wake: Wake,
+    // Keeps the node (and its services) alive as long as the ports.
+    _link: Link,
+}
+
+struct ServerMetrics {
+    batches: Counter,
+    transitions: Counter,
+    evicted: Counter,
+    size: Gauge,
+    sampled: Counter,
+    samples_per_insert: Gauge,
+    priority_updates: Counter,
+    stale_priorities: Counter,
+    actors: Counter,
+    metrics: Metrics,
+}
+
+impl ServerMetrics {
+    fn new(metrics: &Metrics) -> Self {
+        let m = metrics;
+        Self {
+            batches: m.counter("apex_replay_batches_received_total", "Transition batches accepted.", &[]),
+            transitions: m.counter("apex_replay_transitions_received_total", "Transitions accepted into the replay.", &[]),
+            evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are dropped in transport, a full queue makes actors wait.", &[]),
+            size: m.gauge("apex_replay_size", "Transitions held.", &[]),
+            sampled: m.counter("apex_replay_sampled_batches_total", "Minibatches sent to the learner.", &[]),
+            samples_per_insert: m.gauge("apex_replay_samples_per_insert", "Sampled transitions per inserted transition (after min_size).", &[]),
+            priority_updates: m.counter("apex_replay_priority_updates_total", "Priorities applied.", &[]),
+            stale_priorities: m.counter("apex_replay_stale_priorities_total", "Priority updates ignored: their transition was evicted since it was sampled.", &[]),
+            actors: m.counter("apex_replay_actor_hellos_total", "Actor processes that said hello (restarts count again).", &[]),
+            metrics: m.clone(),
+        }
+    }
+
+    fn rejected(&self, service: Service, reason: &str) -> Counter {
+        self.metrics.counter(
+            "apex_replay_rejected_total",
+            "Messages refused, by service and reason; nothing of a refused message is kept.",
+            &[("service", service.name()), ("reason", reason)],
+        )
+    }
+}
+
+struct State {
+    replay: PrioritizedReplay,
+    limiter: RateLimiter,
+    expect: Expect,
+    rng: StdRng,
+    pending: VecDeque<SampleRequest>,
+    sample: PrioritizedBatch,
+    reply: SampleReply,
+    buf: Vec<u8>,
+    /// The learner's newest grad step, from its priority updates.
+    learner_step: u64,
+    lags: HashMap<u32, Gauge>,
+    m: ServerMetrics,
+}
+
+pub struct Server {
+    io: Io,
+    state: State,
+}
+
+impl Server {
+    /// Opens the run's services for the replay role. Receivers exist before this returns, so
+    /// a sender that waits for its receiver loses nothing afterwards.
+    pub fn new(
+        run: &RunId,
+        cfg: &ServerConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        metrics: &Metrics,
+    ) -> Result<Self, ServerError> {
+        let link = Link::new(run, &cfg.transport, "apex-replay")?;
+        let io = Io {
+            transitions: link.receiver(Service::Transitions)?,
+            priorities: link.receiver(Service::Priorities)?,
+            requests: link.receiver(Service::SampleRequest)?,
+            control: link.receiver(Service::Control)?,
+            replies: link.sender(Service::SampleReply)?,
+            wake: link.wake(Role::Replay)?,
+            _link: link,
+        };
+        let state = State {
+            replay: PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
+            limiter: RateLimiter::new(cfg.rate_limiter.clone())?,
+            expect: Expect {
+                run: run.hash(),
+                obs_dim,
+                act_dim,
+            },
+            rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
+            pending: VecDeque::new(),
+            sample: PrioritizedBatch::default(),
+            reply: SampleReply::default(),
+            buf: Vec::new(),
+            learner_step: 0,
+            lags: HashMap::new(),
+            m: ServerMetrics::new(metrics),
+        };
+        Ok(Self { io, state })
+    }
+
+    pub fn len(&self) -> usize {
+        self.state.replay.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.state.replay.is_empty()
+    }
+
+    /// Serves until `stop` is set.
+    pub fn run(&mut self, stop: &AtomicBool) -> Result<(), ServerError> {
+        while !stop.load(Ordering::Relaxed) {
+            self.io.wake.wait(IDLE_WAIT)?;
+            self.poll()?;
+        }
+        Ok(())
+    }
+
+    /// One pass over every queue.
+    pub fn poll(&mut self) -> Result<(), ServerError> {
+        let (io, st) = (&self.io, &mut self.state);
+        while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
+        io.priorities.drain(|b| st.update_priorities(b))?;
+        io.requests.drain(|b| st.request(b))?;
+        io.control.drain(|b| st.control(b))?;
+        while st.serve_one(&io.replies)? {}
+        st.m.size.set(st.replay.len() as f64);
+        st.m.samples_per_insert.set(st.limiter.samples_per_insert());
+        Ok(())
+    }
+}
+
+impl State {
+    fn reject(&self, service: Service, e: &WireError) {
+        let c = self.m.rejected(service, e.reason());
+        if c.get() == 0 {
+            // The first of each kind is logged; the counter tells how many followed.
+            tracing::warn!(service = service.name(), error = %e, "message rejected");
+        }
+        c.inc(1);
+    }
+
+    fn ingest(&mut self, bytes: &[u8]) {
+        let batch = match TransitionBatch::decode(bytes, &self.expect) {
+            Ok(b) => b,
+            Err(e) => return self.reject(Service::Transitions, &e),
+        };
+        let rows = Rows {
+            obs: &batch.obs,
+            action: &batch.action,
+            reward: &batch.reward,
+            next_obs: &batch.next_obs,
+            terminated: &batch.terminated,
+        };
+        let before = self.replay.len() as u64;
+        match self.replay.insert_batch(&rows, batch.priority.as_deref()) {
+            Ok(_) => {
+                let n = batch.len() as u64;
+                self.limiter.inserted(n);
+                self.m.batches.inc(1);
+                self.m.transitions.inc(n);
+                self.m.evicted.inc(before + n - self.replay.len() as u64);
+            }
+            // Decoding validated it all already; this is a last line of defence.
+            Err(e) => tracing::warn!(error = %e, "batch refused by the replay"),
+        }
+    }
+
+    fn update_priorities(&mut self, bytes: &[u8]) {
+        let u = match PriorityUpdate::decode(bytes, self.expect.run) {
+            Ok(u) => u,
+            Err(e) => return self.reject(Service::Priorities, &e),
+        };
+        self.learner_step = self.learner_step.max(u.seq);
+        match self.replay.update_priorities(&u.keys, &u.priorities) {
+            Ok(o) => {
+                self.m.priority_updates.inc(o.applied as u64);
+                self.m.stale_priorities.inc(o.stale as u64);
+            }
+            Err(e) => tracing::warn!(error = %e, "priority update refused"),
+        }
+    }
+
+    fn request(&mut self, bytes: &[u8]) {
+        match SampleRequest::decode(bytes, self.expect.run) {
+            Ok(r) => self.pending.push_back(r),
+            Err(e) => self.reject(Service::SampleRequest, &e),
+        }
+    }
+
+    fn control(&mut self, bytes: &[u8]) {
+        let kind = apex_proto::wire::Header::peek(bytes).map(|h| h.kind);
+        match kind {
+            Ok(Kind::Hello) => match Hello::decode(bytes, self.expect.run) {
+                Ok(h) => {
+                    self.m.actors.inc(1);
+                    tracing::info!(actor = h.id, pid = h.pid, "actor connected");
+                }
+                Err(e) => self.reject(Service::Control, &e),
+            },
+            Ok(Kind::Heartbeat) => match Heartbeat::decode(bytes, self.expect.run) {
+                Ok(hb) => {
+                    let id = hb.actor;
+                    let lag = self.lags.entry(id).or_insert_with(|| {
+                        self.m.metrics.gauge(
+                            "apex_actor_weight_lag",
+                            "Learner grad steps since the weights an actor acts with.",
+                            &[("actor", &id.to_string())],
+                        )
+                    });
+                    lag.set(self.learner_step.saturating_sub(hb.weight_version) as f64);
+                }
+                Err(e) => self.reject(Service::Control, &e),
+            },
+            Ok(other) => self.reject(
+                Service::Control,
+                &WireError::WrongKind {
+                    expected: Kind::Heartbeat,
+                    got: other,
+                },
+            ),
+            Err(e) => self.reject(Service::Control, &e),
+        }
+    }
+
+    /// Answers the oldest pending request with one minibatch, if the limiter allows.
+    fn serve_one(&mut self, replies: &Sender) -> Result<bool, ServerError> {
+        let Some(req) = self.pending.front_mut() else {
+            return Ok(false);
+        };
+        let n = req.batch_size as usize;
+        if self.replay.is_empty() || !self.limiter.can_sample(n as u64) {
+            return Ok(false);
+        }
+        let seq = req.seq;
+        req.batches -= 1;
+        if req.batches == 0 {
+            self.pending.pop_front();
+        }
+        self.replay.sample(n, &mut self.rng, &mut self.sample)?;
+        self.limiter.sampled(n as u64);
+        let (s, r) = (&self.sample, &mut self.reply);
+        r.seq = seq;
+        r.beta = s.beta;
+        r.keys.clone_from(&s.keys);
+        r.weights.clone_from(&s.weights);
+        r.obs.clone_from(&s.batch.obs);
+        r.action.clone_from(&s.batch.action);
+        r.reward.clone_from(&s.batch.reward);
+        r.next_obs.clone_from(&s.batch.next_obs);
+        r.done.clone_from(&s.batch.done);
+        let (d, a) = (self.expect.obs_dim, self.expect.act_dim);
+        if let Err(e) = r.encode(self.expect.run, d, a, &mut self.buf) {
+            tracing::error!(error = %e, "could not encode a sample reply");
+            return Ok(true);
+        }
+        replies.send(&self.buf)?;
+        self.m.sampled.inc(1);
+        Ok(true)
+    }
+}

@@ -1,0 +1,192 @@
+//! The replay server as a real process: garbage, truncated, wrong-dimension, foreign and NaN
+//! batches are rejected and counted by reason, it keeps serving, and what the learner samples
+//! holds only the good data.
+
+use apex_proto::wire::{Expect, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch};
+use apex_proto::{BoxSpace, RunId, RunSpec, Service};
+use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_tests::{Child, bin, test_run_id, wait_for};
+use apex_transport::{Link, TransportConfig};
+use std::process::Command;
+use std::time::Duration;
+
+fn batch(n: usize, obs_dim: usize, first: f32) -> TransitionBatch {
+    TransitionBatch {
+        actor: 1,
+        seq: 0,
+        obs: vec![0.5; n * obs_dim],
+        action: vec![0.1; n],
+        reward: (0..n).map(|i| first + i as f32).collect(),
+        next_obs: vec![0.25; n * obs_dim],
+        terminated: vec![0; n],
+        truncated: vec![0; n],
+        priority: None,
+    }
+}
+
+#[test]
+fn bad_batches_are_rejected_counted_and_never_sampled() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = RunSpec {
+        env_id: "Pendulum-v1".into(),
+        observation_space: BoxSpace::uniform(3, -8.0, 8.0),
+        action_space: BoxSpace::uniform(1, -2.0, 2.0),
+        max_episode_steps: 200,
+    };
+    std::fs::write(
+        dir.path().join("spec.json"),
+        serde_json::to_string(&spec).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("config.toml"),
+        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n",
+    )
+    .unwrap();
+    let id = test_run_id("replay");
+    let mut server = Child::spawn(
+        Command::new(bin("apex-replay"))
+            .args(["--run-dir", dir.path().to_str().unwrap(), "--run-id", &id])
+            .env("RUST_LOG", "warn")
+            .stderr(std::fs::File::create(dir.path().join("replay.log")).unwrap()),
+    );
+    let addr = wait_for(
+        "the replay's metrics endpoint",
+        Duration::from_secs(20),
+        || endpoint(dir.path(), "replay"),
+    );
+
+    let run = RunId::new(&id).unwrap();
+    let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
+    let tx = link.sender(Service::Transitions).unwrap();
+    tx.wait_for_receivers(1, Duration::from_secs(10)).unwrap();
+    let mut good = Vec::new();
+    batch(10, 3, 0.0)
+        .encode(run.hash(), 3, 1, &mut good)
+        .unwrap();
+    let mut wide = Vec::new();
+    batch(4, 4, 100.0)
+        .encode(run.hash(), 4, 1, &mut wide)
+        .unwrap();
+    let mut nan = batch(4, 3, 200.0);
+    nan.reward[2] = f32::NAN;
+    let mut nan_bytes = Vec::new();
+    nan.encode(run.hash(), 3, 1, &mut nan_bytes).unwrap();
+    let mut foreign = Vec::new();
+    batch(4, 3, 300.0)
+        .encode(run.hash() ^ 1, 3, 1, &mut foreign)
+        .unwrap();
+    for bytes in [
+        &b"garbage, not a message"[..],
+        &good[..good.len() - 3],
+        &wide,
+        &nan_bytes,
+        &foreign,
+        &[],
+        &good,
+    ] {
+        tx.send(bytes).unwrap();
+    }
+
+    let scrape = || fetch(addr, "/metrics").ok();
+    let value = |page: &str, s: &str| scrape_value(page, s).unwrap_or(0.0);
+    let rejected = |reason: &str| {
+        format!("apex_replay_rejected_total{{service=\"transitions\",reason=\"{reason}\"}}")
+    };
+    let page = wait_for(
+        "all seven batches to be handled",
+        Duration::from_secs(20),
+        || {
+            let p = scrape()?;
+            let handled = value(&p, "apex_replay_batches_received_total")
+                + [
+                    "bad_magic",
+                    "length",
+                    "truncated",
+                    "wrong_dim",
+                    "not_finite",
+                    "wrong_run",
+                ]
+                .iter()
+                .map(|r| value(&p, &rejected(r)))
+                .sum::<f64>();
+            (handled >= 7.0).then_some(p)
+        },
+    );
+    assert_eq!(
+        value(&page, "apex_replay_transitions_received_total"),
+        10.0,
+        "{page}"
+    );
+    assert_eq!(value(&page, &rejected("bad_magic")), 1.0, "{page}");
+    assert_eq!(value(&page, &rejected("wrong_dim")), 1.0, "{page}");
+    assert_eq!(value(&page, &rejected("not_finite")), 1.0, "{page}");
+    assert_eq!(value(&page, &rejected("wrong_run")), 1.0, "{page}");
+    // The cut-off batch and the empty message are both too short to be what they claim.
+    assert_eq!(
+        value(&page, &rejected("length")) + value(&page, &rejected("truncated")),
+        2.0,
+        "{page}"
+    );
+
+    // The learner's side: what it samples is the good batch only, all finite.
+    let requests = link.sender(Service::SampleRequest).unwrap();
+    let replies = link.receiver(Service::SampleReply).unwrap();
+    let wake = link.wake(apex_proto::wire::Role::Learner).unwrap();
+    requests
+        .wait_for_receivers(1, Duration::from_secs(10))
+        .unwrap();
+    let mut buf = Vec::new();
+    SampleRequest {
+        seq: 7,
+        batch_size: 8,
+        batches: 3,
+    }
+    .encode(run.hash(), &mut buf);
+    requests.send(&buf).unwrap();
+    let expect = Expect {
+        run: run.hash(),
+        obs_dim: 3,
+        act_dim: 1,
+    };
+    let mut got: Vec<SampleReply> = Vec::new();
+    wait_for("three sampled minibatches", Duration::from_secs(20), || {
+        let _ = wake.wait(Duration::from_millis(50));
+        replies
+            .drain(|b| got.push(SampleReply::decode(b, &expect).expect("a valid reply")))
+            .unwrap();
+        (got.len() >= 3).then_some(())
+    });
+    for r in &got {
+        assert_eq!((r.seq, r.len()), (7, 8));
+        assert!(
+            r.reward.iter().all(|&x| (0.0..10.0).contains(&x)),
+            "{:?}",
+            r.reward
+        );
+        assert!(r.weights.iter().all(|w| w.is_finite() && *w > 0.0));
+    }
+    // Priorities for the sampled keys are applied.
+    let priorities = link.sender(Service::Priorities).unwrap();
+    priorities
+        .wait_for_receivers(1, Duration::from_secs(10))
+        .unwrap();
+    let keys = got[0].keys.clone();
+    PriorityUpdate {
+        seq: 1,
+        priorities: vec![2.0; keys.len()],
+        keys,
+    }
+    .encode(run.hash(), &mut buf)
+    .unwrap();
+    priorities.send(&buf).unwrap();
+    wait_for("the priority update", Duration::from_secs(20), || {
+        (value(&scrape()?, "apex_replay_priority_updates_total") >= 8.0).then_some(())
+    });
+
+    let status = server
+        .terminate(Duration::from_secs(10))
+        .expect("replay stops on SIGTERM");
+    let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap_or_default();
+    assert!(status.success(), "{status:?}; replay log:\n{log}");
+}
