@@ -1,3 +1,4 @@
-//! The `apex` command's library side: what the binary runs besides training (benchmarks).
+//! The `apex` command's library side: benchmarks, and the launcher of the distributed mode.
 
 pub mod bench;
+pub mod launch;

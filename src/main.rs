@@ -21,7 +21,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Train an agent (single process). With no flags: SAC + OFENet + DenseNet on Pendulum-v1.
+    /// Train an agent. With no flags: SAC + OFENet + DenseNet on Pendulum-v1, distributed
+    /// (Ape-X) over a replay server, a learner and actor processes on this host.
     Train(TrainArgs),
     /// Evaluate the checkpoint of a run directory with the greedy policy.
     Eval(EvalArgs),
@@ -73,6 +74,15 @@ struct TrainArgs {
     /// Continue the run in this directory from its checkpoint (--steps may extend it).
     #[arg(long, conflicts_with_all = ["env", "algo", "no_ofe", "arch", "units", "layers", "seed", "config", "run_dir", "device"])]
     resume: Option<PathBuf>,
+    /// Actor processes of the distributed mode (default: the config's actors.count).
+    #[arg(long, conflicts_with = "no_apex")]
+    actors: Option<usize>,
+    /// Environments per actor process (default: the config's actors.envs_per_actor).
+    #[arg(long, conflicts_with = "no_apex")]
+    envs_per_actor: Option<usize>,
+    /// Train in this one process (the thesis' "w/o Ape-X" mode) instead of distributed.
+    #[arg(long)]
+    no_apex: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -124,29 +134,25 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     if let Some(device) = args.device {
         cfg.device = device;
     }
+    if let Some(n) = args.actors {
+        cfg.actors.count = n;
+    }
+    if let Some(n) = args.envs_per_actor {
+        cfg.actors.envs_per_actor = n;
+    }
     cfg.validate()?;
     Ok(cfg)
 }
 
-fn train(args: TrainArgs) -> Result<()> {
-    let mut trainer = match &args.resume {
-        Some(dir) => Trainer::resume(dir, args.steps)?,
-        None => {
-            let cfg = resolve(&args)?;
-            let dir = args.run_dir.clone().unwrap_or_else(|| {
-                let secs = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs());
-                let algo = format!("{:?}", cfg.algo).to_lowercase();
-                PathBuf::from("runs").join(format!("{}-{algo}-s{}-{secs}", cfg.env_id, cfg.seed))
-            });
-            Trainer::new(cfg, &dir)?
-        }
-    };
-    if !args.quiet {
-        trainer = trainer.with_progress();
-    }
-    let s = trainer.run()?;
+fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let algo = format!("{:?}", cfg.algo).to_lowercase();
+    PathBuf::from("runs").join(format!("{}-{algo}-s{}-{secs}", cfg.env_id, cfg.seed))
+}
+
+fn print_summary(s: &apex_learner::TrainSummary) {
     println!(
         "done: {} env steps, {} grad steps in {:.0} s; last eval return {}, best {}; run dir {}",
         s.env_steps,
@@ -156,6 +162,29 @@ fn train(args: TrainArgs) -> Result<()> {
         s.best_eval_return.map_or("-".into(), |r| format!("{r:.1}")),
         s.run_dir.display()
     );
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    // Resuming continues a single-process run: a distributed checkpoint holds no replay.
+    let mut trainer = match &args.resume {
+        Some(dir) => Trainer::resume(dir, args.steps)?,
+        None => {
+            let cfg = resolve(&args)?;
+            let dir = args
+                .run_dir
+                .clone()
+                .unwrap_or_else(|| default_run_dir(&cfg));
+            if !args.no_apex {
+                print_summary(&apex::launch::run(&cfg, &dir, args.quiet)?);
+                return Ok(());
+            }
+            Trainer::new(cfg, &dir)?
+        }
+    };
+    if !args.quiet {
+        trainer = trainer.with_progress();
+    }
+    print_summary(&trainer.run()?);
     Ok(())
 }
 

@@ -7,7 +7,9 @@ use crate::features::Features;
 use crate::srank::srank;
 use apex_nets::burn::module::{Module, Param};
 use apex_nets::burn::tensor::{Device, Tensor};
-use apex_nets::{Actor, ActorKind, Policy, TwinCritic, from_rows, polyak, stable_ids, to_vec};
+use apex_nets::{
+    Actor, ActorKind, Policy, PolicySpec, TwinCritic, from_rows, polyak, stable_ids, to_vec,
+};
 use apex_replay::Batch;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -42,6 +44,9 @@ pub struct UpdateStats {
     pub aux_loss: Option<f32>,
     pub alpha: Option<f32>,
     pub q_mean: f32,
+    /// `|Q1(s, a) − y|` per row: the new priorities of a prioritized batch.
+    #[serde(skip)]
+    pub td_abs: Vec<f32>,
 }
 
 /// A minibatch on the device; `not_done = 1 − terminated`.
@@ -52,6 +57,8 @@ pub struct BatchTensors {
     pub r: Tensor<2>,
     pub s_next: Tensor<2>,
     pub not_done: Tensor<2>,
+    /// Importance-sampling weights of a prioritized batch (`n × 1`); `None` = uniform.
+    pub w: Option<Tensor<2>>,
 }
 
 /// Names of the agent's optimisers, as their checkpoint files are named.
@@ -143,7 +150,18 @@ impl Agent {
         Policy::new(self.features.ofenet(), &self.actor)
     }
 
-    pub(crate) fn tensors(&self, b: &Batch) -> BatchTensors {
+    /// The shape of [`Agent::policy`], sent with its weights.
+    pub fn policy_spec(&self) -> PolicySpec {
+        PolicySpec {
+            kind: self.actor.kind(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            ofenet: self.cfg.use_ofenet.then(|| self.cfg.ofenet.clone()),
+            actor: self.cfg.actor.clone(),
+        }
+    }
+
+    pub(crate) fn tensors(&self, b: &Batch, weights: Option<&[f32]>) -> BatchTensors {
         let (n, d, a) = (b.n, self.obs_dim, self.act_dim);
         let dev = &self.data;
         let not_done: Vec<f32> = b.done.iter().map(|d| 1.0 - d).collect();
@@ -154,6 +172,7 @@ impl Agent {
             r: from_rows(&b.reward, n, 1, dev),
             s_next: from_rows(&b.next_obs, n, d, dev),
             not_done: from_rows(&not_done, n, 1, dev),
+            w: weights.map(|w| from_rows(w, n, 1, dev)),
         }
     }
 
@@ -167,7 +186,7 @@ impl Agent {
 
     /// One OFENet auxiliary step alone (pre-training).
     pub fn aux_update(&mut self, batch: &Batch) -> Option<f32> {
-        let t = self.tensors(batch);
+        let t = self.tensors(batch, None);
         let loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
         self.aux_steps += u64::from(loss.is_some());
         loss
@@ -175,7 +194,13 @@ impl Agent {
 
     /// One OFENet step then one RL step on the same batch, as the thesis' Algorithm 1.
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
-        let t = self.tensors(batch);
+        self.update_weighted(batch, None)
+    }
+
+    /// [`Agent::update`] on a prioritized batch: the critic loss of each row is scaled by its
+    /// importance weight (Schaul et al. 2016), and `td_abs` holds its new priority.
+    pub fn update_weighted(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
+        let t = self.tensors(batch, weights);
         let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
         self.aux_steps += u64::from(aux_loss.is_some());
         let view = self.features.view();
@@ -188,18 +213,29 @@ impl Agent {
         stats
     }
 
-    /// `min_θ Σ_i (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½); returns the loss
-    /// and the mean of `Q1`.
-    pub(crate) fn critic_step(&mut self, z_sa: Tensor<2>, y: Tensor<2>) -> (f32, f32) {
+    /// `min_θ Σ_i w (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½; `w` = 1 unless
+    /// the batch is prioritized); returns the loss, the mean of `Q1` and `|Q1 − y|` per row.
+    pub(crate) fn critic_step(
+        &mut self,
+        z_sa: Tensor<2>,
+        y: Tensor<2>,
+        w: Option<&Tensor<2>>,
+    ) -> (f32, f32, Vec<f32>) {
         let (q1, q2) = self.critic.forward(z_sa);
-        let q_mean = q1.clone().without_autodiff().mean().into_scalar::<f32>();
-        let loss = (q1 - y.clone()).square().mean() + (q2 - y).square().mean();
+        let q1_plain = q1.clone().without_autodiff();
+        let q_mean = q1_plain.clone().mean().into_scalar::<f32>();
+        let td_abs = to_vec((q1_plain - y.clone().without_autodiff()).abs());
+        let (e1, e2) = ((q1 - y.clone()).square(), (q2 - y).square());
+        let loss = match w {
+            Some(w) => (e1 * w.clone()).mean() + (e2 * w.clone()).mean(),
+            None => e1.mean() + e2.mean(),
+        };
         let value = loss.clone().into_scalar::<f32>();
         let grads = loss.backward();
         self.critic = self
             .opt_critic
             .step(self.cfg.lr.critic, self.critic.clone(), grads);
-        (value, q_mean)
+        (value, q_mean, td_abs)
     }
 
     /// Target critics (and TD3's target actor) follow the online ones.
@@ -213,7 +249,7 @@ impl Agent {
 
     /// `srank_δ` of `Q1`'s penultimate features on this batch (thesis §3.3.1).
     pub fn srank(&self, batch: &Batch) -> usize {
-        let t = self.tensors(batch);
+        let t = self.tensors(batch, None);
         let view = self.features.view();
         let phi = self.critic.valid().features(view.z_sa(view.z_s(t.s), t.a));
         let [n, d] = phi.dims();

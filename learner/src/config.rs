@@ -3,8 +3,10 @@
 //! the original SAC/TD3 hyper-parameters). Presets (`presets/*.toml`), a `--config` file and flags override
 //! it in that order; unknown keys are errors.
 
-use apex_actor::Exploration;
+use apex_actor::{ActorsConfig, Exploration};
 use apex_nets::{DeviceChoice, OfenetConfig, TorsoConfig};
+use apex_replay::{PrioritizedConfig, RateLimiter, RateLimiterConfig};
+use apex_transport::TransportConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -118,6 +120,21 @@ pub struct TrainConfig {
     pub critic: TorsoConfig,
     pub sac: SacConfig,
     pub td3: Td3Config,
+    /// Distributed (Ape-X) mode: learner grad steps between two weight broadcasts.
+    pub publish_weights_every: usize,
+    /// Distributed mode: minibatches requested from the replay ahead of the update that
+    /// uses them, so sampling overlaps the update.
+    pub sample_prefetch: usize,
+    /// Distributed mode: the actor processes.
+    pub actors: ActorsConfig,
+    /// Distributed mode: the replay server's prioritized replay.
+    pub prioritized: PrioritizedConfig,
+    /// Distributed mode: the replay ratio. `min_size` plays the role of `random_steps` (the
+    /// replay serves nothing before it holds that many warm-up transitions), and
+    /// `samples_per_insert = batch_size × updates_per_step` keeps the single-process ratio.
+    pub rate_limiter: RateLimiterConfig,
+    /// Distributed mode: limits of the shared-memory services.
+    pub transport: TransportConfig,
 }
 
 impl Default for TrainConfig {
@@ -147,6 +164,12 @@ impl Default for TrainConfig {
             critic: TorsoConfig::default(),
             sac: SacConfig::default(),
             td3: Td3Config::default(),
+            publish_weights_every: 100,
+            sample_prefetch: 4,
+            actors: ActorsConfig::default(),
+            prioritized: PrioritizedConfig::default(),
+            rate_limiter: RateLimiterConfig::default(),
+            transport: TransportConfig::default(),
         }
     }
 }
@@ -248,6 +271,11 @@ impl TrainConfig {
             ("actor.units", self.actor.units),
             ("critic.units", self.critic.units),
             ("td3.policy_delay", self.td3.policy_delay),
+            ("publish_weights_every", self.publish_weights_every),
+            ("sample_prefetch", self.sample_prefetch),
+            ("actors.count", self.actors.count),
+            ("actors.envs_per_actor", self.actors.envs_per_actor),
+            ("actors.flush_rows", self.actors.flush_rows),
         ];
         for (key, v) in positive {
             if v == 0 {
@@ -300,6 +328,28 @@ impl TrainConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(invalid(key, "must be a non-negative number"));
             }
+        }
+        self.prioritized
+            .validate()
+            .map_err(|e| invalid("prioritized", e.to_string()))?;
+        RateLimiter::new(self.rate_limiter.clone())
+            .map_err(|e| invalid("rate_limiter", e.to_string()))?;
+        let rl = &self.rate_limiter;
+        let burst =
+            (self.actors.flush_rows as f64 * rl.samples_per_insert).max(self.batch_size as f64);
+        if rl.samples_per_insert > 0.0 && rl.tolerance < burst {
+            return Err(invalid(
+                "rate_limiter.tolerance",
+                format!(
+                    "must cover one actor batch (actors.flush_rows × samples_per_insert = {burst}), or inserts could stall"
+                ),
+            ));
+        }
+        if self.transport.max_actors < self.actors.count {
+            return Err(invalid(
+                "transport.max_actors",
+                format!("must be at least actors.count ({})", self.actors.count),
+            ));
         }
         Ok(())
     }

@@ -23,7 +23,7 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
     let v_next =
         agent.critic_target.min_q(f.target_z_sa(z_s_next, a_next)) - logp_next.mul_scalar(alpha);
     let y = t.r.clone() + t.not_done.clone() * v_next.mul_scalar(gamma);
-    let (critic_loss, q_mean) = agent.critic_step(z_sa, y);
+    let (critic_loss, q_mean, td_abs) = agent.critic_step(z_sa, y, t.w.as_ref());
 
     // Actor: min E[α log π(a|s) − min_i Q_i(z_sa(s, a))], a = tanh(μ + σ ε); critics and OFENet
     // are frozen snapshots, so only the actor's weights get gradients.
@@ -59,5 +59,6 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
         aux_loss: None,
         alpha: Some(alpha),
         q_mean,
+        td_abs,
     }
 }

@@ -23,7 +23,7 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
     let a_next = (actor_target.mean_action(z_s_next.clone()) + noise).clamp(-1.0, 1.0);
     let q_next = agent.critic_target.min_q(f.target_z_sa(z_s_next, a_next));
     let y = t.r.clone() + t.not_done.clone() * q_next.mul_scalar(gamma);
-    let (critic_loss, q_mean) = agent.critic_step(z_sa, y);
+    let (critic_loss, q_mean, td_abs) = agent.critic_step(z_sa, y, t.w.as_ref());
 
     // Delayed actor: max_φ Q1(s, μ_φ(s)), then targets.
     let mut actor_loss = None;
@@ -46,5 +46,6 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
         aux_loss: None,
         alpha: None,
         q_mean,
+        td_abs,
     }
 }

@@ -42,7 +42,7 @@ fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
         let (mut agent, batch) = agent_and_batch(algo);
         let ofenet = params(agent.features.ofenet().unwrap());
         let (actor, critic) = (params(&agent.actor), params(&agent.critic));
-        let t = agent.tensors(&batch);
+        let t = agent.tensors(&batch, None);
         let view = agent.features.view();
         let stats = match algo {
             Algo::Sac => sac::update(&mut agent, &t, &view),
@@ -83,4 +83,28 @@ fn targets_trail_the_online_critics() {
     assert_ne!(online, target, "targets must lag");
     let gap: f32 = online.iter().zip(&target).map(|(a, b)| (a - b).abs()).sum();
     assert!(gap.is_finite() && gap > 0.0);
+}
+
+#[test]
+fn importance_weights_scale_the_critic_loss_and_td_errors_come_back() {
+    let (mut plain, batch) = agent_and_batch(Algo::Sac);
+    let (mut ones, _) = agent_and_batch(Algo::Sac);
+    let (mut zeros, _) = agent_and_batch(Algo::Sac);
+    let critic = params(&zeros.critic);
+    let a = plain.update(&batch);
+    let b = ones.update_weighted(&batch, Some(&vec![1.0; batch.n]));
+    assert_eq!(
+        params(&plain.critic),
+        params(&ones.critic),
+        "w = 1 is the plain loss"
+    );
+    assert_eq!(a.td_abs, b.td_abs);
+    assert_eq!(b.td_abs.len(), batch.n);
+    assert!(b.td_abs.iter().all(|d| d.is_finite() && *d >= 0.0));
+    zeros.update_weighted(&batch, Some(&vec![0.0; batch.n]));
+    assert_eq!(
+        params(&zeros.critic),
+        critic,
+        "w = 0 gives the critics no gradient"
+    );
 }

@@ -40,6 +40,12 @@ pub enum TrainError {
     },
     #[error("{0} has no checkpoint to resume from")]
     NoCheckpoint(String),
+    #[error(transparent)]
+    Transport(#[from] apex_transport::TransportError),
+    #[error(transparent)]
+    Wire(#[from] apex_proto::wire::WireError),
+    #[error("weights: {0}")]
+    Weights(String),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -50,7 +56,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
 }
 
 /// What a finished run reports.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct TrainSummary {
     pub run_dir: PathBuf,
     pub env_steps: u64,

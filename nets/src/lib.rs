@@ -24,7 +24,7 @@ pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
 pub use critic::TwinCritic;
 pub use device::{DeviceChoice, DeviceError, device};
 pub use ofenet::{Ofenet, OfenetConfig};
-pub use policy::Policy;
+pub use policy::{Policy, PolicyError, PolicySpec};
 pub use polyak::{polyak, stable_ids};
 pub use tensor::{from_rows, to_vec};
 pub use torso::{Arch, Torso, TorsoConfig};

@@ -38,7 +38,7 @@ impl Default for OfenetConfig {
 }
 
 impl OfenetConfig {
-    fn branch(&self) -> TorsoConfig {
+    pub(crate) fn branch(&self) -> TorsoConfig {
         TorsoConfig {
             arch: Arch::Densenet,
             units: self.total_units / self.layers.max(1),

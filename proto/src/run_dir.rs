@@ -67,6 +67,18 @@ impl RunDir {
         }
     }
 
+    /// A top-level string key (e.g. `env_id`), or `default` where absent.
+    pub fn string(&self, key: &str, default: &str) -> Result<String, RunDirError> {
+        match self.config.get(key) {
+            None => Ok(default.to_string()),
+            Some(toml::Value::String(s)) => Ok(s.clone()),
+            Some(v) => Err(RunDirError::Invalid {
+                path: self.path.join("config.toml").display().to_string(),
+                reason: format!("{key} = {v} is not a string"),
+            }),
+        }
+    }
+
     /// A top-level integer key (e.g. `seed`), or `default` where absent.
     pub fn integer(&self, key: &str, default: u64) -> Result<u64, RunDirError> {
         match self.config.get(key) {

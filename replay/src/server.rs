@@ -45,6 +45,23 @@ pub enum ServerError {
     Replay(#[from] ReplayError),
 }
 
+/// What the server has done, written to `<run-dir>/replay-stats.json` when it stops.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ServerStats {
+    pub batches_received: u64,
+    pub transitions_received: u64,
+    /// Messages refused on any service (the metrics break them down by reason).
+    pub rejected: u64,
+    /// Transitions evicted at capacity.
+    pub evicted: u64,
+    /// Transitions held now.
+    pub size: u64,
+    pub sampled_batches: u64,
+    pub priority_updates: u64,
+    pub stale_priorities: u64,
+    pub actor_hellos: u64,
+}
+
 /// Longest sleep between two looks at the queues when nobody notifies.
 const IDLE_WAIT: Duration = Duration::from_millis(20);
 
@@ -110,6 +127,7 @@ struct State {
     /// The learner's newest grad step, from its priority updates.
     learner_step: u64,
     lags: HashMap<u32, Gauge>,
+    rejected: u64,
     m: ServerMetrics,
 }
 
@@ -154,6 +172,7 @@ impl Server {
             buf: Vec::new(),
             learner_step: 0,
             lags: HashMap::new(),
+            rejected: 0,
             m: ServerMetrics::new(metrics),
         };
         Ok(Self { io, state })
@@ -165,6 +184,21 @@ impl Server {
 
     pub fn is_empty(&self) -> bool {
         self.state.replay.is_empty()
+    }
+
+    pub fn stats(&self) -> ServerStats {
+        let (st, m) = (&self.state, &self.state.m);
+        ServerStats {
+            batches_received: m.batches.get(),
+            transitions_received: m.transitions.get(),
+            rejected: st.rejected,
+            evicted: m.evicted.get(),
+            size: st.replay.len() as u64,
+            sampled_batches: m.sampled.get(),
+            priority_updates: m.priority_updates.get(),
+            stale_priorities: m.stale_priorities.get(),
+            actor_hellos: m.actors.get(),
+        }
     }
 
     /// Serves until `stop` is set.
@@ -191,7 +225,8 @@ impl Server {
 }
 
 impl State {
-    fn reject(&self, service: Service, e: &WireError) {
+    fn reject(&mut self, service: Service, e: &WireError) {
+        self.rejected += 1;
         let c = self.m.rejected(service, e.reason());
         if c.get() == 0 {
             // The first of each kind is logged; the counter tells how many followed.
@@ -302,6 +337,7 @@ impl State {
         let (s, r) = (&self.sample, &mut self.reply);
         r.seq = seq;
         r.beta = s.beta;
+        r.inserted = self.replay.inserted();
         r.keys.clone_from(&s.keys);
         r.weights.clone_from(&s.weights);
         r.obs.clone_from(&s.batch.obs);

@@ -131,3 +131,30 @@ pub fn test_run_id(tag: &str) -> String {
         N.fetch_add(1, Ordering::Relaxed)
     )
 }
+
+/// Pids of the processes whose command line holds `args` as consecutive words.
+pub fn pids_with_args(args: &[&str]) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let Ok(raw) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+                return false;
+            };
+            let words: Vec<&[u8]> = raw.split(|&b| b == 0).collect();
+            words
+                .windows(args.len())
+                .any(|w| w.iter().zip(args).all(|(w, a)| *w == a.as_bytes()))
+        })
+        .collect()
+}
+
+/// The JSON file `name` of a run directory.
+pub fn read_json(run: &std::path::Path, name: &str) -> serde_json::Value {
+    let path = run.join(name);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}

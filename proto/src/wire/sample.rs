@@ -45,12 +45,13 @@ impl SampleRequest {
 }
 
 /// Replay → learner: one prioritized minibatch. Body: count u32, obs_dim u16, act_dim u16,
-/// beta f64, keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
+/// beta f64, inserted u64 (transitions the replay has taken so far: the run's env steps), keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
 /// next_obs f32 × n·d, done u8 × n (0 or 1; 1.0/0.0 once decoded). `seq` is the request's.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SampleReply {
     pub seq: u64,
     pub beta: f64,
+    pub inserted: u64,
     pub keys: Vec<u64>,
     pub weights: Vec<f32>,
     pub obs: Vec<f32>,
@@ -105,6 +106,7 @@ impl SampleReply {
         w.u16(obs_dim as u16);
         w.u16(act_dim as u16);
         w.f64(self.beta);
+        w.u64(self.inserted);
         w.u64s(&self.keys);
         w.f32s(&self.weights);
         w.f32s(&self.obs);
@@ -123,7 +125,8 @@ impl SampleReply {
         let d = dim(r.u16("obs_dim")?, expect.obs_dim, "obs_dim")?;
         let a = dim(r.u16("act_dim")?, expect.act_dim, "act_dim")?;
         let beta = r.f64("beta")?;
-        let need = super::HEADER_LEN + 16 + n * (8 + 4 * (2 * d + a + 2) + 1);
+        let inserted = r.u64("inserted")?;
+        let need = super::HEADER_LEN + 24 + n * (8 + 4 * (2 * d + a + 2) + 1);
         if bytes.len() != need {
             return Err(WireError::TrailingBytes {
                 expected: need,
@@ -134,6 +137,7 @@ impl SampleReply {
         let reply = Self {
             seq: h.seq,
             beta,
+            inserted,
             keys,
             weights: r.finite_f32s(n, "weights")?,
             obs: r.finite_f32s(n * d, "obs")?,

@@ -52,9 +52,10 @@ fn every_message_round_trips() {
         safetensors: vec![1, 2, 3],
     };
     w.encode(RUN, &mut buf);
-    assert_eq!(WeightSnapshot::decode(&buf, RUN, 77).unwrap(), w);
+    assert_eq!(WeightSnapshot::decode(&buf, RUN, Some(77)).unwrap(), w);
+    assert_eq!(WeightSnapshot::decode(&buf, RUN, None).unwrap(), w);
     assert_eq!(
-        WeightSnapshot::decode(&buf, RUN, 78).unwrap_err(),
+        WeightSnapshot::decode(&buf, RUN, Some(78)).unwrap_err(),
         WireError::OtherNetworks {
             expected: 78,
             got: 77
@@ -77,6 +78,7 @@ fn every_message_round_trips() {
     let s = SampleReply {
         seq: 4,
         beta: 0.4,
+        inserted: 1234,
         keys: vec![10, 11],
         weights: vec![1.0, 0.5],
         obs: vec![0.0; 6],
@@ -224,7 +226,7 @@ fn truncations_flips_and_noise_never_panic() {
             let _ = TransitionBatch::decode(&m, &EXPECT);
             let _ = SampleReply::decode(&m, &EXPECT);
             let _ = PriorityUpdate::decode(&m, RUN);
-            let _ = WeightSnapshot::decode(&m, RUN, 0);
+            let _ = WeightSnapshot::decode(&m, RUN, None);
             let _ = SampleRequest::decode(&m, RUN);
             let _ = Hello::decode(&m, RUN);
             let _ = Heartbeat::decode(&m, RUN);

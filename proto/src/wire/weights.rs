@@ -25,13 +25,14 @@ impl WeightSnapshot {
         w.bytes(&self.safetensors);
     }
 
-    pub fn decode(bytes: &[u8], run: u64, config_hash: u64) -> Result<Self, WireError> {
+    /// Decodes a snapshot; with `config_hash`, one for other networks is refused.
+    pub fn decode(bytes: &[u8], run: u64, config_hash: Option<u64>) -> Result<Self, WireError> {
         let (_, mut r) = open(bytes, Kind::Weights, run)?;
         let version = r.u64("version")?;
         let hash = r.u64("config_hash")?;
-        if hash != config_hash {
+        if let Some(expected) = config_hash.filter(|&e| e != hash) {
             return Err(WireError::OtherNetworks {
-                expected: config_hash,
+                expected,
                 got: hash,
             });
         }
@@ -46,7 +47,7 @@ impl WeightSnapshot {
         r.finish()?;
         Ok(Self {
             version,
-            config_hash,
+            config_hash: hash,
             safetensors,
         })
     }

@@ -51,6 +51,10 @@ fn main() -> Result<()> {
         "replay serving"
     );
     server.run(&stop)?;
-    tracing::info!(held = server.len(), "replay stopped");
+    let stats = server.stats();
+    let path = args.run_dir.join("replay-stats.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&stats)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    tracing::info!(?stats, "replay stopped");
     Ok(())
 }

@@ -1,0 +1,279 @@
+//! `apex train` in the distributed (Ape-X) mode, on one host: starts the replay server, the
+//! learner and N actor processes (the sibling binaries `apex-replay`, `apex-learner`,
+//! `apex-actor`), supervises them and shuts them down.
+//!
+//! - A crashed actor is restarted (with a new seed) and picks up the newest weights.
+//! - Ctrl-C (SIGINT/SIGTERM) stops the learner first, which writes its final checkpoint, then
+//!   the actors and the replay; every process removes its shared-memory files on the way out.
+//! - Each process logs to `<run-dir>/logs/<role>.log` and serves Prometheus metrics on a free
+//!   port recorded in `<run-dir>/endpoints/<role>.metrics`.
+
+use anyhow::{Context, Result, bail};
+use apex_learner::{TrainConfig, TrainSummary};
+use apex_proto::RunId;
+use apex_telemetry::{fetch, process, scrape_value};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+/// How long a process gets to exit after SIGTERM before it is killed.
+const GRACE: Duration = Duration::from_secs(30);
+/// Most restarts of actors in one run before the launcher gives up.
+const MAX_RESTARTS: u64 = 100;
+
+struct Proc {
+    role: String,
+    child: Child,
+}
+
+fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the apex binary")?;
+    let path = exe.with_file_name(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    if !path.exists() {
+        bail!(
+            "{} is missing: the distributed mode needs apex-replay, apex-learner and apex-actor next to apex (cargo build --release --bins), or use --no-apex",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid; a stale pid only yields ESRCH.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+fn log_tail(run_dir: &Path, role: &str) -> String {
+    let text = std::fs::read_to_string(run_dir.join("logs").join(format!("{role}.log")))
+        .unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(15)..].join("\n")
+}
+
+struct Launcher {
+    run_dir: PathBuf,
+    run_id: RunId,
+    procs: Vec<Proc>,
+}
+
+impl Launcher {
+    fn spawn(&mut self, bin: &str, role: &str, extra: &[String]) -> Result<()> {
+        let logs = self.run_dir.join("logs");
+        std::fs::create_dir_all(&logs)?;
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(logs.join(format!("{role}.log")))?;
+        let child = Command::new(sibling(bin)?)
+            .arg("--run-dir")
+            .arg(&self.run_dir)
+            .args(["--run-id", self.run_id.as_str()])
+            .args(extra)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("starting {bin}"))?;
+        self.procs.push(Proc {
+            role: role.to_string(),
+            child,
+        });
+        Ok(())
+    }
+
+    fn find(&mut self, role: &str) -> Option<&mut Proc> {
+        self.procs.iter_mut().find(|p| p.role == role)
+    }
+
+    /// SIGTERM to `roles` (in order, each awaited up to the grace period), then SIGKILL.
+    fn stop(&mut self, roles: &[&str]) {
+        for role in roles {
+            for p in self.procs.iter_mut().filter(|p| p.role.starts_with(role)) {
+                signal(&p.child, libc::SIGTERM);
+            }
+            let deadline = Instant::now() + GRACE;
+            for p in self.procs.iter_mut().filter(|p| p.role.starts_with(role)) {
+                while Instant::now() < deadline {
+                    if let Ok(Some(_)) = p.child.try_wait() {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                if let Ok(None) = p.child.try_wait() {
+                    tracing::warn!(role = %p.role, "did not stop in time: killed");
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        for p in &mut self.procs {
+            if let Ok(None) = p.child.try_wait() {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+            }
+        }
+    }
+}
+
+fn exited(p: &mut Proc) -> Option<ExitStatus> {
+    p.child.try_wait().ok().flatten()
+}
+
+/// Runs `cfg` in the distributed mode in `run_dir` (created; must not hold a checkpoint).
+pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
+    std::fs::create_dir_all(run_dir)?;
+    if run_dir.join("checkpoint").exists() {
+        bail!(
+            "{} holds a checkpoint already; use another --run-dir",
+            run_dir.display()
+        );
+    }
+    let run_dir = run_dir.canonicalize()?;
+    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())?;
+    std::fs::write(
+        run_dir.join("spec.json"),
+        serde_json::to_string_pretty(&spec)?,
+    )?;
+    let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
+    // The directory name plus our pid: unique on this host, readable in iceoryx2's tools.
+    let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
+    let run_id = RunId::new(&format!("{base}-{}", std::process::id()))?;
+    let stop = process::stop_flag()?;
+    let mut l = Launcher {
+        run_dir: run_dir.clone(),
+        run_id,
+        procs: Vec::new(),
+    };
+
+    l.spawn("apex-replay", "replay", &[])?;
+    let started = Instant::now();
+    while process::endpoint(&run_dir, "replay").is_none() {
+        if let Some(status) = l.find("replay").and_then(exited) {
+            bail!(
+                "the replay server exited ({status}):\n{}",
+                log_tail(&run_dir, "replay")
+            );
+        }
+        if started.elapsed() > Duration::from_secs(30) {
+            bail!(
+                "the replay server did not come up:\n{}",
+                log_tail(&run_dir, "replay")
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    l.spawn("apex-learner", "learner", &[])?;
+    let actor_args = |i: usize, incarnation: u64| {
+        vec![
+            "--actor-id".to_string(),
+            i.to_string(),
+            "--incarnation".to_string(),
+            incarnation.to_string(),
+        ]
+    };
+    for i in 0..cfg.actors.count {
+        l.spawn("apex-actor", &format!("actor-{i}"), &actor_args(i, 0))?;
+    }
+    tracing::info!(
+        run_dir = %run_dir.display(),
+        run_id = l.run_id.as_str(),
+        actors = cfg.actors.count,
+        envs_per_actor = cfg.actors.envs_per_actor,
+        "distributed run started (logs in <run-dir>/logs)"
+    );
+
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        let bar = ProgressBar::new(cfg.total_steps as u64);
+        let style = ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps, ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar());
+        bar.set_style(style);
+        bar
+    };
+    let mut restarts = vec![0u64; cfg.actors.count];
+    let mut last_poll = Instant::now();
+    let outcome = loop {
+        if stop.load(Ordering::Relaxed) {
+            bar.suspend(|| tracing::info!("stopping: learner first, for its final checkpoint"));
+            break None;
+        }
+        if let Some(status) = l.find("learner").and_then(exited) {
+            break Some(status);
+        }
+        if let Some(status) = l.find("replay").and_then(exited) {
+            bail!(
+                "the replay server exited ({status}):\n{}",
+                log_tail(&run_dir, "replay")
+            );
+        }
+        for (i, count) in restarts.iter_mut().enumerate() {
+            let role = format!("actor-{i}");
+            let Some(status) = l.find(&role).and_then(exited) else {
+                continue;
+            };
+            *count += 1;
+            if *count > MAX_RESTARTS {
+                bail!(
+                    "{role} crashed {MAX_RESTARTS} times:\n{}",
+                    log_tail(&run_dir, &role)
+                );
+            }
+            bar.suspend(
+                || tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it"),
+            );
+            l.procs.retain(|p| p.role != role);
+            l.spawn("apex-actor", &role, &actor_args(i, *count))?;
+        }
+        if last_poll.elapsed() > Duration::from_secs(1) {
+            last_poll = Instant::now();
+            if let Some(page) =
+                process::endpoint(&run_dir, "learner").and_then(|a| fetch(a, "/metrics").ok())
+            {
+                let v = |s: &str| scrape_value(&page, s).filter(|x| x.is_finite());
+                if let Some(steps) = v("apex_learner_env_steps") {
+                    bar.set_position(steps as u64);
+                }
+                let grad = v("apex_learner_grad_steps_total").unwrap_or(0.0);
+                let ret = v("apex_learner_eval_return").map_or("-".into(), |r| format!("{r:.1}"));
+                bar.set_message(format!("{grad:.0} grad steps, return {ret}"));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    if outcome.is_none() {
+        l.stop(&["learner"]);
+    }
+    l.stop(&["actor", "replay"]);
+    bar.finish_and_clear();
+    let learner_status = outcome.or_else(|| l.find("learner").and_then(exited));
+    if let Some(status) = learner_status
+        && !status.success()
+    {
+        bail!(
+            "the learner exited ({status}):\n{}",
+            log_tail(&run_dir, "learner")
+        );
+    }
+    let path = run_dir.join("summary.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("the learner wrote no {}", path.display()))?;
+    let restarted: u64 = restarts.iter().sum();
+    if restarted > 0 {
+        tracing::info!(restarts = restarted, "actors were restarted during the run");
+    }
+    Ok(serde_json::from_str(&text)?)
+}

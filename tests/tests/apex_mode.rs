@@ -1,0 +1,100 @@
+//! The distributed mode end to end, with real processes: `apex train` starts a replay server,
+//! a learner and two actor processes over shared memory, and the run learns Pendulum-v1.
+
+use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_tests::{Child, apex, apex_bin, pids_with_args, read_json, text, wait_for};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const TARGET: f64 = -250.0;
+
+/// The run's outcome as the learner and the replay recorded it.
+fn check_run(run: &std::path::Path, hellos: u64) -> f64 {
+    let summary = read_json(run, "summary.json");
+    let best = summary["best_eval_return"]
+        .as_f64()
+        .expect("an evaluation ran");
+    assert!(best >= TARGET, "best eval return {best} < {TARGET}");
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    assert!(env_steps >= 15_000, "{summary}");
+    let stats = read_json(run, "replay-stats.json");
+    // Every transition an actor sent is in the replay (capacity 1M: nothing evicted), and
+    // nothing was refused, not even around a killed actor.
+    assert_eq!(stats["rejected"], 0, "{stats}");
+    assert_eq!(stats["evicted"], 0, "{stats}");
+    assert_eq!(stats["transitions_received"], stats["size"], "{stats}");
+    assert!(
+        stats["transitions_received"].as_u64().unwrap() >= env_steps,
+        "{stats}"
+    );
+    assert_eq!(stats["actor_hellos"], hellos, "{stats}");
+    best
+}
+
+#[test]
+fn replay_learner_and_two_actors_learn_pendulum() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let start = Instant::now();
+    let out = apex(
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--quiet",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        Duration::from_secs(900),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let best = check_run(&run, 2);
+    eprintln!(
+        "distributed Pendulum-v1 (2 actors): best {best:.1} in {:.0} s",
+        start.elapsed().as_secs_f64()
+    );
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_run_still_learns() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let mut launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
+            .env("RUST_LOG", "warn"),
+    );
+    // Mid-run: the learner is training on the actors' data.
+    let learner = wait_for("the learner's metrics", Duration::from_secs(60), || {
+        endpoint(&run, "learner")
+    });
+    wait_for("500 grad steps", Duration::from_secs(300), || {
+        let page = fetch(learner, "/metrics").ok()?;
+        (scrape_value(&page, "apex_learner_grad_steps_total")? >= 500.0).then_some(())
+    });
+    let actor0 = ["--actor-id", "0"];
+    let mine = |pids: Vec<u32>| -> Vec<u32> {
+        let run_args = ["--run-dir", run_s.as_str()];
+        let in_run = pids_with_args(&run_args);
+        pids.into_iter().filter(|p| in_run.contains(p)).collect()
+    };
+    let victim = mine(pids_with_args(&actor0));
+    assert_eq!(victim.len(), 1, "one actor 0: {victim:?}");
+    let killed = Command::new("kill")
+        .args(["-9", &victim[0].to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let replacement = wait_for("a restarted actor 0", Duration::from_secs(60), || {
+        let pids = mine(pids_with_args(&actor0));
+        pids.iter().any(|p| *p != victim[0]).then_some(pids)
+    });
+    assert!(!replacement.contains(&victim[0]));
+    let status = wait_for("the run to finish", Duration::from_secs(900), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{status:?}");
+    // Two actors plus the replacement said hello.
+    check_run(&run, 3);
+}
