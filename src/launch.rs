@@ -135,7 +135,7 @@ pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummar
     std::fs::create_dir_all(run_dir)?;
     if run_dir.join("checkpoint").exists() {
         bail!(
-            "{} holds a checkpoint already; use another --run-dir",
+            "{} holds a checkpoint already; use another --run-dir (a single-process run continues with --resume)",
             run_dir.display()
         );
     }

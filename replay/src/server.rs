@@ -236,7 +236,8 @@ impl State {
     }
 
     fn ingest(&mut self, bytes: &[u8]) {
-        let batch = match TransitionBatch::decode(bytes, &self.expect) {
+        // Read in place from shared memory: the only copy is into the replay's storage.
+        let batch = match TransitionBatch::view(bytes, &self.expect) {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
@@ -245,7 +246,7 @@ impl State {
             action: &batch.action,
             reward: &batch.reward,
             next_obs: &batch.next_obs,
-            terminated: &batch.terminated,
+            terminated: batch.terminated,
         };
         let before = self.replay.len() as u64;
         match self.replay.insert_batch(&rows, batch.priority.as_deref()) {

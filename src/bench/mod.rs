@@ -4,6 +4,7 @@
 
 mod nets;
 mod replay;
+mod transport;
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
@@ -16,6 +17,10 @@ pub enum What {
     Infer,
     /// Prioritized replay at capacity 1M: add, sample(256), update, sample+update cycles.
     Replay,
+    /// Actor processes → apex-replay over shared memory, batches of --rows transitions.
+    Ingest,
+    /// One --bytes weight snapshot to --actors subscriber processes.
+    Broadcast,
 }
 
 #[derive(Args, Debug)]
@@ -33,6 +38,23 @@ pub struct BenchArgs {
     /// Untimed calls first.
     #[arg(long, default_value_t = 5)]
     warmup: usize,
+    /// Actor processes (ingest: senders; broadcast: receivers).
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Transitions per batch (ingest).
+    #[arg(long, default_value_t = 1024)]
+    rows: usize,
+    /// Batches each actor sends (ingest).
+    #[arg(long, default_value_t = 2000)]
+    batches: usize,
+    /// Snapshot size (broadcast).
+    #[arg(long, default_value_t = 20_000_000)]
+    bytes: usize,
+    /// Internal: the other side of a transport bench.
+    #[arg(long, hide = true)]
+    role: Option<String>,
+    #[arg(long, hide = true)]
+    run_id: Option<String>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -40,5 +62,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         What::Update => nets::update(&args),
         What::Infer => nets::infer(&args),
         What::Replay => replay::run(&args),
+        What::Ingest => transport::ingest(&args),
+        What::Broadcast => transport::broadcast(&args),
     }
 }

@@ -55,14 +55,15 @@ pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
 
-/// A finished `apex train --steps N` run (default preset) in a fresh temporary directory; the
-/// run directory is `<tempdir>/run`.
+/// A finished single-process `apex train --no-apex --steps N` run (default preset) in a fresh
+/// temporary directory; the run directory is `<tempdir>/run`.
 pub fn short_run(steps: usize) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().expect("temporary directory");
     let run = dir.path().join("run");
     let steps = steps.to_string();
     let args = [
         "train",
+        "--no-apex",
         "--steps",
         &steps,
         "--run-dir",

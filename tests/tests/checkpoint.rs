@@ -21,6 +21,7 @@ fn checkpoint_restores_bit_identical_actions_and_resume_continues() {
     let run_s = run.to_str().unwrap();
     let train = [
         "train",
+        "--no-apex",
         "--steps",
         "1500",
         "--seed",

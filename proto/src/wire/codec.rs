@@ -1,6 +1,7 @@
 //! Little-endian field writer and a bounds-checked reader: the only place that touches bytes.
 
 use super::WireError;
+use std::borrow::Cow;
 
 pub(crate) struct Writer<'a> {
     pub(crate) buf: &'a mut Vec<u8>,
@@ -82,21 +83,26 @@ impl<'a> Reader<'a> {
         Ok(f64::from_le_bytes(self.array(field)?))
     }
 
-    /// `n` f32s that must all be finite.
+    /// `n` f32s that must all be finite: borrowed from the message where it is aligned for
+    /// f32 on a little-endian machine, else copied.
     pub(crate) fn finite_f32s(
         &mut self,
         n: usize,
         field: &'static str,
-    ) -> Result<Vec<f32>, WireError> {
+    ) -> Result<Cow<'a, [f32]>, WireError> {
         let len = n.checked_mul(4).ok_or(WireError::Insane {
             field,
             value: n as u64,
         })?;
         let raw = self.take(len, field)?;
-        let v: Vec<f32> = raw
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let v: Cow<'a, [f32]> = match bytemuck::try_cast_slice::<u8, f32>(raw) {
+            Ok(v) if cfg!(target_endian = "little") => Cow::Borrowed(v),
+            _ => Cow::Owned(
+                raw.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+        };
         match v.iter().position(|x| !x.is_finite()) {
             Some(index) => Err(WireError::NotFinite { field, index }),
             None => Ok(v),
@@ -116,7 +122,7 @@ impl<'a> Reader<'a> {
     }
 
     /// `n` flags that must each be 0 or 1.
-    pub(crate) fn flags(&mut self, n: usize, field: &'static str) -> Result<Vec<u8>, WireError> {
+    pub(crate) fn flags(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], WireError> {
         let raw = self.take(n, field)?;
         match raw.iter().position(|&b| b > 1) {
             Some(index) => Err(WireError::BadFlag {
@@ -124,7 +130,7 @@ impl<'a> Reader<'a> {
                 index,
                 value: raw[index],
             }),
-            None => Ok(raw.to_vec()),
+            None => Ok(raw),
         }
     }
 

@@ -28,7 +28,7 @@ mod weights;
 pub use control::{Heartbeat, Hello, Role};
 pub use priorities::PriorityUpdate;
 pub use sample::{SampleReply, SampleRequest};
-pub use transitions::TransitionBatch;
+pub use transitions::{TransitionBatch, TransitionView};
 pub use weights::WeightSnapshot;
 
 use codec::{Reader, Writer};

@@ -44,7 +44,7 @@ impl PriorityUpdate {
             });
         }
         let keys = r.u64s(n, "keys")?;
-        let priorities = r.finite_f32s(n, "priorities")?;
+        let priorities = r.finite_f32s(n, "priorities")?.into_owned();
         if let Some(index) = priorities.iter().position(|&p| p < 0.0) {
             return Err(WireError::Negative {
                 field: "priorities",

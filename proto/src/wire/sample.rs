@@ -139,12 +139,12 @@ impl SampleReply {
             beta,
             inserted,
             keys,
-            weights: r.finite_f32s(n, "weights")?,
-            obs: r.finite_f32s(n * d, "obs")?,
-            action: r.finite_f32s(n * a, "action")?,
-            reward: r.finite_f32s(n, "reward")?,
-            next_obs: r.finite_f32s(n * d, "next_obs")?,
-            done: r.flags(n, "done")?.into_iter().map(f32::from).collect(),
+            weights: r.finite_f32s(n, "weights")?.into_owned(),
+            obs: r.finite_f32s(n * d, "obs")?.into_owned(),
+            action: r.finite_f32s(n * a, "action")?.into_owned(),
+            reward: r.finite_f32s(n, "reward")?.into_owned(),
+            next_obs: r.finite_f32s(n * d, "next_obs")?.into_owned(),
+            done: r.flags(n, "done")?.iter().map(|&x| f32::from(x)).collect(),
         };
         r.finish()?;
         Ok(reply)

@@ -241,3 +241,20 @@ fn run_hash_is_stable() {
     assert_eq!(run_hash("a"), 0xaf63_dc4c_8601_ec8c);
     assert_ne!(run_hash("run-1"), run_hash("run-2"));
 }
+
+#[test]
+fn a_view_borrows_aligned_columns_and_copies_unaligned_ones() {
+    use std::borrow::Cow;
+    let b = batch(5, true);
+    // Vec<u8>'s allocation is aligned (like a shared-memory sample): obs starts at byte 44.
+    let bytes = encoded(&b);
+    let view = TransitionBatch::view(&bytes, &EXPECT).unwrap();
+    assert!(matches!(view.obs, Cow::Borrowed(_)));
+    assert_eq!(view.clone().into_owned(), b);
+    // One byte off: every f32 column is misaligned and read by copying, to the same values.
+    let mut shifted = vec![0u8; bytes.len() + 1];
+    shifted[1..].copy_from_slice(&bytes);
+    let view = TransitionBatch::view(&shifted[1..], &EXPECT).unwrap();
+    assert!(matches!(view.obs, Cow::Owned(_)));
+    assert_eq!(view.into_owned(), b);
+}

@@ -1,4 +1,5 @@
 use super::{Expect, Header, Kind, WireError, count, dim, open, start};
+use std::borrow::Cow;
 
 /// A batch of transitions from one actor, columnar. Body after the header:
 ///
@@ -82,7 +83,15 @@ impl TransitionBatch {
         Ok(())
     }
 
+    /// Decodes a batch into owned columns.
     pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Self, WireError> {
+        Self::view(bytes, expect).map(TransitionView::into_owned)
+    }
+
+    /// Validates a batch and reads it in place: columns borrow `bytes` where they are aligned
+    /// for f32 (as messages in shared memory are), and are copied only where not. Validation is
+    /// the same as [`TransitionBatch::decode`]'s.
+    pub fn view<'a>(bytes: &'a [u8], expect: &Expect) -> Result<TransitionView<'a>, WireError> {
         let (h, mut r) = open(bytes, Kind::Transitions, expect.run)?;
         let n = count(r.u32("count")?, "count")?;
         let d = dim(r.u16("obs_dim")?, expect.obs_dim, "obs_dim")?;
@@ -122,7 +131,7 @@ impl TransitionBatch {
         let terminated = r.flags(n, "terminated")?;
         let truncated = r.flags(n, "truncated")?;
         r.finish()?;
-        Ok(Self {
+        Ok(TransitionView {
             actor: h.sender,
             seq: h.seq,
             obs,
@@ -133,5 +142,43 @@ impl TransitionBatch {
             truncated,
             priority,
         })
+    }
+}
+
+/// A validated [`TransitionBatch`] read in place; see [`TransitionBatch::view`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransitionView<'a> {
+    pub actor: u32,
+    pub seq: u64,
+    pub obs: Cow<'a, [f32]>,
+    pub action: Cow<'a, [f32]>,
+    pub reward: Cow<'a, [f32]>,
+    pub next_obs: Cow<'a, [f32]>,
+    pub terminated: &'a [u8],
+    pub truncated: &'a [u8],
+    pub priority: Option<Cow<'a, [f32]>>,
+}
+
+impl TransitionView<'_> {
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+
+    pub fn into_owned(self) -> TransitionBatch {
+        TransitionBatch {
+            actor: self.actor,
+            seq: self.seq,
+            obs: self.obs.into_owned(),
+            action: self.action.into_owned(),
+            reward: self.reward.into_owned(),
+            next_obs: self.next_obs.into_owned(),
+            terminated: self.terminated.to_vec(),
+            truncated: self.truncated.to_vec(),
+            priority: self.priority.map(Cow::into_owned),
+        }
     }
 }

@@ -1,0 +1,285 @@
+//! Transport timings against the peers of `transport_replay_peers.py`:
+//!
+//! - `ingest`: K actor processes send batches of `--rows` transitions (the peers' layout:
+//!   obs 17, act 6) to a real `apex-replay` process, which decodes, validates and inserts them
+//!   into its 1M prioritized replay; the rate is what the replay took per second, read from
+//!   its metrics. Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
+//! - `broadcast`: a `--bytes` weight snapshot to K subscriber processes; the time from send
+//!   until the last of them holds its own decoded copy. Peer: `qblob 20000000 20` (one
+//!   receiver).
+//!
+//! Both re-run this binary for the other side (`--role producer|subscriber`).
+
+use super::BenchArgs;
+use anyhow::{Context, Result, bail};
+use apex_proto::wire::{TransitionBatch, WeightSnapshot};
+use apex_proto::{BoxSpace, RunId, RunSpec, Service};
+use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_transport::{Link, TransportConfig};
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+const OBS: usize = 17;
+const ACT: usize = 6;
+
+fn now_ns() -> u128 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos())
+}
+
+fn run_id(tag: &str) -> Result<RunId> {
+    Ok(RunId::new(&format!("bench-{tag}-{}", std::process::id()))?)
+}
+
+/// Kills the children when the bench ends, however it ends.
+struct Kids(Vec<Child>);
+
+impl Drop for Kids {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            // SAFETY: SIGTERM to our own child; a stale pid only yields ESRCH.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+            }
+        }
+        for c in &mut self.0 {
+            let _ = c.wait();
+        }
+    }
+}
+
+fn me() -> Result<std::path::PathBuf> {
+    std::env::current_exe().context("locating the apex binary")
+}
+
+pub fn ingest(args: &BenchArgs) -> Result<()> {
+    if let (Some("producer"), Some(id)) = (args.role.as_deref(), &args.run_id) {
+        return produce(&RunId::new(id)?, args.rows, args.batches);
+    }
+    let dir = tempfile::tempdir()?;
+    let spec = RunSpec {
+        env_id: "bench".into(),
+        observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
+        action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
+        max_episode_steps: 1000,
+    };
+    std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
+    // Nothing samples: this is the actors → replay path alone.
+    std::fs::write(
+        dir.path().join("config.toml"),
+        "[prioritized]\ncapacity = 1000000\n[rate_limiter]\nmin_size = 1000000000000\n",
+    )?;
+    let replay_bin = me()?.with_file_name("apex-replay");
+    for rep in 0..args.reps {
+        let run = run_id(&format!("ingest{rep}"))?;
+        let mut kids = Kids(Vec::new());
+        kids.0.push(
+            Command::new(&replay_bin)
+                .arg("--run-dir")
+                .arg(dir.path())
+                .args(["--run-id", run.as_str()])
+                .env("RUST_LOG", "warn")
+                .spawn()
+                .with_context(|| format!("starting {}", replay_bin.display()))?,
+        );
+        let start = Instant::now();
+        let addr = loop {
+            if let Some(a) = endpoint(dir.path(), "replay") {
+                break a;
+            }
+            if start.elapsed() > Duration::from_secs(30) {
+                bail!("apex-replay did not start");
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        let received = || -> f64 {
+            fetch(addr, "/metrics")
+                .ok()
+                .and_then(|p| scrape_value(&p, "apex_replay_transitions_received_total"))
+                .unwrap_or(0.0)
+        };
+        for _ in 0..args.actors {
+            kids.0.push(
+                Command::new(me()?)
+                    .args([
+                        "bench",
+                        "ingest",
+                        "--role",
+                        "producer",
+                        "--run-id",
+                        run.as_str(),
+                    ])
+                    .args([
+                        "--rows",
+                        &args.rows.to_string(),
+                        "--batches",
+                        &args.batches.to_string(),
+                    ])
+                    .spawn()?,
+            );
+        }
+        let total = (args.actors * args.rows * args.batches) as f64;
+        // Timed from the first transition in to the last, so start-up does not count.
+        let (mut t0, mut first) = (None, 0.0);
+        let deadline = Instant::now() + Duration::from_secs(600);
+        loop {
+            let n = received();
+            if t0.is_none() && n > 0.0 {
+                t0 = Some(Instant::now());
+                first = n;
+            }
+            if n >= total {
+                break;
+            }
+            if Instant::now() > deadline {
+                bail!("the replay took only {n} of {total} transitions");
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let secs = t0.map_or(f64::NAN, |t| t.elapsed().as_secs_f64());
+        let rate = (total - first) / secs;
+        println!(
+            "RESULT apex ingest {} {:.3} actors={} Mtransitions/s",
+            args.rows,
+            rate / 1e6,
+            args.actors
+        );
+        let _ = std::fs::remove_dir_all(dir.path().join("endpoints"));
+    }
+    Ok(())
+}
+
+fn produce(run: &RunId, rows: usize, batches: usize) -> Result<()> {
+    let link = Link::new(run, &TransportConfig::default(), "bench-producer")?;
+    let tx = link.sender(Service::Transitions)?;
+    tx.wait_for_receivers(1, Duration::from_secs(30))?;
+    let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
+    let batch = TransitionBatch {
+        actor: std::process::id(),
+        seq: 0,
+        obs: i.iter().flat_map(|&x| [x; OBS]).collect(),
+        action: vec![0.5; rows * ACT],
+        reward: i.clone(),
+        next_obs: i.iter().flat_map(|&x| [x + 1.0; OBS]).collect(),
+        terminated: (0..rows).map(|k| (k % 1000 == 0) as u8).collect(),
+        truncated: vec![0; rows],
+        priority: None,
+    };
+    let mut buf = Vec::new();
+    batch.encode(run.hash(), OBS, ACT, &mut buf)?;
+    for _ in 0..batches {
+        tx.send(&buf)?;
+    }
+    Ok(())
+}
+
+pub fn broadcast(args: &BenchArgs) -> Result<()> {
+    if let (Some("subscriber"), Some(id)) = (args.role.as_deref(), &args.run_id) {
+        return subscribe(&RunId::new(id)?, args.reps * args.steps);
+    }
+    let run = run_id("broadcast")?;
+    let link = Link::new(&run, &TransportConfig::default(), "bench-learner")?;
+    let tx = link.sender(Service::Weights)?;
+    let mut kids = Kids(Vec::new());
+    let (got_tx, got) = std::sync::mpsc::channel::<(u64, u128)>();
+    for _ in 0..args.actors {
+        let mut child = Command::new(me()?)
+            .args([
+                "bench",
+                "broadcast",
+                "--role",
+                "subscriber",
+                "--run-id",
+                run.as_str(),
+            ])
+            .args([
+                "--reps",
+                &args.reps.to_string(),
+                "--steps",
+                &args.steps.to_string(),
+            ])
+            .stdout(Stdio::piped())
+            .spawn()?;
+        let out = child.stdout.take().context("subscriber stdout")?;
+        let got_tx = got_tx.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                let p: Vec<&str> = line.split_whitespace().collect();
+                if let ["GOT", v, t] = p[..]
+                    && let (Ok(v), Ok(t)) = (v.parse(), t.parse())
+                {
+                    let _ = got_tx.send((v, t));
+                } else if p.first() == Some(&"READY") {
+                    let _ = got_tx.send((0, 0));
+                }
+            }
+        });
+        kids.0.push(child);
+    }
+    // Every subscriber connected (and said so) before the first snapshot.
+    for _ in 0..args.actors {
+        got.recv_timeout(Duration::from_secs(30))
+            .context("a subscriber did not come up")?;
+    }
+    tx.wait_for_receivers(args.actors, Duration::from_secs(30))?;
+    let payload: Vec<u8> = (0..args.bytes).map(|i| (i % 251) as u8).collect();
+    let mut buf = Vec::new();
+    let mut version = 0;
+    for _ in 0..args.reps {
+        let mut times = Vec::new();
+        for _ in 0..args.steps {
+            version += 1;
+            WeightSnapshot {
+                version,
+                config_hash: 0,
+                safetensors: payload.clone(),
+            }
+            .encode(run.hash(), &mut buf);
+            let t0 = now_ns();
+            tx.send(&buf)?;
+            let mut last = t0;
+            for _ in 0..args.actors {
+                let (v, t) = got.recv_timeout(Duration::from_secs(30))?;
+                if v != version {
+                    bail!("subscriber reported version {v}, expected {version}");
+                }
+                last = last.max(t);
+            }
+            times.push((last - t0) as f64 / 1e6);
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "RESULT apex broadcast {} {:.3} actors={} ms (median of {})",
+            args.bytes,
+            times[times.len() / 2],
+            args.actors,
+            times.len()
+        );
+    }
+    Ok(())
+}
+
+fn subscribe(run: &RunId, versions: usize) -> Result<()> {
+    let link = Link::new(run, &TransportConfig::default(), "bench-actor")?;
+    let rx = link.receiver(Service::Weights)?;
+    rx.drain(|_| {})?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "READY")?;
+    out.flush()?;
+    let mut held = 0;
+    while held < versions as u64 {
+        let mut newest = None;
+        rx.drain(|b| newest = Some(WeightSnapshot::decode(b, run.hash(), None)))?;
+        if let Some(w) = newest {
+            let w = w?;
+            held = w.version;
+            writeln!(out, "GOT {} {}", w.version, now_ns())?;
+            out.flush()?;
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+    Ok(())
+}
