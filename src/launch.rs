@@ -68,7 +68,18 @@ impl Launcher {
             .create(true)
             .append(true)
             .open(logs.join(format!("{role}.log")))?;
-        let child = Command::new(sibling(bin)?)
+        let mut cmd = Command::new(sibling(bin)?);
+        // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
+        // the launcher dies, so a killed launcher never leaves a run behind.
+        #[cfg(target_os = "linux")]
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd
             .arg("--run-dir")
             .arg(&self.run_dir)
             .args(["--run-id", self.run_id.as_str()])

@@ -260,6 +260,10 @@ impl ApexLearner {
         })
     }
 
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
     /// Trains until the replay has taken `total_steps` transitions or `stop` is set; then
     /// evaluates, checkpoints and writes `summary.json`.
     pub fn run(&mut self, stop: &AtomicBool) -> Result<TrainSummary, TrainError> {

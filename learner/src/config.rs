@@ -6,6 +6,7 @@
 use apex_actor::{ActorsConfig, Exploration};
 use apex_nets::{DeviceChoice, OfenetConfig, TorsoConfig};
 use apex_replay::{PrioritizedConfig, RateLimiter, RateLimiterConfig};
+use apex_telemetry::process::MetricsConfig;
 use apex_transport::TransportConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -135,6 +136,8 @@ pub struct TrainConfig {
     pub rate_limiter: RateLimiterConfig,
     /// Distributed mode: limits of the shared-memory services.
     pub transport: TransportConfig,
+    /// Distributed mode: the ports of each process's Prometheus `/metrics`.
+    pub metrics: MetricsConfig,
 }
 
 impl Default for TrainConfig {
@@ -170,6 +173,7 @@ impl Default for TrainConfig {
             prioritized: PrioritizedConfig::default(),
             rate_limiter: RateLimiterConfig::default(),
             transport: TransportConfig::default(),
+            metrics: MetricsConfig::default(),
         }
     }
 }

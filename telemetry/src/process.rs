@@ -1,12 +1,80 @@
 //! What every apex binary does on start: logging, a stop flag raised by SIGINT/SIGTERM, and
-//! its metrics server, whose address it writes to `<run-dir>/endpoints/<role>.metrics` so the
-//! launcher, tests and Prometheus file discovery can find a port picked at random.
+//! its metrics server, whose address it writes to `<run-dir>/endpoints/<role>.metrics` (the
+//! bare `host:port`, for the launcher and tests) and `<role>.json` (a Prometheus `file_sd`
+//! target group), so a port picked at random can still be found and scraped.
 
 use crate::Metrics;
+use apex_proto::RunId;
+use apex_proto::services::BadRunId;
+use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
+
+/// The flags every process of a run takes.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Run directory holding config.toml and spec.json.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Run id: every process of the run must use the same (default: the run directory's name).
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// Port of /metrics on 127.0.0.1 (default: from [metrics] of the config; 0 = a free one,
+    /// written to DIR/endpoints/).
+    #[arg(long)]
+    pub metrics_port: Option<u16>,
+}
+
+impl RunArgs {
+    pub fn run_id(&self) -> Result<RunId, BadRunId> {
+        match &self.run_id {
+            Some(id) => RunId::new(id),
+            None => Ok(RunId::of_dir(&self.run_dir)),
+        }
+    }
+
+    /// Starts serving `metrics` for `role`, on `--metrics-port` or the config's port.
+    pub fn serve(
+        &self,
+        metrics: &Metrics,
+        cfg: &MetricsConfig,
+        role: &str,
+    ) -> std::io::Result<std::net::SocketAddr> {
+        let port = self.metrics_port.unwrap_or_else(|| cfg.port(role));
+        serve_metrics(metrics, &self.run_dir, role, port)
+    }
+}
+
+/// Where the processes of a run serve `/metrics` (`[metrics]` of the run config).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// The replay serves on this port of 127.0.0.1, the learner on the next, actor `i` on
+    /// `base_port + 2 + i`. 0 = every process picks a free port (recorded in
+    /// `<run-dir>/endpoints/<role>.metrics` and logged).
+    pub base_port: u16,
+}
+
+impl MetricsConfig {
+    /// The port of `role` (`replay`, `learner`, `actor-<i>`); 0 = a free one.
+    pub fn port(&self, role: &str) -> u16 {
+        if self.base_port == 0 {
+            return 0;
+        }
+        let offset = match role {
+            "replay" => 0,
+            "learner" => 1,
+            other => other
+                .strip_prefix("actor-")
+                .and_then(|i| i.parse::<u16>().ok())
+                .map_or(0, |i| 2 + i),
+        };
+        self.base_port.saturating_add(offset)
+    }
+}
 
 /// Logs to stderr; `RUST_LOG` filters (default `info`).
 pub fn init_logging() {
@@ -38,9 +106,23 @@ pub fn serve_metrics(
     let addr = metrics.serve(SocketAddr::from(([127, 0, 0, 1], port)))?;
     let dir = run_dir.join("endpoints");
     std::fs::create_dir_all(&dir)?;
-    let tmp = dir.join(format!(".{role}.metrics.tmp"));
-    std::fs::write(&tmp, format!("{addr}\n"))?;
-    std::fs::rename(&tmp, dir.join(format!("{role}.metrics")))?;
+    let run = run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let sd = format!(
+        "[{{\"targets\": [\"{addr}\"], \"labels\": {{\"job\": \"apex\", \"role\": \"{role}\", \"run\": \"{}\"}}}}]\n",
+        run.replace('"', "")
+    );
+    // Written whole, then renamed: a reader never sees half an address.
+    for (name, text) in [
+        (format!("{role}.json"), sd),
+        (format!("{role}.metrics"), format!("{addr}\n")),
+    ] {
+        let tmp = dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, text)?;
+        std::fs::rename(&tmp, dir.join(name))?;
+    }
     tracing::info!(role, "metrics on http://{addr}/metrics");
     Ok(addr)
 }
@@ -50,4 +132,31 @@ pub fn endpoint(run_dir: &Path, role: &str) -> Option<SocketAddr> {
     let text =
         std::fs::read_to_string(run_dir.join("endpoints").join(format!("{role}.metrics"))).ok()?;
     text.trim().parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoints_are_recorded_for_the_launcher_and_for_prometheus() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = Metrics::new();
+        let addr = serve_metrics(&m, dir.path(), "actor-3", 0).unwrap();
+        assert_eq!(endpoint(dir.path(), "actor-3"), Some(addr));
+        let sd = std::fs::read_to_string(dir.path().join("endpoints/actor-3.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&sd).unwrap();
+        assert_eq!(v[0]["targets"][0], addr.to_string());
+        assert_eq!(v[0]["labels"]["role"], "actor-3");
+        let ports = MetricsConfig { base_port: 9100 };
+        assert_eq!(
+            (
+                ports.port("replay"),
+                ports.port("learner"),
+                ports.port("actor-3")
+            ),
+            (9100, 9101, 9105)
+        );
+        assert_eq!(MetricsConfig::default().port("learner"), 0);
+    }
 }

@@ -31,6 +31,24 @@ fn check_run(run: &std::path::Path, hellos: u64) -> f64 {
     best
 }
 
+/// Starts `apex train --actors 2` in `run` and returns once its learner has done `grad_steps`.
+fn start_run(run: &std::path::Path, grad_steps: f64) -> Child {
+    let launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "2", "--quiet", "--run-dir"])
+            .arg(run)
+            .env("RUST_LOG", "warn"),
+    );
+    let learner = wait_for("the learner's metrics", Duration::from_secs(60), || {
+        endpoint(run, "learner")
+    });
+    wait_for("the learner to train", Duration::from_secs(300), || {
+        let page = fetch(learner, "/metrics").ok()?;
+        (scrape_value(&page, "apex_learner_grad_steps_total")? >= grad_steps).then_some(())
+    });
+    launcher
+}
+
 #[test]
 fn replay_learner_and_two_actors_learn_pendulum() {
     let dir = tempfile::tempdir().unwrap();
@@ -60,19 +78,8 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();
-    let mut launcher = Child::spawn(
-        Command::new(apex_bin())
-            .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
-            .env("RUST_LOG", "warn"),
-    );
     // Mid-run: the learner is training on the actors' data.
-    let learner = wait_for("the learner's metrics", Duration::from_secs(60), || {
-        endpoint(&run, "learner")
-    });
-    wait_for("500 grad steps", Duration::from_secs(300), || {
-        let page = fetch(learner, "/metrics").ok()?;
-        (scrape_value(&page, "apex_learner_grad_steps_total")? >= 500.0).then_some(())
-    });
+    let mut launcher = start_run(&run, 500.0);
     let actor0 = ["--actor-id", "0"];
     let mine = |pids: Vec<u32>| -> Vec<u32> {
         let run_args = ["--run-dir", run_s.as_str()];
@@ -97,4 +104,36 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
     assert!(status.success(), "{status:?}");
     // Two actors plus the replacement said hello.
     check_run(&run, 3);
+}
+
+#[test]
+fn ctrl_c_stops_every_process_with_a_final_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let mut launcher = start_run(&run, 200.0);
+    let sent = Command::new("kill")
+        .args(["-INT", &launcher.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let status = wait_for("the run to stop", Duration::from_secs(120), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{status:?}");
+    assert!(run.join("checkpoint/model.safetensors").exists());
+    let summary = read_json(&run, "summary.json");
+    assert!(summary["grad_steps"].as_u64().unwrap() >= 200, "{summary}");
+    assert!(
+        run.join("replay-stats.json").exists(),
+        "the replay stopped cleanly"
+    );
+    let left = pids_with_args(&["--run-dir", run_s.as_str()]);
+    assert!(left.is_empty(), "processes left behind: {left:?}");
+    // The checkpoint is a usable one.
+    let out = apex(
+        &["eval", "--run-dir", &run_s, "--episodes", "2"],
+        Duration::from_secs(60),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
 }

@@ -77,6 +77,9 @@ impl Link {
     /// Joins the run as `name` (shown by iceoryx2's tools), first removing what processes of
     /// this host that died without cleaning up left behind.
     pub fn new(run: &RunId, cfg: &TransportConfig, name: &str) -> Result<Self, TransportError> {
+        // iceoryx2 logs to the console on its own; only its errors, unless IOX2_LOG_LEVEL says
+        // otherwise (its warning that no config file exists is expected here: we pass limits).
+        set_log_level_from_env_or(LogLevel::Error);
         let node_name = NodeName::new(name).map_err(|e| ipc("node name")(&e))?;
         let node = NodeBuilder::new()
             .name(&node_name)

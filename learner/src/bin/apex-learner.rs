@@ -4,37 +4,26 @@
 
 use anyhow::{Context, Result};
 use apex_learner::apex::ApexLearner;
-use apex_proto::RunId;
-use apex_telemetry::{Metrics, process};
+use apex_telemetry::Metrics;
+use apex_telemetry::process::{self, RunArgs};
 use clap::Parser;
-use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
 #[command(version, about = "The learner process of an apex run")]
 struct Args {
-    /// Run directory holding config.toml.
-    #[arg(long)]
-    run_dir: PathBuf,
-    /// Run id: every process of the run must use the same (default: the run directory's name).
-    #[arg(long)]
-    run_id: Option<String>,
-    /// Port of /metrics on 127.0.0.1 (0 = pick a free one, written to DIR/endpoints/).
-    #[arg(long, default_value_t = 0)]
-    metrics_port: u16,
+    #[command(flatten)]
+    run: RunArgs,
 }
 
 fn main() -> Result<()> {
     process::init_logging();
-    let args = Args::parse();
-    let run_id = match &args.run_id {
-        Some(id) => RunId::new(id)?,
-        None => RunId::of_dir(&args.run_dir),
-    };
+    let Args { run: args } = Args::parse();
+    let run_id = args.run_id()?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
-    process::serve_metrics(&metrics, &args.run_dir, "learner", args.metrics_port)?;
     let mut learner =
         ApexLearner::new(&args.run_dir, &run_id, &metrics).context("starting the learner")?;
+    args.serve(&metrics, &learner.config().metrics, "learner")?;
     let summary = learner.run(&stop)?;
     tracing::info!(
         env_steps = summary.env_steps,

@@ -229,6 +229,19 @@ fn start<'a>(buf: &'a mut Vec<u8>, header: &Header) -> Writer<'a> {
     w
 }
 
+/// A sender's columns must agree with the row count and dims, so it cannot emit what a
+/// receiver would refuse: `(field, expected length, actual length)`.
+fn check_columns(columns: &[(&'static str, usize, usize)]) -> Result<(), WireError> {
+    match columns.iter().find(|(_, expected, got)| expected != got) {
+        Some(&(field, expected, got)) => Err(WireError::Mismatch {
+            field,
+            expected,
+            got,
+        }),
+        None => Ok(()),
+    }
+}
+
 fn count(v: u32, field: &'static str) -> Result<usize, WireError> {
     let n = v as usize;
     if n == 0 || n > MAX_ROWS {

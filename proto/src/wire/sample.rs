@@ -1,4 +1,4 @@
-use super::{Expect, Header, Kind, WireError, count, dim, open, start};
+use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
 
 /// Learner → replay: "send me `batches` minibatches of `batch_size`". Body: batch_size u32,
 /// batches u32.
@@ -86,15 +86,7 @@ impl SampleReply {
             ("next_obs", n * obs_dim, self.next_obs.len()),
             ("done", n, self.done.len()),
         ];
-        for (field, expected, got) in checks {
-            if expected != got {
-                return Err(WireError::Mismatch {
-                    field,
-                    expected,
-                    got,
-                });
-            }
-        }
+        check_columns(&checks)?;
         let header = Header {
             kind: Kind::SampleReply,
             run,

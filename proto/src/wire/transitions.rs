@@ -1,4 +1,4 @@
-use super::{Expect, Header, Kind, WireError, count, dim, open, start};
+use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
 use std::borrow::Cow;
 
 /// A batch of transitions from one actor, columnar. Body after the header:
@@ -51,15 +51,7 @@ impl TransitionBatch {
             ("truncated", n, self.truncated.len()),
             ("priority", n, self.priority.as_ref().map_or(n, Vec::len)),
         ];
-        for (field, expected, got) in checks {
-            if expected != got {
-                return Err(WireError::Mismatch {
-                    field,
-                    expected,
-                    got,
-                });
-            }
-        }
+        check_columns(&checks)?;
         let header = Header {
             kind: Kind::Transitions,
             run,
