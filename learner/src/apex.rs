@@ -357,17 +357,19 @@ impl ApexLearner {
             self.replies
                 .take_one(|b| got = Some(SampleReply::decode(b, &self.expect)))?;
             match got {
-                Some(Ok(reply)) => {
+                Some(Ok(mut reply)) => {
                     self.outstanding -= 1;
                     self.env_steps = self.env_steps.max(reply.inserted);
                     self.m.env_steps.set(self.env_steps as f64);
-                    let b = &mut self.batch;
-                    b.n = reply.len();
-                    b.obs.clone_from(&reply.obs);
-                    b.action.clone_from(&reply.action);
-                    b.reward.clone_from(&reply.reward);
-                    b.next_obs.clone_from(&reply.next_obs);
-                    b.done.clone_from(&reply.done);
+                    let take = std::mem::take::<Vec<f32>>;
+                    self.batch = Batch {
+                        n: reply.len(),
+                        obs: take(&mut reply.obs),
+                        action: take(&mut reply.action),
+                        reward: take(&mut reply.reward),
+                        next_obs: take(&mut reply.next_obs),
+                        done: take(&mut reply.done),
+                    };
                     self.reply = Some(reply);
                     self.waited += start.elapsed();
                     self.m.wait_s.set(self.waited.as_secs_f64());

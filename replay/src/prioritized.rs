@@ -10,6 +10,7 @@
 use crate::storage::{Rows, Storage, Transition, check};
 use crate::tree::PriorityTree;
 use crate::{Batch, ReplayError};
+use apex_proto::wire::TransitionView;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -85,7 +86,7 @@ pub struct UpdateOutcome {
 
 pub struct PrioritizedReplay {
     cfg: PrioritizedConfig,
-    cols: Storage,
+    storage: Storage,
     tree: PriorityTree,
     /// Largest raw priority seen (1 before any): new transitions without one get it.
     max_priority: f64,
@@ -104,7 +105,7 @@ impl PrioritizedReplay {
     ) -> Result<Self, ReplayError> {
         cfg.validate()?;
         Ok(Self {
-            cols: Storage::new(cfg.capacity, obs_dim, act_dim)?,
+            storage: Storage::new(cfg.capacity, obs_dim, act_dim)?,
             tree: PriorityTree::new(cfg.capacity),
             max_priority: 1.0,
             inserted: 0,
@@ -120,11 +121,11 @@ impl PrioritizedReplay {
     }
 
     pub fn len(&self) -> usize {
-        self.cols.len
+        self.storage.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.cols.len == 0
+        self.storage.len == 0
     }
 
     /// Transitions inserted since creation (evicted ones included).
@@ -133,11 +134,11 @@ impl PrioritizedReplay {
     }
 
     pub fn obs_dim(&self) -> usize {
-        self.cols.obs_dim
+        self.storage.obs_dim
     }
 
     pub fn act_dim(&self) -> usize {
-        self.cols.act_dim
+        self.storage.act_dim
     }
 
     /// β after `sampled_batches` draws: linear from `beta` to 1.
@@ -187,37 +188,74 @@ impl PrioritizedReplay {
         rows: &Rows,
         priorities: Option<&[f32]>,
     ) -> Result<u64, ReplayError> {
-        let (n, d, a) = (rows.reward.len(), self.cols.obs_dim, self.cols.act_dim);
-        check("obs", rows.obs, n * d)?;
-        check("action", rows.action, n * a)?;
-        check("reward", rows.reward, n)?;
-        check("next_obs", rows.next_obs, n * d)?;
-        if rows.terminated.len() != n {
-            return Err(ReplayError::WrongLength {
-                field: "terminated",
-                expected: n,
-                got: rows.terminated.len(),
-            });
+        self.check_shape(rows, priorities)?;
+        for (field, col) in [
+            ("obs", rows.obs),
+            ("action", rows.action),
+            ("reward", rows.reward),
+            ("next_obs", rows.next_obs),
+        ] {
+            check(field, col, col.len())?;
         }
-        if let Some(p) = priorities {
-            if p.len() != n {
-                return Err(ReplayError::WrongLength {
-                    field: "priority",
-                    expected: n,
-                    got: p.len(),
-                });
-            }
-            for (i, &v) in p.iter().enumerate() {
-                Self::check_priority(i, v)?;
-            }
+        for (i, &v) in priorities.unwrap_or(&[]).iter().enumerate() {
+            Self::check_priority(i, v)?;
         }
+        Ok(self.store(rows, priorities))
+    }
+
+    /// Stores a transition batch as the wire decoder validated it (finite values, 0/1 flags,
+    /// non-negative priorities): only its shape is checked against this replay, so the
+    /// server's ingest path reads each value once.
+    pub fn insert_view(&mut self, b: &TransitionView) -> Result<u64, ReplayError> {
+        let rows = Rows {
+            obs: &b.obs,
+            action: &b.action,
+            reward: &b.reward,
+            next_obs: &b.next_obs,
+            terminated: b.terminated,
+        };
+        let priorities = b.priority.as_deref();
+        self.check_shape(&rows, priorities)?;
+        Ok(self.store(&rows, priorities))
+    }
+
+    fn check_shape(&self, rows: &Rows, priorities: Option<&[f32]>) -> Result<(), ReplayError> {
+        let (n, d, a) = (
+            rows.reward.len(),
+            self.storage.obs_dim,
+            self.storage.act_dim,
+        );
+        let shape = [
+            ("obs", n * d, rows.obs.len()),
+            ("action", n * a, rows.action.len()),
+            ("next_obs", n * d, rows.next_obs.len()),
+            ("terminated", n, rows.terminated.len()),
+            ("priority", n, priorities.map_or(n, <[f32]>::len)),
+        ];
+        match shape.into_iter().find(|(_, expected, got)| expected != got) {
+            Some((field, expected, got)) => Err(ReplayError::WrongLength {
+                field,
+                expected,
+                got,
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Stores rows of a checked shape and value; returns the key of the first.
+    fn store(&mut self, rows: &Rows, priorities: Option<&[f32]>) -> u64 {
+        let (n, d, a) = (
+            rows.reward.len(),
+            self.storage.obs_dim,
+            self.storage.act_dim,
+        );
         let first = self.inserted;
         // The ring wraps at most once per `capacity` rows: copy in chunks that do not wrap.
         let mut done = 0;
         while done < n {
-            let start = self.cols.head;
-            let m = (n - done).min(self.cols.capacity - start);
-            self.cols.push_rows(&rows.slice(done, done + m, d, a));
+            let start = self.storage.head;
+            let m = (n - done).min(self.storage.capacity - start);
+            self.storage.push_rows(&rows.slice(done, done + m, d, a));
             match priorities {
                 Some(p) => {
                     let scaled: Vec<f64> = p[done..done + m]
@@ -234,7 +272,7 @@ impl PrioritizedReplay {
             done += m;
         }
         self.inserted += n as u64;
-        Ok(first)
+        first
     }
 
     /// Draws `n` transitions proportionally to their priorities (stratified: one draw in each
@@ -245,7 +283,7 @@ impl PrioritizedReplay {
         rng: &mut impl Rng,
         out: &mut PrioritizedBatch,
     ) -> Result<(), ReplayError> {
-        let len = self.cols.len;
+        let len = self.storage.len;
         if len == 0 || n == 0 {
             return Err(ReplayError::TooFew { want: n, len });
         }
@@ -272,7 +310,8 @@ impl PrioritizedReplay {
             let newest = head - 1;
             newest - (newest + cap - s) % cap
         }));
-        self.cols.gather(self.slots.iter().copied(), &mut out.batch);
+        self.storage
+            .gather(self.slots.iter().copied(), &mut out.batch);
         out.beta = beta;
         self.sampled_batches += 1;
         Ok(())

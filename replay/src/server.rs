@@ -11,7 +11,7 @@
 
 use crate::{
     PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
-    ReplayError, Rows,
+    ReplayError,
 };
 use apex_proto::wire::{
     Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReply, SampleRequest,
@@ -241,15 +241,8 @@ impl State {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
-        let rows = Rows {
-            obs: &batch.obs,
-            action: &batch.action,
-            reward: &batch.reward,
-            next_obs: &batch.next_obs,
-            terminated: batch.terminated,
-        };
         let before = self.replay.len() as u64;
-        match self.replay.insert_batch(&rows, batch.priority.as_deref()) {
+        match self.replay.insert_view(&batch) {
             Ok(_) => {
                 let n = batch.len() as u64;
                 self.limiter.inserted(n);
@@ -257,8 +250,8 @@ impl State {
                 self.m.transitions.inc(n);
                 self.m.evicted.inc(before + n - self.replay.len() as u64);
             }
-            // Decoding validated it all already; this is a last line of defence.
-            Err(e) => tracing::warn!(error = %e, "batch refused by the replay"),
+            // The view's dims were checked against this run; a mismatch is a bug, not input.
+            Err(e) => tracing::error!(error = %e, "batch refused by the replay"),
         }
     }
 

@@ -15,7 +15,7 @@ const VERSION: &str = "1";
 
 impl ReplayBuffer {
     pub fn save(&self, path: &Path) -> Result<(), FileError> {
-        let s = &self.cols;
+        let s = &self.storage;
         let (n, d, a) = (s.len, s.obs_dim, s.act_dim);
         let meta = [
             ("capacity".to_string(), s.capacity.to_string()),
@@ -72,9 +72,9 @@ impl ReplayBuffer {
                 "inconsistent columns: {len} rows, capacity {capacity}, head {head}"
             )));
         }
-        let cols = Storage::from_columns(capacity, obs_dim, act_dim, &r, head)
+        let storage = Storage::from_columns(capacity, obs_dim, act_dim, &r, head)
             .map_err(|e| f.invalid(e.to_string()))?;
-        Ok(ReplayBuffer { cols })
+        Ok(ReplayBuffer { storage })
     }
 }
 
@@ -95,8 +95,8 @@ mod tests {
         }
         r.save(&path).unwrap();
         let mut back = ReplayBuffer::load(&path, 2, 1).unwrap();
-        assert_eq!((back.len(), back.capacity(), back.cols.head), (5, 5, 2));
-        assert_eq!(back.cols.columns(), r.cols.columns());
+        assert_eq!((back.len(), back.capacity(), back.storage.head), (5, 5, 2));
+        assert_eq!(back.storage.columns(), r.storage.columns());
         // The next push must evict the oldest (2.0), as the original would.
         back.push(&[9.0, 9.0], &[9.0], 9.0, &[9.0, 9.0], false)
             .unwrap();

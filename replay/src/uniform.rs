@@ -4,33 +4,33 @@ use rand::Rng;
 
 /// Fixed-capacity FIFO ring of transitions, sampled uniformly with replacement.
 pub struct ReplayBuffer {
-    pub(crate) cols: Storage,
+    pub(crate) storage: Storage,
 }
 
 impl ReplayBuffer {
     pub fn new(capacity: usize, obs_dim: usize, act_dim: usize) -> Result<Self, ReplayError> {
         Ok(Self {
-            cols: Storage::new(capacity, obs_dim, act_dim)?,
+            storage: Storage::new(capacity, obs_dim, act_dim)?,
         })
     }
 
     pub fn len(&self) -> usize {
-        self.cols.len
+        self.storage.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.cols.len == 0
+        self.storage.len == 0
     }
 
     /// The observations of the first `rows` stored transitions (storage order), row-major.
     pub fn first_observations(&self, rows: usize) -> Vec<f32> {
         let mut out = Batch::default();
-        self.cols.gather(0..rows.min(self.cols.len), &mut out);
+        self.storage.gather(0..rows.min(self.storage.len), &mut out);
         out.obs
     }
 
     pub fn capacity(&self) -> usize {
-        self.cols.capacity
+        self.storage.capacity
     }
 
     /// Stores one transition, evicting the oldest at capacity. Nothing is stored unless every
@@ -50,18 +50,18 @@ impl ReplayBuffer {
             next_obs,
             terminated,
         };
-        self.cols.validate(&t)?;
-        self.cols.push_unchecked(&t);
+        self.storage.validate(&t)?;
+        self.storage.push_unchecked(&t);
         Ok(())
     }
 
     /// Draws `n` transitions uniformly (with replacement) into `out`, reusing its allocations.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Batch) -> Result<(), ReplayError> {
-        let len = self.cols.len;
+        let len = self.storage.len;
         if len == 0 || n == 0 {
             return Err(ReplayError::TooFew { want: n, len });
         }
-        self.cols
+        self.storage
             .gather((0..n).map(|_| rng.random_range(0..len)), out);
         Ok(())
     }
