@@ -156,7 +156,57 @@ pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummar
         run_dir.join("spec.json"),
         serde_json::to_string_pretty(&spec)?,
     )?;
+    supervise(cfg, &run_dir, quiet, None)
+}
+
+/// Whether `run_dir` holds a distributed run that [`resume`] can continue: its replay server
+/// left a snapshot (single-process runs keep their replay inside `checkpoint/`).
+pub fn is_distributed(run_dir: &Path) -> bool {
+    run_dir.join(REPLAY_SNAPSHOT).exists()
+}
+
+const REPLAY_SNAPSHOT: &str = "replay.safetensors";
+
+/// Continues the distributed run in `run_dir`: the learner from its checkpoint, the replay
+/// from its snapshot; `total_steps` extends the run.
+pub fn resume(run_dir: &Path, total_steps: Option<usize>, quiet: bool) -> Result<TrainSummary> {
+    let run_dir = run_dir.canonicalize()?;
+    let path = run_dir.join("config.toml");
+    let mut cfg = TrainConfig::from_file(&path)?;
+    if let Some(steps) = total_steps {
+        cfg.total_steps = steps;
+    }
+    cfg.validate()?;
+    let state = apex_learner::checkpoint::find(&run_dir)
+        .map(|d| d.join("state.json"))
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| serde_json::from_str::<apex_learner::checkpoint::TrainState>(&t).ok())
+        .with_context(|| format!("{} has no readable checkpoint", run_dir.display()))?;
+    if state.env_steps >= cfg.total_steps as u64 {
+        bail!(
+            "the run has {} env steps already; pass --steps beyond that to extend it",
+            state.env_steps
+        );
+    }
+    std::fs::write(&path, cfg.to_toml())?;
+    supervise(&cfg, &run_dir, quiet, Some(state.env_steps))
+}
+
+/// Starts and watches the processes of a run whose directory is ready. `resumed_at`: the env
+/// steps a resumed run has (its processes continue from their files; actor seeds move on).
+fn supervise(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    quiet: bool,
+    resumed_at: Option<u64>,
+) -> Result<TrainSummary> {
+    let run_dir = run_dir.to_path_buf();
     let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
+    let _ = std::fs::remove_file(run_dir.join("summary.json"));
+    let resume: &[String] = match resumed_at {
+        Some(_) => &["--resume".to_string()][..],
+        None => &[],
+    };
     // The directory name plus our pid: unique on this host, readable in iceoryx2's tools.
     let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
     let run_id = RunId::new(&format!("{base}-{}", std::process::id()))?;
@@ -167,7 +217,7 @@ pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummar
         procs: Vec::new(),
     };
 
-    l.spawn("apex-replay", "replay", &[])?;
+    l.spawn("apex-replay", "replay", resume)?;
     let started = Instant::now();
     while process::endpoint(&run_dir, "replay").is_none() {
         if let Some(status) = l.find("replay").and_then(exited) {
@@ -184,13 +234,15 @@ pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummar
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    l.spawn("apex-learner", "learner", &[])?;
-    let actor_args = |i: usize, incarnation: u64| {
+    l.spawn("apex-learner", "learner", resume)?;
+    // A resumed run's actors must not replay the first session's seeds.
+    let first_incarnation = resumed_at.unwrap_or(0);
+    let actor_args = |i: usize, restarts: u64| {
         vec![
             "--actor-id".to_string(),
             i.to_string(),
             "--incarnation".to_string(),
-            incarnation.to_string(),
+            (first_incarnation + restarts).to_string(),
         ]
     };
     for i in 0..cfg.actors.count {
@@ -216,6 +268,7 @@ pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummar
         bar
     };
     let mut restarts = vec![0u64; cfg.actors.count];
+    bar.set_position(resumed_at.unwrap_or(0));
     let mut last_poll = Instant::now();
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {

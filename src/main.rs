@@ -71,7 +71,8 @@ struct TrainArgs {
     /// Where config, metrics and checkpoint go (default: runs/<env>-<algo>-s<seed>-<time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Continue the run in this directory from its checkpoint (--steps may extend it).
+    /// Continue the run in this directory from its checkpoint (--steps may extend it), in the
+    /// mode it ran in.
     #[arg(long, conflicts_with_all = ["env", "algo", "no_ofe", "arch", "units", "layers", "seed", "config", "run_dir", "device"])]
     resume: Option<PathBuf>,
     /// Actor processes of the distributed mode (default: the config's actors.count).
@@ -165,8 +166,11 @@ fn print_summary(s: &apex_learner::TrainSummary) {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
-    // Resuming continues a single-process run: a distributed checkpoint holds no replay.
     let mut trainer = match &args.resume {
+        Some(dir) if apex::launch::is_distributed(dir) => {
+            print_summary(&apex::launch::resume(dir, args.steps, args.quiet)?);
+            return Ok(());
+        }
         Some(dir) => Trainer::resume(dir, args.steps)?,
         None => {
             let cfg = resolve(&args)?;

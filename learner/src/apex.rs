@@ -207,18 +207,34 @@ pub struct ApexLearner {
     metrics_file: MetricsWriter,
     m: LearnerMetrics,
     started: Instant,
+    /// Wall time of the run before this process (resumed runs).
+    wall_before: f64,
     waited: Duration,
     _link: Link,
 }
 
 impl ApexLearner {
-    /// The learner of the run in `run_dir` (its `config.toml` and `spec.json`).
-    pub fn new(run_dir: &Path, run: &RunId, metrics: &Metrics) -> Result<Self, TrainError> {
+    /// The learner of the run in `run_dir` (its `config.toml` and `spec.json`); with
+    /// `resume`, its networks, optimisers and counters come from the run's checkpoint.
+    pub fn new(
+        run_dir: &Path,
+        run: &RunId,
+        metrics: &Metrics,
+        resume: bool,
+    ) -> Result<Self, TrainError> {
         let cfg = TrainConfig::from_file(&run_dir.join("config.toml"))?;
         cfg.validate()?;
         let spec: RunSpec = make(&cfg.env_id)?.spec().clone();
         let (d, a) = (spec.obs_dim(), spec.act_dim());
-        let agent = Agent::new(&cfg, d, a, device(cfg.device)?);
+        let (agent, state) = if resume {
+            let dir = checkpoint::find(run_dir)
+                .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
+            let restored = checkpoint::restore(&dir)?;
+            (restored.agent, Some(restored.state))
+        } else {
+            (Agent::new(&cfg, d, a, device(cfg.device)?), None)
+        };
+        let resumed = state.as_ref();
         let link = Link::new(run, &cfg.transport, "apex-learner")?;
         let metrics_path = run_dir.join("metrics.jsonl");
         Ok(Self {
@@ -249,8 +265,9 @@ impl ApexLearner {
             buf: Vec::new(),
             reply: None,
             batch: Batch::default(),
-            env_steps: 0,
-            best: None,
+            env_steps: resumed.map_or(0, |s| s.env_steps),
+            best: resumed.and_then(|s| s.best_eval_return),
+            wall_before: resumed.map_or(0.0, |s| s.wall_s),
             last_eval: None,
             last_stats: None,
             evaluated_at: None,
@@ -269,8 +286,14 @@ impl ApexLearner {
     pub fn run(&mut self, stop: &AtomicBool) -> Result<TrainSummary, TrainError> {
         self.requests.wait_for_receivers(1, CONNECT_TIMEOUT)?;
         self.priorities.wait_for_receivers(1, CONNECT_TIMEOUT)?;
-        tracing::info!(env = %self.cfg.env_id, total = self.cfg.total_steps, "learner connected");
-        if self.agent.uses_ofenet() {
+        tracing::info!(
+            env = %self.cfg.env_id,
+            total = self.cfg.total_steps,
+            from_step = self.env_steps,
+            "learner connected"
+        );
+        // A resumed learner's OFENet was pre-trained in its first session.
+        if self.agent.uses_ofenet() && self.agent.grad_steps == 0 {
             let mut last = None;
             for _ in 0..self.cfg.ofenet_pretrain_steps {
                 if !self.next_batch(stop)? {
@@ -283,7 +306,11 @@ impl ApexLearner {
         self.publish()?;
         let total = self.cfg.total_steps as u64;
         let every = self.cfg.eval_every as u64;
-        let mut next_eval = every;
+        let mut next_eval = (self.env_steps / every + 1) * every;
+        let mut next_ckpt = match self.cfg.checkpoint_every as u64 {
+            0 => u64::MAX,
+            c => (self.env_steps / c + 1) * c,
+        };
         while self.env_steps < total && !stop.load(Ordering::Relaxed) {
             if !self.next_batch(stop)? {
                 break;
@@ -312,6 +339,11 @@ impl ApexLearner {
                 self.submit_eval();
                 next_eval = (self.env_steps / every + 1) * every;
             }
+            if self.env_steps >= next_ckpt {
+                self.checkpoint()?;
+                next_ckpt = (self.env_steps / self.cfg.checkpoint_every as u64 + 1)
+                    * self.cfg.checkpoint_every as u64;
+            }
             self.collect_evals(false)?;
         }
         self.publish()?;
@@ -326,7 +358,7 @@ impl ApexLearner {
             grad_steps: self.agent.grad_steps,
             best_eval_return: self.best,
             last_eval_return: self.last_eval,
-            wall_s: self.started.elapsed().as_secs_f64(),
+            wall_s: self.wall_s(),
         };
         let path = self.run_dir.join("summary.json");
         let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
@@ -390,6 +422,10 @@ impl ApexLearner {
         }
     }
 
+    fn wall_s(&self) -> f64 {
+        self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+
     fn publish(&mut self) -> Result<(), TrainError> {
         let spec = self.agent.policy_spec();
         let bytes = self
@@ -449,7 +485,7 @@ impl ApexLearner {
                     continue;
                 }
             };
-            let wall_s = self.started.elapsed().as_secs_f64();
+            let wall_s = self.wall_s();
             let s = self.last_stats.clone().unwrap_or_default();
             let record = Record {
                 env_steps: e.env_steps,
@@ -491,8 +527,8 @@ impl ApexLearner {
         Ok(())
     }
 
-    /// The checkpoint of the first issue, without a replay snapshot: the replay server owns
-    /// the data in this mode.
+    /// The checkpoint of the single-process mode, without the replay: the replay server owns
+    /// the data in this mode and snapshots it itself (`replay.safetensors` in the run dir).
     fn checkpoint(&mut self) -> Result<(), TrainError> {
         let d = self.agent.obs_dim;
         let rows = self.batch.n.min(8);
@@ -505,7 +541,7 @@ impl ApexLearner {
             episodes: 0,
             ofenet_pretrained: true,
             best_eval_return: self.best,
-            wall_s: self.started.elapsed().as_secs_f64(),
+            wall_s: self.wall_s(),
             probe: Probe { obs, actions },
         };
         let empty = ReplayBuffer::new(1, d, self.agent.act_dim)?;

@@ -90,6 +90,14 @@ impl RateLimiter {
             <= self.max_diff
     }
 
+    /// Counts `inserted` transitions as done and sampled exactly on target, as for a replay
+    /// restored from a snapshot.
+    pub fn resume_at(&mut self, inserted: u64) {
+        self.inserted = inserted;
+        let past_min = inserted.saturating_sub(self.cfg.min_size) as f64;
+        self.sampled = (past_min * self.cfg.samples_per_insert) as u64;
+    }
+
     pub fn inserted(&mut self, n: u64) {
         self.inserted += n;
     }

@@ -13,6 +13,7 @@ use crate::{
     PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
     ReplayError,
 };
+use apex_proto::FileError;
 use apex_proto::wire::{
     Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReply, SampleRequest,
     TransitionBatch, WireError,
@@ -24,6 +25,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, VecDeque};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -43,6 +45,8 @@ pub enum ServerError {
     Transport(#[from] TransportError),
     #[error(transparent)]
     Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Snapshot(#[from] FileError),
 }
 
 /// What the server has done, written to `<run-dir>/replay-stats.json` when it stops.
@@ -137,8 +141,9 @@ pub struct Server {
 }
 
 impl Server {
-    /// Opens the run's services for the replay role. Receivers exist before this returns, so
-    /// a sender that waits for its receiver loses nothing afterwards.
+    /// Opens the run's services for the replay role, starting from `snapshot` (a file of
+    /// [`Server::save`]) when given. Receivers exist before this returns, so a sender that
+    /// waits for its receiver loses nothing afterwards.
     pub fn new(
         run: &RunId,
         cfg: &ServerConfig,
@@ -146,7 +151,20 @@ impl Server {
         act_dim: usize,
         seed: u64,
         metrics: &Metrics,
+        snapshot: Option<&Path>,
     ) -> Result<Self, ServerError> {
+        let (replay, mut limiter) = match snapshot {
+            Some(path) => (
+                PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
+                RateLimiter::new(cfg.rate_limiter.clone())?,
+            ),
+            None => (
+                PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
+                RateLimiter::new(cfg.rate_limiter.clone())?,
+            ),
+        };
+        // A resumed replay continues on its target ratio, not from an empty history.
+        limiter.resume_at(replay.inserted());
         let link = Link::new(run, &cfg.transport, "apex-replay")?;
         let io = Io {
             transitions: link.receiver(Service::Transitions)?,
@@ -158,8 +176,8 @@ impl Server {
             _link: link,
         };
         let state = State {
-            replay: PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
-            limiter: RateLimiter::new(cfg.rate_limiter.clone())?,
+            replay,
+            limiter,
             expect: Expect {
                 run: run.hash(),
                 obs_dim,
@@ -199,6 +217,16 @@ impl Server {
             stale_priorities: m.stale_priorities.get(),
             actor_hellos: m.actors.get(),
         }
+    }
+
+    /// Writes the replay (rows, priorities, keys) to `path`, whole or not at all.
+    pub fn save(&self, path: &Path) -> Result<(), FileError> {
+        let tmp = path.with_extension("tmp");
+        self.state.replay.save(&tmp)?;
+        std::fs::rename(&tmp, path).map_err(|source| FileError::Io {
+            path: path.display().to_string(),
+            source,
+        })
     }
 
     /// Serves until `stop` is set.

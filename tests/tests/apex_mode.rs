@@ -107,7 +107,7 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
 }
 
 #[test]
-fn ctrl_c_stops_every_process_with_a_final_checkpoint() {
+fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();

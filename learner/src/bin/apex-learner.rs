@@ -13,16 +13,19 @@ use clap::Parser;
 struct Args {
     #[command(flatten)]
     run: RunArgs,
+    /// Continue from DIR/checkpoint (networks, optimisers, counters).
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> Result<()> {
     process::init_logging();
-    let Args { run: args } = Args::parse();
+    let Args { run: args, resume } = Args::parse();
     let run_id = args.run_id()?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
-    let mut learner =
-        ApexLearner::new(&args.run_dir, &run_id, &metrics).context("starting the learner")?;
+    let mut learner = ApexLearner::new(&args.run_dir, &run_id, &metrics, resume)
+        .context("starting the learner")?;
     args.serve(&metrics, &learner.config().metrics, "learner")?;
     let summary = learner.run(&stop)?;
     tracing::info!(

@@ -1,7 +1,7 @@
 //! `apex-replay --run-dir DIR`: the prioritized replay server of a run, on its own.
 //! Reads `DIR/config.toml` (`[prioritized]`, `[rate_limiter]`, `[transport]`, `[metrics]`,
-//! `seed`) and `DIR/spec.json`; serves until SIGINT/SIGTERM, then writes
-//! `DIR/replay-stats.json`.
+//! `seed`) and `DIR/spec.json`; serves until SIGINT/SIGTERM, then writes its data to
+//! `DIR/replay.safetensors` (loaded again with `--resume`) and `DIR/replay-stats.json`.
 
 use anyhow::{Context, Result};
 use apex_proto::RunDir;
@@ -15,11 +15,14 @@ use clap::Parser;
 struct Args {
     #[command(flatten)]
     run: RunArgs,
+    /// Start from DIR/replay.safetensors, the snapshot the last run wrote when it stopped.
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> Result<()> {
     process::init_logging();
-    let Args { run: args } = Args::parse();
+    let Args { run: args, resume } = Args::parse();
     let run = RunDir::open(&args.run_dir)?;
     let run_id = args.run_id()?;
     let cfg = ServerConfig {
@@ -31,8 +34,10 @@ fn main() -> Result<()> {
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
-    let mut server =
-        Server::new(&run_id, &cfg, d, a, seed, &metrics).context("starting the replay server")?;
+    let snapshot = args.run_dir.join("replay.safetensors");
+    let from = resume.then_some(snapshot.as_path());
+    let mut server = Server::new(&run_id, &cfg, d, a, seed, &metrics, from)
+        .context("starting the replay server")?;
     args.serve(&metrics, &run.section("metrics")?, "replay")?;
     tracing::info!(
         run = run_id.as_str(),
@@ -42,6 +47,9 @@ fn main() -> Result<()> {
         "replay serving"
     );
     server.run(&stop)?;
+    server
+        .save(&snapshot)
+        .with_context(|| format!("writing {}", snapshot.display()))?;
     let stats = server.stats();
     let path = args.run_dir.join("replay-stats.json");
     std::fs::write(&path, serde_json::to_string_pretty(&stats)?)
