@@ -66,6 +66,9 @@ pub struct ServerStats {
     pub actor_hellos: u64,
 }
 
+/// Sample requests queued at most; more are refused (counted as `out_of_range`).
+const MAX_PENDING: usize = 1024;
+
 /// Longest sleep between two looks at the queues when nobody notifies.
 const IDLE_WAIT: Duration = Duration::from_millis(20);
 
@@ -300,6 +303,14 @@ impl State {
 
     fn request(&mut self, bytes: &[u8]) {
         match SampleRequest::decode(bytes, self.expect.run) {
+            // A learner keeps a few requests in flight; thousands are a runaway client.
+            Ok(_) if self.pending.len() >= MAX_PENDING => self.reject(
+                Service::SampleRequest,
+                &WireError::Insane {
+                    field: "pending requests",
+                    value: self.pending.len() as u64,
+                },
+            ),
             Ok(r) => self.pending.push_back(r),
             Err(e) => self.reject(Service::SampleRequest, &e),
         }
