@@ -22,14 +22,10 @@ pub use link::{Link, Receiver, Sender, Wake};
 pub enum TransportError {
     #[error("iceoryx2: {what}: {detail}")]
     Ipc { what: String, detail: String },
-    #[error("no receiver on {service} after {waited_ms} ms")]
+    #[error(
+        "no receiver on {service} after {waited_ms} ms: is the run's apex-replay (or learner) up, with the same --run-id?"
+    )]
     NoReceiver { service: String, waited_ms: u128 },
-    #[error("message of {len} bytes exceeds the {max}-byte limit of {service}")]
-    TooLarge {
-        service: String,
-        len: usize,
-        max: usize,
-    },
 }
 
 pub(crate) fn ipc(what: impl Into<String>) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError {
