@@ -173,14 +173,6 @@ impl PrioritizedReplay {
         self.inserted
     }
 
-    pub fn obs_dim(&self) -> usize {
-        self.storage.obs_dim
-    }
-
-    pub fn act_dim(&self) -> usize {
-        self.storage.act_dim
-    }
-
     /// β after `sampled_batches` draws: linear from `beta` to 1.
     pub fn beta(&self) -> f64 {
         let c = &self.cfg;

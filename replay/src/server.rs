@@ -199,14 +199,6 @@ impl Server {
         Ok(Self { io, state })
     }
 
-    pub fn len(&self) -> usize {
-        self.state.replay.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.state.replay.is_empty()
-    }
-
     pub fn stats(&self) -> ServerStats {
         let (st, m) = (&self.state, &self.state.m);
         ServerStats {

@@ -96,10 +96,6 @@ impl Link {
         })
     }
 
-    pub fn run(&self) -> &RunId {
-        &self.run
-    }
-
     fn service_name(&self, what: &str) -> Result<ServiceName, TransportError> {
         let name = format!("apex/{}/{what}", self.run.as_str());
         ServiceName::new(&name).map_err(|e| ipc(format!("service name {name}"))(&e))
