@@ -28,7 +28,8 @@ struct Proc {
     child: Child,
 }
 
-fn sibling(name: &str) -> Result<PathBuf> {
+/// The workspace binary `name` installed next to this one.
+pub(crate) fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the apex binary")?;
     let path = exe.with_file_name(format!("{name}{}", std::env::consts::EXE_SUFFIX));
     if !path.exists() {
@@ -40,7 +41,7 @@ fn sibling(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
-fn signal(child: &Child, sig: i32) {
+pub(crate) fn signal(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid; a stale pid only yields ESRCH.
     unsafe {
         libc::kill(child.id() as libc::pid_t, sig);

@@ -243,26 +243,28 @@ impl ActorProcess {
 
     /// Loads the newest weight snapshot, if one arrived; a bad one is counted and skipped.
     fn refresh_weights(&mut self) {
-        let mut newest: Option<Vec<u8>> = None;
-        let drained = self.weights.drain(|b| newest = Some(b.to_vec()));
+        // Decoded in place: the one copy out of shared memory is the snapshot's own.
+        let run = self.run;
+        let mut newest = None;
+        let drained = self
+            .weights
+            .drain(|b| newest = Some(WeightSnapshot::decode(b, run, None)));
         if let Err(e) = drained {
             tracing::warn!(error = %e, "weights receive failed");
         }
-        let Some(bytes) = newest else { return };
-        let loaded = WeightSnapshot::decode(&bytes, self.run, None)
-            .map_err(|e| e.to_string())
-            .and_then(|w| {
-                let device = apex_nets::burn::tensor::Device::flex();
-                let (policy, spec) = Policy::from_bytes(&w.safetensors, &device)
-                    .map_err(|e: PolicyError| e.to_string())?;
-                if (spec.obs_dim, spec.act_dim) != (self.obs_dim, self.act_dim) {
-                    return Err(format!(
-                        "weights for obs_dim {}, act_dim {}; this run has {}, {}",
-                        spec.obs_dim, spec.act_dim, self.obs_dim, self.act_dim
-                    ));
-                }
-                Ok((w.version, policy))
-            });
+        let Some(snapshot) = newest else { return };
+        let loaded = snapshot.map_err(|e| e.to_string()).and_then(|w| {
+            let device = apex_nets::burn::tensor::Device::flex();
+            let (policy, spec) = Policy::from_bytes(&w.safetensors, &device)
+                .map_err(|e: PolicyError| e.to_string())?;
+            if (spec.obs_dim, spec.act_dim) != (self.obs_dim, self.act_dim) {
+                return Err(format!(
+                    "weights for obs_dim {}, act_dim {}; this run has {}, {}",
+                    spec.obs_dim, spec.act_dim, self.obs_dim, self.act_dim
+                ));
+            }
+            Ok((w.version, policy))
+        });
         match loaded {
             Ok((version, policy)) => {
                 if self.version.is_none() {

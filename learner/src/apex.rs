@@ -315,14 +315,16 @@ impl ApexLearner {
             if !self.next_batch(stop)? {
                 break;
             }
-            let Some(reply) = &self.reply else { break };
-            let stats = self
+            let Some(reply) = self.reply.take() else {
+                break;
+            };
+            let mut stats = self
                 .agent
                 .update_weighted(&self.batch, Some(&reply.weights));
             PriorityUpdate {
                 seq: self.agent.grad_steps,
-                keys: reply.keys.clone(),
-                priorities: stats.td_abs.clone(),
+                keys: reply.keys,
+                priorities: std::mem::take(&mut stats.td_abs),
             }
             .encode(self.run, &mut self.buf)?;
             self.priorities.send(&self.buf)?;
@@ -486,25 +488,15 @@ impl ApexLearner {
                 }
             };
             let wall_s = self.wall_s();
-            let s = self.last_stats.clone().unwrap_or_default();
-            let record = Record {
-                env_steps: e.env_steps,
-                grad_steps: e.grad_steps,
-                aux_steps: self.agent.aux_steps,
+            let record = Record::new(
+                e.env_steps,
+                e.grad_steps,
+                self.agent.aux_steps,
                 wall_s,
-                env_steps_per_s: e.env_steps as f64 / wall_s.max(1e-9),
-                grad_steps_per_s: e.grad_steps as f64 / wall_s.max(1e-9),
-                eval_return: result.mean,
-                eval_return_std: result.std,
-                train_return: None,
-                episodes: 0,
-                srank: e.srank,
-                critic_loss: self.last_stats.as_ref().map(|s| s.critic_loss),
-                actor_loss: s.actor_loss,
-                aux_loss: s.aux_loss,
-                alpha: s.alpha,
-                q_mean: self.last_stats.as_ref().map(|s| s.q_mean),
-            };
+                &result,
+                e.srank,
+                self.last_stats.as_ref(),
+            );
             let path = self.run_dir.join("metrics.jsonl");
             self.metrics_file
                 .write(&record)

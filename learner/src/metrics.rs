@@ -1,6 +1,8 @@
 //! `metrics.jsonl` in the run directory: one JSON object per evaluation, appended and flushed so
 //! a crashed run keeps every line written before the crash.
 
+use crate::agent::UpdateStats;
+use apex_actor::EvalResult;
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
@@ -28,6 +30,39 @@ pub struct Record {
     pub aux_loss: Option<f32>,
     pub alpha: Option<f32>,
     pub q_mean: Option<f32>,
+}
+
+impl Record {
+    /// The record of one evaluation; rates are per second of `wall_s`, losses from the last
+    /// update (`None` before any). `train_return` and `episodes` are the caller's to fill.
+    pub fn new(
+        env_steps: u64,
+        grad_steps: u64,
+        aux_steps: u64,
+        wall_s: f64,
+        result: &EvalResult,
+        srank: usize,
+        stats: Option<&UpdateStats>,
+    ) -> Self {
+        Self {
+            env_steps,
+            grad_steps,
+            aux_steps,
+            wall_s,
+            env_steps_per_s: env_steps as f64 / wall_s.max(1e-9),
+            grad_steps_per_s: grad_steps as f64 / wall_s.max(1e-9),
+            eval_return: result.mean,
+            eval_return_std: result.std,
+            train_return: None,
+            episodes: 0,
+            srank,
+            critic_loss: stats.map(|s| s.critic_loss),
+            actor_loss: stats.and_then(|s| s.actor_loss),
+            aux_loss: stats.and_then(|s| s.aux_loss),
+            alpha: stats.and_then(|s| s.alpha),
+            q_mean: stats.map(|s| s.q_mean),
+        }
+    }
 }
 
 pub struct MetricsWriter {

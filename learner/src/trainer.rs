@@ -317,24 +317,18 @@ impl Trainer {
             self.finished_returns.iter().sum::<f64>() / self.finished_returns.len() as f64
         });
         self.finished_returns.clear();
-        let stats = self.last_stats.clone().unwrap_or_default();
         let record = Record {
-            env_steps: self.state.env_steps,
-            grad_steps: self.agent.grad_steps,
-            aux_steps: self.agent.aux_steps,
-            wall_s,
-            env_steps_per_s: self.state.env_steps as f64 / wall_s.max(1e-9),
-            grad_steps_per_s: self.agent.grad_steps as f64 / wall_s.max(1e-9),
-            eval_return: result.mean,
-            eval_return_std: result.std,
             train_return,
             episodes: self.state.episodes,
-            srank,
-            critic_loss: self.last_stats.as_ref().map(|s| s.critic_loss),
-            actor_loss: stats.actor_loss,
-            aux_loss: stats.aux_loss,
-            alpha: stats.alpha,
-            q_mean: self.last_stats.as_ref().map(|s| s.q_mean),
+            ..Record::new(
+                self.state.env_steps,
+                self.agent.grad_steps,
+                self.agent.aux_steps,
+                wall_s,
+                &result,
+                srank,
+                self.last_stats.as_ref(),
+            )
         };
         let path = self.run_dir.join("metrics.jsonl");
         self.metrics.write(&record).map_err(io(&path))?;

@@ -342,8 +342,7 @@ impl PrioritizedReplay {
             let newest = head - 1;
             newest - (newest + cap - s) % cap
         }));
-        self.storage
-            .gather(self.slots.iter().copied(), &mut out.batch);
+        self.storage.gather_prefetched(&self.slots, &mut out.batch);
         out.beta = beta;
         self.sampled_batches += 1;
         Ok(())

@@ -15,7 +15,7 @@ use crate::{
 };
 use apex_proto::FileError;
 use apex_proto::wire::{
-    Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReply, SampleRequest,
+    Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReplyRef, SampleRequest,
     TransitionBatch, WireError,
 };
 use apex_proto::{RunId, Service};
@@ -129,7 +129,6 @@ struct State {
     rng: StdRng,
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
-    reply: SampleReply,
     buf: Vec<u8>,
     /// The learner's newest grad step, from its priority updates.
     learner_step: u64,
@@ -156,16 +155,11 @@ impl Server {
         metrics: &Metrics,
         snapshot: Option<&Path>,
     ) -> Result<Self, ServerError> {
-        let (replay, mut limiter) = match snapshot {
-            Some(path) => (
-                PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
-                RateLimiter::new(cfg.rate_limiter.clone())?,
-            ),
-            None => (
-                PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
-                RateLimiter::new(cfg.rate_limiter.clone())?,
-            ),
+        let replay = match snapshot {
+            Some(path) => PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
+            None => PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
         };
+        let mut limiter = RateLimiter::new(cfg.rate_limiter.clone())?;
         // A resumed replay continues on its target ratio, not from an empty history.
         limiter.resume_at(replay.inserted());
         let link = Link::new(run, &cfg.transport, "apex-replay")?;
@@ -189,7 +183,6 @@ impl Server {
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
             pending: VecDeque::new(),
             sample: PrioritizedBatch::default(),
-            reply: SampleReply::default(),
             buf: Vec::new(),
             learner_step: 0,
             lags: HashMap::new(),
@@ -359,19 +352,21 @@ impl State {
         }
         self.replay.sample(n, &mut self.rng, &mut self.sample)?;
         self.limiter.sampled(n as u64);
-        let (s, r) = (&self.sample, &mut self.reply);
-        r.seq = seq;
-        r.beta = s.beta;
-        r.inserted = self.replay.inserted();
-        r.keys.clone_from(&s.keys);
-        r.weights.clone_from(&s.weights);
-        r.obs.clone_from(&s.batch.obs);
-        r.action.clone_from(&s.batch.action);
-        r.reward.clone_from(&s.batch.reward);
-        r.next_obs.clone_from(&s.batch.next_obs);
-        r.done.clone_from(&s.batch.done);
+        let s = &self.sample;
+        let reply = SampleReplyRef {
+            seq,
+            beta: s.beta,
+            inserted: self.replay.inserted(),
+            keys: &s.keys,
+            weights: &s.weights,
+            obs: &s.batch.obs,
+            action: &s.batch.action,
+            reward: &s.batch.reward,
+            next_obs: &s.batch.next_obs,
+            done: &s.batch.done,
+        };
         let (d, a) = (self.expect.obs_dim, self.expect.act_dim);
-        if let Err(e) = r.encode(self.expect.run, d, a, &mut self.buf) {
+        if let Err(e) = reply.encode(self.expect.run, d, a, &mut self.buf) {
             tracing::error!(error = %e, "could not encode a sample reply");
             return Ok(true);
         }

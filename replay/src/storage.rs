@@ -155,12 +155,6 @@ impl Storage {
         ] {
             v.clear();
         }
-        let slots: Vec<usize> = slots.collect();
-        for &i in &slots {
-            for line in self.data[i * w..(i + 1) * w].chunks(16) {
-                crate::prefetch(line);
-            }
-        }
         for i in slots {
             let r = &self.data[i * w..(i + 1) * w];
             out.obs.extend_from_slice(&r[..d]);
@@ -169,6 +163,18 @@ impl Storage {
             out.next_obs.extend_from_slice(&r[d + a + 1..2 * d + a + 1]);
             out.done.push(r[2 * d + a + 1]);
         }
+    }
+
+    /// [`Storage::gather`] for random slots: every record's loads start before the first copy,
+    /// so the copies find them in cache instead of waiting on each miss in turn.
+    pub(crate) fn gather_prefetched(&self, slots: &[usize], out: &mut Batch) {
+        let w = self.stride();
+        for &i in slots {
+            for line in self.data[i * w..(i + 1) * w].chunks(16) {
+                crate::prefetch(line);
+            }
+        }
+        self.gather(slots.iter().copied(), out);
     }
 
     /// Every stored row in slot order, as columns (for snapshots).

@@ -11,6 +11,7 @@
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
 use super::BenchArgs;
+use crate::launch::{sibling, signal};
 use anyhow::{Context, Result, bail};
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
@@ -38,20 +39,13 @@ struct Kids(Vec<Child>);
 
 impl Drop for Kids {
     fn drop(&mut self) {
-        for c in &mut self.0 {
-            // SAFETY: SIGTERM to our own child; a stale pid only yields ESRCH.
-            unsafe {
-                libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
-            }
+        for c in &self.0 {
+            signal(c, libc::SIGTERM);
         }
         for c in &mut self.0 {
             let _ = c.wait();
         }
     }
-}
-
-fn me() -> Result<std::path::PathBuf> {
-    std::env::current_exe().context("locating the apex binary")
 }
 
 pub fn ingest(args: &BenchArgs) -> Result<()> {
@@ -71,7 +65,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         dir.path().join("config.toml"),
         "[prioritized]\ncapacity = 1000000\n[rate_limiter]\nmin_size = 1000000000000\n",
     )?;
-    let replay_bin = me()?.with_file_name("apex-replay");
+    let replay_bin = sibling("apex-replay")?;
     for rep in 0..args.reps {
         let run = run_id(&format!("ingest{rep}"))?;
         let mut kids = Kids(Vec::new());
@@ -102,7 +96,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         };
         for _ in 0..args.actors {
             kids.0.push(
-                Command::new(me()?)
+                Command::new(sibling("apex")?)
                     .args([
                         "bench",
                         "ingest",
@@ -185,7 +179,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
     let mut kids = Kids(Vec::new());
     let (got_tx, got) = std::sync::mpsc::channel::<(u64, u128)>();
     for _ in 0..args.actors {
-        let mut child = Command::new(me()?)
+        let mut child = Command::new(sibling("apex")?)
             .args([
                 "bench",
                 "broadcast",

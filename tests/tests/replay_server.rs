@@ -3,7 +3,7 @@
 //! holds only the good data.
 
 use apex_proto::wire::{Expect, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch};
-use apex_proto::{BoxSpace, RunId, RunSpec, Service};
+use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, process::endpoint, scrape_value};
 use apex_tests::{Child, bin, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
@@ -27,12 +27,7 @@ fn batch(n: usize, obs_dim: usize, first: f32) -> TransitionBatch {
 #[test]
 fn bad_batches_are_rejected_counted_and_never_sampled() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = RunSpec {
-        env_id: "Pendulum-v1".into(),
-        observation_space: BoxSpace::uniform(3, -8.0, 8.0),
-        action_space: BoxSpace::uniform(1, -2.0, 2.0),
-        max_episode_steps: 200,
-    };
+    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
     std::fs::write(
         dir.path().join("spec.json"),
         serde_json::to_string(&spec).unwrap(),

@@ -27,7 +27,7 @@ mod weights;
 
 pub use control::{Heartbeat, Hello, Role};
 pub use priorities::PriorityUpdate;
-pub use sample::{SampleReply, SampleRequest};
+pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
 pub use transitions::{TransitionBatch, TransitionView};
 pub use weights::WeightSnapshot;
 

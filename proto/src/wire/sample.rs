@@ -77,38 +77,23 @@ impl SampleReply {
         act_dim: usize,
         buf: &mut Vec<u8>,
     ) -> Result<(), WireError> {
-        let n = self.len();
-        let checks = [
-            ("weights", n, self.weights.len()),
-            ("obs", n * obs_dim, self.obs.len()),
-            ("action", n * act_dim, self.action.len()),
-            ("reward", n, self.reward.len()),
-            ("next_obs", n * obs_dim, self.next_obs.len()),
-            ("done", n, self.done.len()),
-        ];
-        check_columns(&checks)?;
-        let header = Header {
-            kind: Kind::SampleReply,
-            run,
-            sender: 0,
+        self.columns().encode(run, obs_dim, act_dim, buf)
+    }
+
+    /// The reply borrowed, as [`SampleReplyRef`].
+    pub fn columns(&self) -> SampleReplyRef<'_> {
+        SampleReplyRef {
             seq: self.seq,
-        };
-        let mut w = start(buf, &header);
-        w.u32(n as u32);
-        w.u16(obs_dim as u16);
-        w.u16(act_dim as u16);
-        w.f64(self.beta);
-        w.u64(self.inserted);
-        w.u64s(&self.keys);
-        w.f32s(&self.weights);
-        w.f32s(&self.obs);
-        w.f32s(&self.action);
-        w.f32s(&self.reward);
-        w.f32s(&self.next_obs);
-        for &d in &self.done {
-            w.u8((d != 0.0) as u8);
+            beta: self.beta,
+            inserted: self.inserted,
+            keys: &self.keys,
+            weights: &self.weights,
+            obs: &self.obs,
+            action: &self.action,
+            reward: &self.reward,
+            next_obs: &self.next_obs,
+            done: &self.done,
         }
-        Ok(())
     }
 
     pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Self, WireError> {
@@ -140,5 +125,64 @@ impl SampleReply {
         };
         r.finish()?;
         Ok(reply)
+    }
+}
+
+/// A [`SampleReply`] over borrowed columns: the replay encodes its sample straight from its own
+/// buffers, without first copying them into an owned reply.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleReplyRef<'a> {
+    pub seq: u64,
+    pub beta: f64,
+    pub inserted: u64,
+    pub keys: &'a [u64],
+    pub weights: &'a [f32],
+    pub obs: &'a [f32],
+    pub action: &'a [f32],
+    pub reward: &'a [f32],
+    pub next_obs: &'a [f32],
+    pub done: &'a [f32],
+}
+
+impl SampleReplyRef<'_> {
+    pub fn encode(
+        &self,
+        run: u64,
+        obs_dim: usize,
+        act_dim: usize,
+        buf: &mut Vec<u8>,
+    ) -> Result<(), WireError> {
+        let n = self.keys.len();
+        let checks = [
+            ("weights", n, self.weights.len()),
+            ("obs", n * obs_dim, self.obs.len()),
+            ("action", n * act_dim, self.action.len()),
+            ("reward", n, self.reward.len()),
+            ("next_obs", n * obs_dim, self.next_obs.len()),
+            ("done", n, self.done.len()),
+        ];
+        check_columns(&checks)?;
+        let header = Header {
+            kind: Kind::SampleReply,
+            run,
+            sender: 0,
+            seq: self.seq,
+        };
+        let mut w = start(buf, &header);
+        w.u32(n as u32);
+        w.u16(obs_dim as u16);
+        w.u16(act_dim as u16);
+        w.f64(self.beta);
+        w.u64(self.inserted);
+        w.u64s(self.keys);
+        w.f32s(self.weights);
+        w.f32s(self.obs);
+        w.f32s(self.action);
+        w.f32s(self.reward);
+        w.f32s(self.next_obs);
+        for &d in self.done {
+            w.u8((d != 0.0) as u8);
+        }
+        Ok(())
     }
 }
