@@ -143,7 +143,11 @@ fn exited(p: &mut Proc) -> Option<ExitStatus> {
 /// Runs `cfg` in the distributed mode in `run_dir` (created; must not hold a checkpoint).
 pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummary> {
     cfg.validate()?;
-    let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
+    let env = apex_envs::make(&cfg.env_id)?;
+    let mut cfg = cfg.clone();
+    cfg.apply_env_defaults(&*env);
+    let cfg = &cfg;
+    let spec = env.spec().clone();
     std::fs::create_dir_all(run_dir)?;
     if run_dir.join("checkpoint").exists() {
         bail!(

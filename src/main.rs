@@ -225,16 +225,21 @@ fn eval(args: EvalArgs) -> Result<()> {
 
 fn envs() {
     println!(
-        "{:<28} {:>7} {:>7} {:>10}  available",
-        "id", "obs", "act", "time limit"
+        "{:<26} {:>5} {:>5} {:>10}  {:<8} available",
+        "id", "obs", "act", "time limit", "physics"
     );
-    for spec in apex_envs::available() {
+    for e in apex_envs::registry::ENTRIES {
+        let available = match e.make() {
+            Ok(_) => "yes".to_string(),
+            Err(err) => format!("no: {err}"),
+        };
+        let physics = match e.backend {
+            apex_envs::registry::Backend::Classic => "classic",
+            apex_envs::registry::Backend::Mujoco => "mujoco",
+        };
         println!(
-            "{:<28} {:>7} {:>7} {:>10}  yes",
-            spec.env_id,
-            spec.obs_dim(),
-            spec.act_dim(),
-            spec.max_episode_steps
+            "{:<26} {:>5} {:>5} {:>10}  {:<8} {available}",
+            e.id, e.obs_dim, e.act_dim, e.max_episode_steps, physics
         );
     }
 }

@@ -1,19 +1,12 @@
 //! Classic control, written from gymnasium 1.x's source equations (`pendulum.py`,
 //! `continuous_mountain_car.py`), including where NumPy's dtypes round.
 
-use crate::env::{check_obs, check_step};
+use crate::env::{check_obs, check_step, rng_from};
 use crate::{Env, EnvError, Outcome};
 use apex_proto::{BoxSpace, RunSpec};
+use rand::Rng;
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use std::f64::consts::PI;
-
-fn rng_from(seed: Option<u64>) -> StdRng {
-    match seed {
-        Some(s) => StdRng::seed_from_u64(s),
-        None => StdRng::from_os_rng(),
-    }
-}
 
 /// Pendulum-v1: swing a frictionless pendulum up and hold it.
 ///

@@ -1,4 +1,6 @@
 use apex_proto::{RunSpec, SpaceError};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
 
 /// What a step returns besides the observation, which it writes in place.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -8,6 +10,13 @@ pub struct Outcome {
     pub terminated: bool,
     /// The episode was cut (time limit): the next observation is still a valid bootstrap.
     pub truncated: bool,
+}
+
+/// One term of the last step's reward, as gymnasium's `info["reward_*"]` entries.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RewardTerm {
+    pub name: &'static str,
+    pub value: f64,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -26,6 +35,11 @@ pub enum EnvError {
     },
     #[error("step called on {0} before reset")]
     NotReset(String),
+    #[error("bad state for {env}: {reason}")]
+    BadState { env: String, reason: String },
+    /// A registered env this build or machine cannot run (MuJoCo without its library).
+    #[error("{id} is not available here: {reason}")]
+    Unavailable { id: String, reason: String },
     #[error(
         "unknown environment id `{id}`; available: {}",
         crate::registry::ids().join(", ")
@@ -44,6 +58,26 @@ pub trait Env: Send {
 
     /// Applies `action` and writes the next observation into `obs`.
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<Outcome, EnvError>;
+
+    /// The terms the last step's reward is the sum of (forward, control, contact, survive…),
+    /// for logging; empty for envs whose reward is one term.
+    fn reward_terms(&self) -> &[RewardTerm] {
+        &[]
+    }
+
+    /// The observation dims OFENet's auxiliary task should predict by default; `None` = all.
+    /// Envs leave out what is not a function of state and action (contact forces).
+    fn aux_target_dims(&self) -> Option<Vec<usize>> {
+        None
+    }
+}
+
+/// `Some(seed)`: a reproducible stream, as NumPy's `default_rng(seed)` in gymnasium's reset.
+pub(crate) fn rng_from(seed: Option<u64>) -> StdRng {
+    match seed {
+        Some(s) => StdRng::seed_from_u64(s),
+        None => StdRng::from_os_rng(),
+    }
 }
 
 /// The checks every env runs on its arguments before touching its state.

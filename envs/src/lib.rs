@@ -4,17 +4,21 @@
 //!   into the caller's buffer (no allocation per step).
 //! - [`TimeLimit`]: gymnasium's `TimeLimit` wrapper; [`make`] applies it from the registry.
 //! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on.
-//! - [`registry`]: gymnasium ids to constructors.
+//! - [`registry`]: gymnasium ids to constructors, and the catalogue `apex envs` prints.
+//! - classic control (plain equations) and, with the `mujoco` feature, [`mujoco`]: the
+//!   locomotion tasks of the paper on real MuJoCo.
 
 mod classic;
 mod env;
+#[cfg(feature = "mujoco")]
+pub mod mujoco;
 pub mod registry;
 mod time_limit;
 mod vec_env;
 
 pub use apex_proto::{BoxSpace, RunSpec};
 pub use classic::{MountainCarContinuous, Pendulum};
-pub use env::{Env, EnvError, Outcome};
-pub use registry::{available, make};
+pub use env::{Env, EnvError, Outcome, RewardTerm};
+pub use registry::make;
 pub use time_limit::TimeLimit;
 pub use vec_env::{VecEnv, VecStep};

@@ -1,24 +1,93 @@
 //! gymnasium ids to constructors. Every env comes wrapped in [`TimeLimit`], as `gymnasium.make`
-//! does.
+//! does. The catalogue lists every id this project knows, with its dims, also where this build
+//! or machine cannot run it.
 
 use crate::{Env, EnvError, MountainCarContinuous, Pendulum, TimeLimit};
-use apex_proto::RunSpec;
 
-struct Entry {
-    id: &'static str,
-    make: fn() -> Box<dyn Env>,
+/// What an env needs to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// Plain equations.
+    Classic,
+    /// Real MuJoCo: the `mujoco` cargo feature and `scripts/setup-mujoco`.
+    Mujoco,
 }
 
-const ENTRIES: &[Entry] = &[
+/// One registered env: its id, dims and time limit (known without building it), and how to
+/// build it.
+pub struct Entry {
+    pub id: &'static str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub max_episode_steps: usize,
+    pub backend: Backend,
+    make: fn() -> Result<Box<dyn Env>, EnvError>,
+}
+
+fn boxed<E: Env + 'static>(env: E) -> Result<Box<dyn Env>, EnvError> {
+    Ok(Box::new(TimeLimit::new(env)))
+}
+
+#[cfg(feature = "mujoco")]
+fn mujoco<T: crate::mujoco::Task>() -> Result<Box<dyn Env>, EnvError> {
+    boxed(crate::mujoco::MujocoEnv::<T>::new()?)
+}
+
+#[cfg(not(feature = "mujoco"))]
+fn mujoco_left_out(id: &str) -> Result<Box<dyn Env>, EnvError> {
+    Err(EnvError::Unavailable {
+        id: id.to_string(),
+        reason: "this build leaves MuJoCo out; `scripts/setup-mujoco` installs it and \
+                 `--features mujoco` builds with it (`scripts/apex` does both)"
+            .into(),
+    })
+}
+
+macro_rules! mujoco_entry {
+    ($id:literal, $task:ident, $obs:literal, $act:literal) => {
+        Entry {
+            id: $id,
+            obs_dim: $obs,
+            act_dim: $act,
+            max_episode_steps: 1000,
+            backend: Backend::Mujoco,
+            #[cfg(feature = "mujoco")]
+            make: mujoco::<crate::mujoco::$task>,
+            #[cfg(not(feature = "mujoco"))]
+            make: || mujoco_left_out($id),
+        }
+    };
+}
+
+pub const ENTRIES: &[Entry] = &[
     Entry {
         id: "Pendulum-v1",
-        make: || Box::new(TimeLimit::new(Pendulum::new())),
+        obs_dim: 3,
+        act_dim: 1,
+        max_episode_steps: 200,
+        backend: Backend::Classic,
+        make: || boxed(Pendulum::new()),
     },
     Entry {
         id: "MountainCarContinuous-v0",
-        make: || Box::new(TimeLimit::new(MountainCarContinuous::new())),
+        obs_dim: 2,
+        act_dim: 1,
+        max_episode_steps: 999,
+        backend: Backend::Classic,
+        make: || boxed(MountainCarContinuous::new()),
     },
+    mujoco_entry!("HalfCheetah-v5", HalfCheetah, 17, 6),
+    mujoco_entry!("Hopper-v5", Hopper, 11, 3),
+    mujoco_entry!("Walker2d-v5", Walker2d, 17, 6),
+    mujoco_entry!("Ant-v5", Ant, 105, 8),
+    mujoco_entry!("Humanoid-v5", Humanoid, 348, 17),
 ];
+
+impl Entry {
+    pub fn make(&self) -> Result<Box<dyn Env>, EnvError> {
+        (self.make)()
+    }
+}
 
 /// Every registered id.
 pub fn ids() -> Vec<&'static str> {
@@ -30,13 +99,8 @@ pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
     ENTRIES
         .iter()
         .find(|e| e.id == id)
-        .map(|e| (e.make)())
-        .ok_or_else(|| EnvError::UnknownId { id: id.to_string() })
-}
-
-/// The specs of every env that can be built on this machine.
-pub fn available() -> Vec<RunSpec> {
-    ENTRIES.iter().map(|e| (e.make)().spec().clone()).collect()
+        .ok_or_else(|| EnvError::UnknownId { id: id.to_string() })?
+        .make()
 }
 
 #[cfg(test)]
@@ -50,7 +114,31 @@ mod tests {
         assert_eq!(p.spec().max_episode_steps, 200);
         let m = make("MountainCarContinuous-v0").unwrap();
         assert_eq!(m.spec().max_episode_steps, 999);
-        assert_eq!(available().len(), ids().len());
+    }
+
+    #[test]
+    fn every_buildable_entry_has_the_dims_it_lists() {
+        for e in ENTRIES {
+            match e.make() {
+                Ok(env) => {
+                    let s = env.spec();
+                    assert_eq!(
+                        (
+                            s.env_id.as_str(),
+                            s.obs_dim(),
+                            s.act_dim(),
+                            s.max_episode_steps
+                        ),
+                        (e.id, e.obs_dim, e.act_dim, e.max_episode_steps)
+                    );
+                }
+                // Only MuJoCo may be missing, and it must say how to install it.
+                Err(err) => {
+                    assert_eq!(e.backend, Backend::Mujoco, "{err}");
+                    assert!(err.to_string().contains("scripts/setup-mujoco"), "{err}");
+                }
+            }
+        }
     }
 
     #[test]

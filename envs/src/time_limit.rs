@@ -1,4 +1,4 @@
-use crate::{Env, EnvError, Outcome};
+use crate::{Env, EnvError, Outcome, RewardTerm};
 use apex_proto::RunSpec;
 
 /// gymnasium's `TimeLimit`: `truncated` becomes true on the `max_episode_steps`-th step.
@@ -14,6 +14,13 @@ impl<E: Env> TimeLimit<E> {
 
     pub fn elapsed(&self) -> usize {
         self.elapsed
+    }
+
+    /// Starts an episode through the wrapped env's own reset (e.g. `MujocoEnv::reset_to` a
+    /// recorded state).
+    pub fn reset_with<R>(&mut self, reset: impl FnOnce(&mut E) -> R) -> R {
+        self.elapsed = 0;
+        reset(&mut self.inner)
     }
 }
 
@@ -34,5 +41,13 @@ impl<E: Env> Env for TimeLimit<E> {
             out.truncated = true;
         }
         Ok(out)
+    }
+
+    fn reward_terms(&self) -> &[RewardTerm] {
+        self.inner.reward_terms()
+    }
+
+    fn aux_target_dims(&self) -> Option<Vec<usize>> {
+        self.inner.aux_target_dims()
     }
 }

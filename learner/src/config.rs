@@ -203,14 +203,34 @@ fn invalid(key: &'static str, reason: impl Into<String>) -> ConfigError {
     }
 }
 
+macro_rules! mujoco_preset {
+    ($id:literal, $extra:literal) => {
+        (
+            $id,
+            concat!(
+                "env_id = \"",
+                $id,
+                "\"\n",
+                $extra,
+                include_str!("../presets/mujoco-v5.toml")
+            ),
+        )
+    };
+}
+
 /// Presets shipped in the binary, picked by env id when no `--config` is given: sizes that
-/// learn the classic-control tasks in minutes on two cores.
+/// learn the classic-control tasks in minutes on two cores, and the MuJoCo tasks' setting.
 const PRESETS: &[(&str, &str)] = &[
     ("Pendulum-v1", include_str!("../presets/Pendulum-v1.toml")),
     (
         "MountainCarContinuous-v0",
         include_str!("../presets/MountainCarContinuous-v0.toml"),
     ),
+    mujoco_preset!("HalfCheetah-v5", ""),
+    mujoco_preset!("Hopper-v5", "ofenet.layers = 6\n"),
+    mujoco_preset!("Walker2d-v5", "ofenet.layers = 6\n"),
+    mujoco_preset!("Ant-v5", "ofenet.layers = 6\n"),
+    mujoco_preset!("Humanoid-v5", ""),
 ];
 
 impl TrainConfig {
@@ -240,6 +260,17 @@ impl TrainConfig {
                 env_id: env_id.to_string(),
                 ..Self::default()
             })
+    }
+
+    /// Fills in what the env decides where the config leaves it open: OFENet predicts
+    /// `env.aux_target_dims()` (the paper leaves out Ant's and Humanoid's contact forces) unless
+    /// `ofenet.target_dims` names dims. A new run calls this before writing its `config.toml`.
+    pub fn apply_env_defaults(&mut self, env: &dyn apex_envs::Env) {
+        if self.ofenet.target_dims.is_empty()
+            && let Some(dims) = env.aux_target_dims()
+        {
+            self.ofenet.target_dims = dims;
+        }
     }
 
     pub fn to_toml(&self) -> String {
@@ -371,7 +402,10 @@ mod tests {
             cfg.validate().unwrap();
         }
         TrainConfig::default().validate().unwrap();
-        assert_eq!(TrainConfig::preset("Hopper-v5").actor.units, 2048);
+        let hopper = TrainConfig::preset("Hopper-v5");
+        assert_eq!((hopper.actor.units, hopper.ofenet.layers), (256, 6));
+        assert_eq!(TrainConfig::preset("HalfCheetah-v5").ofenet.layers, 8);
+        assert_eq!(TrainConfig::preset("Swimmer-v5").actor.units, 2048);
     }
 
     #[test]

@@ -88,9 +88,11 @@ pub struct Trainer {
 
 impl Trainer {
     /// A fresh run in `run_dir` (created; must not hold a checkpoint already).
-    pub fn new(cfg: TrainConfig, run_dir: &Path) -> Result<Self, TrainError> {
+    pub fn new(mut cfg: TrainConfig, run_dir: &Path) -> Result<Self, TrainError> {
         cfg.validate()?;
-        let spec = make(&cfg.env_id)?.spec().clone();
+        let env = make(&cfg.env_id)?;
+        cfg.apply_env_defaults(&*env);
+        let spec = env.spec().clone();
         if let Some(&d) = cfg
             .ofenet
             .target_dims

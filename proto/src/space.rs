@@ -1,10 +1,52 @@
 use serde::{Deserialize, Serialize};
 
-/// A bounded box of `f32`, gymnasium's `Box` space for one flat vector.
+/// A bounded box of `f32`, gymnasium's `Box` space for one flat vector. Bounds may be infinite
+/// (MuJoCo observations are unbounded); JSON has no infinity, so files spell those `"inf"` and
+/// `"-inf"`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BoxSpace {
+    #[serde(with = "bounds")]
     pub low: Vec<f32>,
+    #[serde(with = "bounds")]
     pub high: Vec<f32>,
+}
+
+mod bounds {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(untagged)]
+    enum Bound {
+        Finite(f32),
+        Infinite(String),
+    }
+
+    pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        let v: Vec<Bound> = v
+            .iter()
+            .map(|&x| match x {
+                f32::INFINITY => Bound::Infinite("inf".into()),
+                f32::NEG_INFINITY => Bound::Infinite("-inf".into()),
+                x => Bound::Finite(x),
+            })
+            .collect();
+        v.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        Vec::<Bound>::deserialize(d)?
+            .into_iter()
+            .map(|b| match b {
+                Bound::Finite(x) if x.is_nan() => Err(serde::de::Error::custom("a bound is NaN")),
+                Bound::Finite(x) => Ok(x),
+                Bound::Infinite(s) if s == "inf" => Ok(f32::INFINITY),
+                Bound::Infinite(s) if s == "-inf" => Ok(f32::NEG_INFINITY),
+                Bound::Infinite(s) => Err(serde::de::Error::custom(format!(
+                    "a bound is a number, \"inf\" or \"-inf\", not {s:?}"
+                ))),
+            })
+            .collect()
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -63,6 +105,19 @@ impl BoxSpace {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn infinite_bounds_round_trip_through_json() {
+        let s = BoxSpace {
+            low: vec![f32::NEG_INFINITY, -1.5],
+            high: vec![f32::INFINITY, 2.0],
+        };
+        let text = serde_json::to_string(&s).unwrap();
+        assert_eq!(text, r#"{"low":["-inf",-1.5],"high":["inf",2.0]}"#);
+        assert_eq!(serde_json::from_str::<BoxSpace>(&text).unwrap(), s);
+        let err = serde_json::from_str::<BoxSpace>(r#"{"low":["huge"],"high":[1]}"#).unwrap_err();
+        assert!(err.to_string().contains("huge"), "{err}");
+    }
 
     #[test]
     fn validate_rejects_wrong_length_and_nan() {

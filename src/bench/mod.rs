@@ -2,6 +2,7 @@
 //! lines in the same shape as the peers' scripts, so a driver (`scripts/bench-*`) can
 //! interleave apex with the peer and compare medians.
 
+mod envs;
 mod nets;
 mod replay;
 mod transport;
@@ -21,6 +22,8 @@ pub enum What {
     Ingest,
     /// One --bytes weight snapshot to --actors subscriber processes.
     Broadcast,
+    /// Steps per second of one --env on one core: random actions, auto-reset.
+    Envs,
 }
 
 #[derive(Args, Debug)]
@@ -50,6 +53,9 @@ pub struct BenchArgs {
     /// Snapshot size (broadcast).
     #[arg(long, default_value_t = 20_000_000)]
     bytes: usize,
+    /// The env to step (envs).
+    #[arg(long, default_value = "HalfCheetah-v5")]
+    env: String,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,
@@ -64,5 +70,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
         What::Replay => replay::run(&args),
         What::Ingest => transport::ingest(&args),
         What::Broadcast => transport::broadcast(&args),
+        What::Envs => envs::run(&args),
     }
 }

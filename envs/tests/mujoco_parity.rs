@@ -1,0 +1,165 @@
+//! Parity with gymnasium itself: gymnasium's own `*-v5` env (Python, the same libmujoco and
+//! XML files) records a trajectory with terminations and resets (`mujoco/gymnasium_trajectory.py`);
+//! our env starts each episode from the recorded state, replays the recorded float32 actions
+//! and must match every observation, reward, reward term and terminated/truncated flag within
+//! 1e-6 relative. Needs `scripts/setup-mujoco --venv` (scripts/test runs it).
+#![cfg(feature = "mujoco")]
+
+use apex_envs::mujoco::{
+    Ant, HalfCheetah, Hopper, Humanoid, MujocoEnv, Task, Walker2d, mujoco_home,
+};
+use apex_envs::{Env, TimeLimit};
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+/// Steps per trajectory: past HalfCheetah's 1000-step truncation, and several to dozens of
+/// terminations in the others.
+const STEPS: usize = 1100;
+const RTOL: f64 = 1e-6;
+/// Below float32's normal range the observation's one rounding is not relative.
+const ATOL: f64 = 1e-30;
+
+fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
+    let python = mujoco_home().join("venv/bin/python");
+    assert!(
+        python.is_file(),
+        "{} is missing: run `scripts/setup-mujoco --venv`",
+        python.display()
+    );
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("mujoco/gymnasium_trajectory.py");
+    let out = dir.join(format!("{id}.json"));
+    let status = Command::new(&python)
+        .arg(&script)
+        .args([id, &STEPS.to_string(), "0"])
+        .arg(&out)
+        .status()
+        .expect("run the gymnasium recorder");
+    assert!(status.success(), "{} failed for {id}", script.display());
+    serde_json::from_slice(&std::fs::read(&out).expect("read the trajectory")).expect("json")
+}
+
+fn hex_bytes(v: &Value) -> Vec<u8> {
+    let s = v.as_str().expect("hex string");
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).expect("hex"))
+        .collect()
+}
+
+fn f64s(v: &Value) -> Vec<f64> {
+    hex_bytes(v)
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+fn f32s(v: &Value) -> Vec<f32> {
+    hex_bytes(v)
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+/// Asserts each value and keeps the largest relative difference, for the report.
+#[derive(Default)]
+struct Worst(f64);
+
+impl Worst {
+    fn check(&mut self, what: impl Fn() -> String, ours: f64, theirs: f64) {
+        let err = (ours - theirs).abs();
+        assert!(
+            err <= RTOL * theirs.abs().max(ours.abs()) + ATOL,
+            "{}: ours {ours}, gymnasium {theirs}",
+            what()
+        );
+        if theirs != 0.0 {
+            self.0 = self.0.max(err / theirs.abs());
+        }
+    }
+}
+
+fn parity<T: Task>() {
+    let dir = tempfile::tempdir().unwrap();
+    let traj = gymnasium_trajectory(T::ID, dir.path());
+    let mut env = TimeLimit::new(MujocoEnv::<T>::new().unwrap());
+    let mut obs = vec![0.0f32; env.spec().obs_dim()];
+    let (mut worst_obs, mut worst) = (Worst::default(), Worst::default());
+    let (mut steps, mut terminations, mut truncations) = (0, 0, 0);
+    for (e, episode) in traj["episodes"].as_array().unwrap().iter().enumerate() {
+        let (qpos, qvel) = (f64s(&episode["qpos"]), f64s(&episode["qvel"]));
+        env.reset_with(|inner| inner.reset_to(&qpos, &qvel, &mut obs))
+            .unwrap();
+        let obs0 = episode["obs"].as_array().unwrap();
+        assert_eq!(obs0.len(), obs.len(), "{} observation size", T::ID);
+        for (i, (o, g)) in obs.iter().zip(obs0).enumerate() {
+            let what = || format!("{} episode {e} reset obs[{i}]", T::ID);
+            worst_obs.check(what, f64::from(*o), g.as_f64().unwrap());
+        }
+        for (t, step) in episode["steps"].as_array().unwrap().iter().enumerate() {
+            let at = || format!("{} episode {e} step {t}", T::ID);
+            let out = env.step(&f32s(&step["action"]), &mut obs).unwrap();
+            for (i, (o, g)) in obs.iter().zip(step["obs"].as_array().unwrap()).enumerate() {
+                let what = || format!("{} obs[{i}]", at());
+                worst_obs.check(what, f64::from(*o), g.as_f64().unwrap());
+            }
+            let reward = step["reward"].as_f64().unwrap();
+            worst.check(|| format!("{} reward", at()), out.reward, reward);
+            let terms = step["terms"].as_object().unwrap();
+            assert_eq!(
+                env.reward_terms().len(),
+                terms.len(),
+                "{}: reward terms",
+                at()
+            );
+            for term in env.reward_terms() {
+                let theirs = terms[term.name].as_f64().unwrap();
+                worst.check(|| format!("{} {}", at(), term.name), term.value, theirs);
+            }
+            let terminated = step["terminated"].as_bool().unwrap();
+            assert_eq!(out.terminated, terminated, "{} terminated", at());
+            assert_eq!(
+                out.truncated,
+                step["truncated"].as_bool().unwrap(),
+                "{} truncated",
+                at()
+            );
+            terminations += usize::from(out.terminated);
+            truncations += usize::from(out.truncated);
+            steps += 1;
+        }
+    }
+    assert_eq!(steps, STEPS);
+    println!(
+        "{}: {steps} steps, {terminations} terminations, {truncations} truncations, \
+         largest relative difference: observations {:.1e} (float32), rewards and terms {:.1e}",
+        T::ID,
+        worst_obs.0,
+        worst.0
+    );
+}
+
+#[test]
+fn half_cheetah_matches_gymnasium() {
+    parity::<HalfCheetah>();
+}
+
+#[test]
+fn hopper_matches_gymnasium() {
+    parity::<Hopper>();
+}
+
+#[test]
+fn walker2d_matches_gymnasium() {
+    parity::<Walker2d>();
+}
+
+#[test]
+fn ant_matches_gymnasium() {
+    parity::<Ant>();
+}
+
+#[test]
+fn humanoid_matches_gymnasium() {
+    parity::<Humanoid>();
+}
