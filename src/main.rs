@@ -188,6 +188,8 @@ fn train(args: TrainArgs) -> Result<()> {
     if !args.quiet {
         trainer = trainer.with_progress();
     }
+    // Ctrl-C ends the run with an evaluation and a checkpoint, like a finished one.
+    trainer = trainer.stop_on(apex_telemetry::process::stop_flag()?);
     print_summary(&trainer.run()?);
     Ok(())
 }
@@ -236,6 +238,7 @@ fn envs() {
         let physics = match e.backend {
             apex_envs::registry::Backend::Classic => "classic",
             apex_envs::registry::Backend::Mujoco => "mujoco",
+            apex_envs::registry::Backend::Rapier => "rapier",
         };
         println!(
             "{:<26} {:>5} {:>5} {:>10}  {:<8} {available}",

@@ -7,7 +7,9 @@ usage: gymnasium_steps.py ENV_ID STEPS REPS WARMUP [block|sample]
   sample: the usual loop, `env.step(env.action_space.sample())`;
           prints `RESULT gymnasium-sample env ENV_ID <steps/s>`
 """
+import os
 import sys
+import tempfile
 import time
 
 import gymnasium as gym
@@ -17,6 +19,7 @@ import numpy as np
 def main():
     env_id, steps, reps, warmup = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     sample = len(sys.argv) > 5 and sys.argv[5] == "sample"
+    os.chdir(tempfile.gettempdir())  # MuJoCo writes MUJOCO_LOG.TXT where it runs
     env = gym.make(env_id)
     rng = np.random.default_rng(0)
     low, high = env.action_space.low, env.action_space.high

@@ -1,7 +1,7 @@
 //! Classic control, written from gymnasium 1.x's source equations (`pendulum.py`,
 //! `continuous_mountain_car.py`), including where NumPy's dtypes round.
 
-use crate::env::{check_obs, check_step, rng_from};
+use crate::env::{check_step, rng_from, start_reset};
 use crate::{Env, EnvError, Outcome};
 use apex_proto::{BoxSpace, RunSpec};
 use rand::Rng;
@@ -79,10 +79,7 @@ impl Env for Pendulum {
     }
 
     fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), EnvError> {
-        check_obs(&self.spec, obs)?;
-        if seed.is_some() {
-            self.rng = rng_from(seed);
-        }
+        start_reset(&self.spec, &mut self.rng, seed, obs)?;
         let th = self.rng.random_range(-PI..PI);
         let thdot = self.rng.random_range(-1.0..1.0);
         self.state = Some([th, thdot]);
@@ -177,10 +174,7 @@ impl Env for MountainCarContinuous {
     }
 
     fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), EnvError> {
-        check_obs(&self.spec, obs)?;
-        if seed.is_some() {
-            self.rng = rng_from(seed);
-        }
+        start_reset(&self.spec, &mut self.rng, seed, obs)?;
         let position = self.rng.random_range(-0.6f64..-0.4) as f32;
         self.state = Some([position, 0.0]);
         obs.copy_from_slice(&[position, 0.0]);

@@ -72,6 +72,21 @@ pub trait Env: Send {
     }
 }
 
+/// The start of every reset: a right-sized observation buffer, and `Some(seed)` reseeds the
+/// env's generator (`None` continues its stream).
+pub(crate) fn start_reset(
+    spec: &RunSpec,
+    rng: &mut StdRng,
+    seed: Option<u64>,
+    obs: &[f32],
+) -> Result<(), EnvError> {
+    check_obs(spec, obs)?;
+    if seed.is_some() {
+        *rng = rng_from(seed);
+    }
+    Ok(())
+}
+
 /// `Some(seed)`: a reproducible stream, as NumPy's `default_rng(seed)` in gymnasium's reset.
 pub(crate) fn rng_from(seed: Option<u64>) -> StdRng {
     match seed {

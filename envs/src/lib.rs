@@ -5,13 +5,15 @@
 //! - [`TimeLimit`]: gymnasium's `TimeLimit` wrapper; [`make`] applies it from the registry.
 //! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on.
 //! - [`registry`]: gymnasium ids to constructors, and the catalogue `apex envs` prints.
-//! - classic control (plain equations) and, with the `mujoco` feature, [`mujoco`]: the
-//!   locomotion tasks of the paper on real MuJoCo.
+//! - classic control (plain equations), [`rapier`]: pure-Rust tasks (a planar runner, the
+//!   thesis' placement task), and, with the `mujoco` feature, [`mujoco`]: the locomotion tasks
+//!   of the paper on real MuJoCo.
 
 mod classic;
 mod env;
 #[cfg(feature = "mujoco")]
 pub mod mujoco;
+pub mod rapier;
 pub mod registry;
 mod time_limit;
 mod vec_env;

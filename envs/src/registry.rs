@@ -2,6 +2,7 @@
 //! does. The catalogue lists every id this project knows, with its dims, also where this build
 //! or machine cannot run it.
 
+use crate::rapier::{Placement, Runner};
 use crate::{Env, EnvError, MountainCarContinuous, Pendulum, TimeLimit};
 
 /// What an env needs to run.
@@ -11,6 +12,8 @@ pub enum Backend {
     Classic,
     /// Real MuJoCo: the `mujoco` cargo feature and `scripts/setup-mujoco`.
     Mujoco,
+    /// rapier, pure Rust.
+    Rapier,
 }
 
 /// One registered env: its id, dims and time limit (known without building it), and how to
@@ -75,6 +78,22 @@ pub const ENTRIES: &[Entry] = &[
         max_episode_steps: 999,
         backend: Backend::Classic,
         make: || boxed(MountainCarContinuous::new()),
+    },
+    Entry {
+        id: "RapierRunner-v0",
+        obs_dim: 17,
+        act_dim: 6,
+        max_episode_steps: 1000,
+        backend: Backend::Rapier,
+        make: || boxed(Runner::new()),
+    },
+    Entry {
+        id: "RapierPlacement-v0",
+        obs_dim: 25,
+        act_dim: 5,
+        max_episode_steps: 200,
+        backend: Backend::Rapier,
+        make: || boxed(Placement::new()),
     },
     mujoco_entry!("HalfCheetah-v5", HalfCheetah, 17, 6),
     mujoco_entry!("Hopper-v5", Hopper, 11, 3),

@@ -29,7 +29,9 @@ fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
     );
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("mujoco/gymnasium_trajectory.py");
     let out = dir.join(format!("{id}.json"));
+    // MuJoCo's Python side writes MUJOCO_LOG.TXT into its working directory.
     let status = Command::new(&python)
+        .current_dir(dir)
         .arg(&script)
         .args([id, &STEPS.to_string(), "0"])
         .arg(&out)

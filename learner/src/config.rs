@@ -435,6 +435,47 @@ mod tests {
         );
     }
 
+    /// An env whose last two observation dims are contact forces.
+    struct WithContacts(apex_envs::RunSpec);
+
+    impl apex_envs::Env for WithContacts {
+        fn spec(&self) -> &apex_envs::RunSpec {
+            &self.0
+        }
+        fn reset(&mut self, _: Option<u64>, _: &mut [f32]) -> Result<(), apex_envs::EnvError> {
+            Ok(())
+        }
+        fn step(
+            &mut self,
+            _: &[f32],
+            _: &mut [f32],
+        ) -> Result<apex_envs::Outcome, apex_envs::EnvError> {
+            Err(apex_envs::EnvError::NotReset(self.0.env_id.clone()))
+        }
+        fn aux_target_dims(&self) -> Option<Vec<usize>> {
+            Some(vec![0, 1])
+        }
+    }
+
+    #[test]
+    fn the_env_picks_ofenets_targets_unless_the_config_names_them() {
+        let env = WithContacts(apex_envs::RunSpec {
+            env_id: "Contacts-v0".into(),
+            observation_space: apex_envs::BoxSpace::uniform(4, -1.0, 1.0),
+            action_space: apex_envs::BoxSpace::uniform(1, -1.0, 1.0),
+            max_episode_steps: 10,
+        });
+        let mut cfg = TrainConfig::default();
+        cfg.apply_env_defaults(&env);
+        assert_eq!(cfg.ofenet.target_dims, vec![0, 1]);
+        cfg.ofenet.target_dims = vec![3];
+        cfg.apply_env_defaults(&env);
+        assert_eq!(cfg.ofenet.target_dims, vec![3]);
+        let mut pendulum = TrainConfig::preset("Pendulum-v1");
+        pendulum.apply_env_defaults(&*apex_envs::make("Pendulum-v1").unwrap());
+        assert!(pendulum.ofenet.target_dims.is_empty());
+    }
+
     #[test]
     fn round_trips_through_toml() {
         let cfg = TrainConfig::preset("Pendulum-v1");

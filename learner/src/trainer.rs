@@ -18,6 +18,8 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 #[derive(Debug, thiserror::Error)]
@@ -84,6 +86,8 @@ pub struct Trainer {
     last_eval_return: Option<f64>,
     last_stats: Option<UpdateStats>,
     finished_returns: Vec<f64>,
+    /// Set by Ctrl-C (see [`Trainer::stop_on`]): the run ends early, evaluated and saved.
+    stop: Option<Arc<AtomicBool>>,
 }
 
 impl Trainer {
@@ -172,6 +176,7 @@ impl Trainer {
             last_eval_return: None,
             last_stats: None,
             finished_returns: Vec::new(),
+            stop: None,
             agent,
             replay,
             state,
@@ -190,6 +195,20 @@ impl Trainer {
         bar.set_position(self.state.env_steps);
         self.progress = bar;
         self
+    }
+
+    /// Ends the run early once `flag` is set (by SIGINT/SIGTERM): after the current env step it
+    /// evaluates, checkpoints and returns the summary, as a finished run does; `--resume`
+    /// continues it.
+    pub fn stop_on(mut self, flag: Arc<AtomicBool>) -> Self {
+        self.stop = Some(flag);
+        self
+    }
+
+    fn stopping(&self) -> bool {
+        self.stop
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::Relaxed))
     }
 
     pub fn run_dir(&self) -> &Path {
@@ -223,9 +242,16 @@ impl Trainer {
         while self.state.env_steps < total {
             self.step()?;
             self.progress.set_position(self.state.env_steps);
-            if self.state.env_steps >= next_eval || self.state.env_steps >= total {
+            let stopping = self.stopping();
+            if stopping || self.state.env_steps >= next_eval || self.state.env_steps >= total {
                 self.evaluate()?;
                 next_eval = (self.state.env_steps / every + 1) * every;
+            }
+            if stopping {
+                let env_steps = self.state.env_steps;
+                self.progress
+                    .suspend(|| tracing::info!(env_steps, "stopped: evaluated, checkpointing"));
+                break;
             }
             if self.state.env_steps >= next_ckpt {
                 self.checkpoint()?;

@@ -123,3 +123,41 @@ fn a_run_killed_while_swapping_checkpoints_resumes_from_the_previous_one() {
         "the old copy is removed once replaced"
     );
 }
+
+#[test]
+fn ctrl_c_ends_a_single_process_run_evaluated_and_checkpointed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, stdout) = (dir.path().join("run"), dir.path().join("stdout"));
+    let mut child = apex_tests::Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args(["train", "--no-apex", "--quiet", "--run-dir"])
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(std::fs::File::create(&stdout).unwrap()),
+    );
+    let metrics = run.join("metrics.jsonl");
+    apex_tests::wait_for("the first evaluation", LIMIT, || {
+        let text = std::fs::read_to_string(&metrics).ok()?;
+        (text.lines().count() >= 1).then_some(())
+    });
+    let pid = child.0.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap();
+    let status = apex_tests::wait_for("apex to exit", LIMIT, || child.0.try_wait().ok().flatten());
+    assert!(status.success(), "{status:?}");
+    let printed = std::fs::read_to_string(&stdout).unwrap();
+    assert!(printed.starts_with("done:"), "{printed}");
+    let saved = state(&run);
+    let last = std::fs::read_to_string(&metrics).unwrap();
+    let last: serde_json::Value = serde_json::from_str(last.lines().last().unwrap()).unwrap();
+    assert!(
+        saved.env_steps < 15_000,
+        "Ctrl-C did not stop the run early"
+    );
+    assert_eq!(
+        last["env_steps"], saved.env_steps,
+        "final evaluation at the stop"
+    );
+}

@@ -12,7 +12,7 @@ mod tasks;
 
 pub use tasks::{Ant, HalfCheetah, Hopper, Humanoid, Walker2d};
 
-use crate::env::{check_obs, check_step, rng_from};
+use crate::env::{check_obs, check_step, rng_from, start_reset};
 use crate::{Env, EnvError, Outcome, RewardTerm};
 use apex_proto::{BoxSpace, RunSpec};
 use mujoco_rs::prelude::{MjData, MjLogMessage, MjModel, MjtLogLevel, set_log_handler};
@@ -210,9 +210,7 @@ impl<T: Task> Env for MujocoEnv<T> {
     }
 
     fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), EnvError> {
-        if seed.is_some() {
-            self.rng = rng_from(seed);
-        }
+        start_reset(&self.spec, &mut self.rng, seed, obs)?;
         let s = T::RESET_NOISE;
         let qpos: Vec<f64> = (self.init_qpos.iter())
             .map(|q| q + self.rng.random_range(-s..s))
@@ -307,6 +305,43 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ofenet_leaves_out_the_contact_forces_of_ant_and_humanoid() {
+        let dims = |env: &dyn Env| {
+            env.aux_target_dims()
+                .map(|d| (d.len(), env.spec().obs_dim()))
+        };
+        assert_eq!(dims(&MujocoEnv::<Ant>::new().unwrap()), Some((27, 105)));
+        assert_eq!(
+            dims(&MujocoEnv::<Humanoid>::new().unwrap()),
+            Some((270, 348))
+        );
+        assert_eq!(dims(&MujocoEnv::<HalfCheetah>::new().unwrap()), None);
+    }
+
+    #[test]
+    fn bad_states_and_actions_are_errors() {
+        let mut env = MujocoEnv::<Hopper>::new().unwrap();
+        let mut obs = [0.0f32; 11];
+        assert!(matches!(
+            env.step(&[0.0; 3], &mut obs),
+            Err(EnvError::NotReset(_))
+        ));
+        let err = env.reset_to(&[0.0; 5], &[0.0; 6], &mut obs).unwrap_err();
+        assert!(err.to_string().contains("6 finite qpos"), "{err}");
+        assert!(env.reset_to(&[f64::NAN; 6], &[0.0; 6], &mut obs).is_err());
+        env.reset(Some(0), &mut obs).unwrap();
+        assert!(matches!(
+            env.step(&[0.0; 2], &mut obs),
+            Err(EnvError::BadAction { .. })
+        ));
+        assert!(matches!(
+            env.step(&[f32::NAN; 3], &mut obs),
+            Err(EnvError::BadAction { .. })
+        ));
+        env.step(&[0.0; 3], &mut obs).unwrap();
+    }
 
     #[test]
     fn np_sum_is_bit_identical_to_numpys() {
