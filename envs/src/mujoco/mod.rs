@@ -53,9 +53,15 @@ pub trait Task: Send + 'static {
     /// The reward terms of `info`, in the order [`Task::reward`] fills them.
     const TERMS: &'static [&'static str];
 
-    fn obs_dim(model: &MjModel) -> usize;
-    /// The position whose finite difference is the forward velocity (x, and y where it has one).
-    fn position(data: &Data) -> [f64; 2];
+    /// Observation size; the default is the planar tasks' `qpos[1:]` and `qvel`.
+    fn obs_dim(model: &MjModel) -> usize {
+        (model.ffi().nq + model.ffi().nv - 1) as usize
+    }
+    /// The position whose finite difference is the forward velocity (x, and y where it has
+    /// one); the default is the planar tasks' rootx, `qpos[0]`.
+    fn position(data: &Data) -> [f64; 2] {
+        [data.qpos()[0], 0.0]
+    }
     fn write_obs(data: &Data, obs: &mut [f32]);
     /// The reward, with its terms written into `terms` (gymnasium's `reward_*` entries of `info`).
     fn reward(data: &Data, velocity: [f64; 2], action: &[f32], terms: &mut [f64]) -> f64;

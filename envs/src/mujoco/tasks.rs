@@ -4,6 +4,7 @@
 
 use super::{Data, Task, VelNoise, np_sum};
 use mujoco_rs::prelude::MjModel;
+use std::cell::RefCell;
 
 /// `ctrl_cost_weight * np.sum(np.square(action))` of a float32 action: NumPy 2 keeps it in
 /// float32 (a Python float is a weak scalar).
@@ -16,10 +17,16 @@ fn ctrl_cost_f32(weight: f32, action: &[f32]) -> f64 {
     f64::from(weight * np_sum(sq))
 }
 
-fn sum_sq_f64(xs: impl Iterator<Item = f64>, buf: &mut Vec<f64>) -> f64 {
-    buf.clear();
-    buf.extend(xs.map(|x| x * x));
-    np_sum(buf)
+/// `np.sum(np.square(xs))` in float64, through one reused buffer (this runs every step).
+fn sum_sq_f64(xs: impl Iterator<Item = f64>) -> f64 {
+    thread_local! {
+        static SQUARES: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
+    }
+    SQUARES.with_borrow_mut(|buf| {
+        buf.clear();
+        buf.extend(xs.map(|x| x * x));
+        np_sum(buf)
+    })
 }
 
 fn write_all(obs: &mut [f32], parts: &[&[f64]]) {
@@ -74,12 +81,6 @@ impl Task for HalfCheetah {
     const VEL_NOISE: VelNoise = VelNoise::Normal;
     const TERMS: &'static [&'static str] = &["reward_forward", "reward_ctrl"];
 
-    fn obs_dim(m: &MjModel) -> usize {
-        (m.ffi().nq + m.ffi().nv - 1) as usize
-    }
-    fn position(data: &Data) -> [f64; 2] {
-        [data.qpos()[0], 0.0]
-    }
     fn write_obs(data: &Data, obs: &mut [f32]) {
         planar_obs(data, obs, None);
     }
@@ -121,12 +122,6 @@ impl Task for Hopper {
     const VEL_NOISE: VelNoise = VelNoise::Uniform;
     const TERMS: &'static [&'static str] = &["reward_forward", "reward_ctrl", "reward_survive"];
 
-    fn obs_dim(m: &MjModel) -> usize {
-        (m.ffi().nq + m.ffi().nv - 1) as usize
-    }
-    fn position(data: &Data) -> [f64; 2] {
-        [data.qpos()[0], 0.0]
-    }
     fn write_obs(data: &Data, obs: &mut [f32]) {
         planar_obs(data, obs, Some(10.0));
     }
@@ -163,12 +158,6 @@ impl Task for Walker2d {
     const VEL_NOISE: VelNoise = VelNoise::Uniform;
     const TERMS: &'static [&'static str] = &["reward_forward", "reward_ctrl", "reward_survive"];
 
-    fn obs_dim(m: &MjModel) -> usize {
-        (m.ffi().nq + m.ffi().nv - 1) as usize
-    }
-    fn position(data: &Data) -> [f64; 2] {
-        [data.qpos()[0], 0.0]
-    }
     fn write_obs(data: &Data, obs: &mut [f32]) {
         planar_obs(data, obs, Some(10.0));
     }
@@ -233,8 +222,7 @@ impl Task for Ant {
         let forward = v[0] * 1.0;
         let survive = if Self::healthy(data) { 1.0 } else { 0.0 };
         let ctrl = ctrl_cost_f32(0.5, action);
-        let mut buf = Vec::with_capacity(6 * data.cfrc_ext().len());
-        let contact = 5e-4 * sum_sq_f64(clipped_contact_forces(data), &mut buf);
+        let contact = 5e-4 * sum_sq_f64(clipped_contact_forces(data));
         terms.copy_from_slice(&[forward, -ctrl, -contact, survive]);
         (forward + survive) - (ctrl + contact)
     }
@@ -297,10 +285,9 @@ impl Task for Humanoid {
     fn reward(data: &Data, v: [f64; 2], _: &[f32], terms: &mut [f64]) -> f64 {
         let forward = 1.25 * v[0];
         let survive = if Self::healthy(data) { 5.0 } else { 0.0 };
-        let mut buf = Vec::with_capacity(6 * data.cfrc_ext().len());
         // Humanoid's control cost reads `data.ctrl` (float64), not the float32 action.
-        let ctrl = 0.1 * sum_sq_f64(data.ctrl().iter().copied(), &mut buf);
-        let contact = (5e-7 * sum_sq_f64(data.cfrc_ext().iter().flatten().copied(), &mut buf))
+        let ctrl = 0.1 * sum_sq_f64(data.ctrl().iter().copied());
+        let contact = (5e-7 * sum_sq_f64(data.cfrc_ext().iter().flatten().copied()))
             .clamp(f64::NEG_INFINITY, 10.0);
         terms.copy_from_slice(&[survive, forward, -ctrl, -contact]);
         (forward + survive) - (ctrl + contact)
