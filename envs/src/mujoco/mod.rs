@@ -282,30 +282,50 @@ pub(crate) fn np_sum<F>(a: &[F]) -> F
 where
     F: Copy + std::ops::Add<Output = F> + Default,
 {
-    let n = a.len();
-    if n < 8 {
-        // NumPy starts from -0.0, which `x + -0.0 == x` makes the same as starting at a[0].
-        a.iter()
-            .skip(1)
-            .fold(a.first().copied().unwrap_or_default(), |s, &x| s + x)
-    } else if n <= 128 {
-        let mut r = [a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]];
-        let whole = n - n % 8;
-        for chunk in a[8..whole].chunks_exact(8) {
-            for (acc, &x) in r.iter_mut().zip(chunk) {
-                *acc = *acc + x;
-            }
-        }
-        let mut res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for &x in &a[whole..] {
-            res = res + x;
-        }
-        res
+    if a.len() <= 128 {
+        block_sum(a.iter().copied())
     } else {
-        let half = n / 2;
+        let half = a.len() / 2;
         let half = half - half % 8;
         np_sum(&a[..half]) + np_sum(&a[half..])
     }
+}
+
+/// `np.sum(np.square(xs))`: the squares are summed as they come, no buffer (this runs every
+/// step).
+pub(crate) fn np_sum_squares<F>(xs: impl ExactSizeIterator<Item = F>) -> F
+where
+    F: Copy + std::ops::Add<Output = F> + std::ops::Mul<Output = F> + Default,
+{
+    if xs.len() <= 128 {
+        block_sum(xs.map(|x| x * x))
+    } else {
+        np_sum(&xs.map(|x| x * x).collect::<Vec<_>>())
+    }
+}
+
+/// NumPy's sum of one block of at most 128 values: below 8 in order, else eight accumulators
+/// (accumulator `j` takes values `j, j + 8, …`), combined pairwise, then the remainder.
+fn block_sum<F>(mut xs: impl ExactSizeIterator<Item = F>) -> F
+where
+    F: Copy + std::ops::Add<Output = F> + Default,
+{
+    let n = xs.len();
+    // NumPy starts from -0.0, which `x + -0.0 == x` makes the same as starting at the first value.
+    let first = xs.next().unwrap_or_default();
+    if n < 8 {
+        return xs.fold(first, |s, x| s + x);
+    }
+    let mut r = [first; 8];
+    for acc in &mut r[1..] {
+        *acc = xs.next().unwrap_or_default();
+    }
+    let whole = n - n % 8;
+    for (i, x) in (8..whole).zip(&mut xs) {
+        r[i % 8] = r[i % 8] + x;
+    }
+    let res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+    xs.fold(res, |s, x| s + x)
 }
 
 #[cfg(test)]
@@ -361,5 +381,11 @@ mod tests {
         assert_eq!(np_sum(&a[..5]).to_bits(), 1084229682);
         assert_eq!(np_sum(&a[..20]).to_bits(), 1101014762);
         assert_eq!(np_sum::<f64>(&[]), 0.0);
+        // Squares summed as they come equal the sum of the squared array, in and past one block.
+        for n in [5, 20, 300] {
+            let squares: Vec<f32> = a[..n].iter().map(|x| x * x).collect();
+            let direct = np_sum_squares(a[..n].iter().copied());
+            assert_eq!(direct.to_bits(), np_sum(&squares).to_bits(), "n = {n}");
+        }
     }
 }

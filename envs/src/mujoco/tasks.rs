@@ -2,31 +2,13 @@
 //! `*_v5.py` with its default arguments. Observations are float64 in gymnasium and float32
 //! here (one rounding); everything else is computed in gymnasium's precision.
 
-use super::{Data, Task, VelNoise, np_sum};
+use super::{Data, Task, VelNoise, np_sum, np_sum_squares};
 use mujoco_rs::prelude::MjModel;
-use std::cell::RefCell;
 
 /// `ctrl_cost_weight * np.sum(np.square(action))` of a float32 action: NumPy 2 keeps it in
 /// float32 (a Python float is a weak scalar).
 fn ctrl_cost_f32(weight: f32, action: &[f32]) -> f64 {
-    let mut sq = [0.0f32; 32];
-    let sq = &mut sq[..action.len()];
-    for (s, &a) in sq.iter_mut().zip(action) {
-        *s = a * a;
-    }
-    f64::from(weight * np_sum(sq))
-}
-
-/// `np.sum(np.square(xs))` in float64, through one reused buffer (this runs every step).
-fn sum_sq_f64(xs: impl Iterator<Item = f64>) -> f64 {
-    thread_local! {
-        static SQUARES: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
-    }
-    SQUARES.with_borrow_mut(|buf| {
-        buf.clear();
-        buf.extend(xs.map(|x| x * x));
-        np_sum(buf)
-    })
+    f64::from(weight * np_sum_squares(action.iter().copied()))
 }
 
 fn write_all(obs: &mut [f32], parts: &[&[f64]]) {
@@ -182,11 +164,8 @@ impl Task for Walker2d {
 /// - OFENet's default aux target: the 27 qpos/qvel dims (contact forces left out, as in the paper)
 pub enum Ant {}
 
-fn clipped_contact_forces(data: &Data) -> impl Iterator<Item = f64> + '_ {
-    data.cfrc_ext()
-        .iter()
-        .flatten()
-        .map(|&f| f.clamp(-1.0, 1.0))
+fn clipped_contact_forces(data: &Data) -> impl ExactSizeIterator<Item = f64> + '_ {
+    (data.cfrc_ext().as_flattened().iter()).map(|&f| f.clamp(-1.0, 1.0))
 }
 
 impl Task for Ant {
@@ -222,7 +201,7 @@ impl Task for Ant {
         let forward = v[0] * 1.0;
         let survive = if Self::healthy(data) { 1.0 } else { 0.0 };
         let ctrl = ctrl_cost_f32(0.5, action);
-        let contact = 5e-4 * sum_sq_f64(clipped_contact_forces(data));
+        let contact = 5e-4 * np_sum_squares(clipped_contact_forces(data));
         terms.copy_from_slice(&[forward, -ctrl, -contact, survive]);
         (forward + survive) - (ctrl + contact)
     }
@@ -286,8 +265,8 @@ impl Task for Humanoid {
         let forward = 1.25 * v[0];
         let survive = if Self::healthy(data) { 5.0 } else { 0.0 };
         // Humanoid's control cost reads `data.ctrl` (float64), not the float32 action.
-        let ctrl = 0.1 * sum_sq_f64(data.ctrl().iter().copied());
-        let contact = (5e-7 * sum_sq_f64(data.cfrc_ext().iter().flatten().copied()))
+        let ctrl = 0.1 * np_sum_squares(data.ctrl().iter().copied());
+        let contact = (5e-7 * np_sum_squares(data.cfrc_ext().as_flattened().iter().copied()))
             .clamp(f64::NEG_INFINITY, 10.0);
         terms.copy_from_slice(&[survive, forward, -ctrl, -contact]);
         (forward + survive) - (ctrl + contact)
