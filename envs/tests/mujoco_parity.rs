@@ -10,7 +10,7 @@ use apex_envs::mujoco::{
 };
 use apex_envs::{Env, TimeLimit};
 use serde_json::Value;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Steps per trajectory: past HalfCheetah's 1000-step truncation, and several to dozens of
@@ -27,7 +27,11 @@ fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
         "{} is missing: run `scripts/setup-mujoco --venv`",
         python.display()
     );
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("mujoco/gymnasium_trajectory.py");
+    // The runtime value: a test binary reused from another checkout (one shared target dir)
+    // would carry that checkout's compile-time path.
+    let crate_dir = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    let script = crate_dir.join("mujoco/gymnasium_trajectory.py");
     let out = dir.join(format!("{id}.json"));
     // MuJoCo's Python side writes MUJOCO_LOG.TXT into its working directory.
     let status = Command::new(&python)

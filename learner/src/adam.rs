@@ -1,21 +1,26 @@
 //! Adam (Kingma & Ba 2015) with the whole update fused into one pass over each parameter.
 //!
 //! burn's Adam spends a dozen elementwise tensor ops (each allocating) per parameter per step;
-//! on the CPU that was a fifth of an OFENet + SAC update. Here each parameter is read into host
-//! memory once, `m`, `v` and `θ` are updated in one loop, and the result goes back as one tensor.
-//! On a GPU device the read and write are a device round trip per step.
+//! on the CPU that was a fifth of an OFENet + SAC update. Here `m`, `v` and `θ` are updated in
+//! one loop over each parameter's host buffer. The module is moved through the step, not cloned,
+//! so on the CPU that buffer is the parameter's own storage (no copy in or out) unless something
+//! else still holds the parameter, e.g. a [`apex_nets::Policy`] snapshot. On a GPU device the read
+//! and write are a device round trip per step.
 //!
 //! State format (a checkpoint's `optim-<name>.safetensors`, an `apex_proto::tensor_file`): for a
 //! parameter with id `ID` (decimal, see `apex_nets::stable_ids`), flat F32 tensors `ID.m` and
 //! `ID.v`, and metadata `ID.t` (steps taken), `format = "apex-adam"`, `version = "1"`.
 
 use apex_nets::burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use apex_nets::burn::tensor::{Gradients, Tensor, TensorData};
+use apex_nets::burn::tensor::{Gradients, Tensor};
 use apex_proto::tensor_file::{self, FileError, Named};
+use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 const FORMAT: &str = "apex-adam";
+/// Elements per task when a parameter's update is split over threads.
+const PARALLEL_CHUNK: usize = 1 << 15;
 const VERSION: &str = "1";
 
 /// Hyper-parameters as in PyTorch and the SAC/TD3 reference code.
@@ -61,10 +66,12 @@ impl ModuleMapper for Step<'_> {
             return param;
         };
         let (id, value, mapper) = param.consume();
-        let shape = value.dims();
         let device = value.device();
-        let mut theta = apex_nets::to_vec(value.without_autodiff());
-        let g = apex_nets::to_vec(grad);
+        let mut theta = value.without_autodiff().into_data();
+        let grad = grad.into_data();
+        let (Ok(p), Ok(g)) = (theta.as_mut_slice::<f32>(), grad.as_slice::<f32>()) else {
+            panic!("networks compute in f32");
+        };
         let Adam { cfg, moments } = &mut *self.adam;
         let s = moments.entry(id.val()).or_insert_with(|| Moments {
             m: vec![0.0; g.len()],
@@ -72,17 +79,56 @@ impl ModuleMapper for Step<'_> {
             t: 0,
         });
         s.t += 1;
-        // θ ← θ − lr · m̂ / (√v̂ + ε), with m̂ = m / (1 − β₁ᵗ), v̂ = v / (1 − β₂ᵗ).
         let (b1, b2) = (cfg.beta1, cfg.beta2);
-        let step = self.lr / (1.0 - b1.powi(s.t));
-        let v_scale = 1.0 / (1.0 - b2.powi(s.t)).sqrt();
-        for (((p, &g), m), v) in theta.iter_mut().zip(&g).zip(&mut s.m).zip(&mut s.v) {
+        let k = Coefs {
+            b1,
+            b2,
+            step: self.lr / (1.0 - b1.powi(s.t)),
+            v_scale: 1.0 / (1.0 - b2.powi(s.t)).sqrt(),
+            eps: cfg.eps,
+        };
+        // Large parameters are split over the learner's threads (the update runs in its pool).
+        let n = PARALLEL_CHUNK;
+        match g.len() >= 2 * n {
+            true => p
+                .par_chunks_mut(n)
+                .zip(g.par_chunks(n))
+                .zip(s.m.par_chunks_mut(n))
+                .zip(s.v.par_chunks_mut(n))
+                .for_each(|(((p, g), m), v)| k.apply(p, g, m, v)),
+            false => k.apply(p, g, &mut s.m, &mut s.v),
+        }
+        let tensor = Tensor::from_data(theta, &device).require_grad();
+        Param::from_mapped_value(id, tensor, mapper)
+    }
+}
+
+/// One step's coefficients.
+struct Coefs {
+    b1: f32,
+    b2: f32,
+    /// `lr / (1 − β₁ᵗ)`.
+    step: f32,
+    /// `1 / √(1 − β₂ᵗ)`.
+    v_scale: f32,
+    eps: f32,
+}
+
+impl Coefs {
+    /// θ ← θ − lr · m̂ / (√v̂ + ε), with m̂ = m / (1 − β₁ᵗ), v̂ = v / (1 − β₂ᵗ).
+    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let Self {
+            b1,
+            b2,
+            step,
+            v_scale,
+            eps,
+        } = *self;
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
             *m = b1 * *m + (1.0 - b1) * g;
             *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step * *m / (v.sqrt() * v_scale + cfg.eps);
+            *p -= step * *m / (v.sqrt() * v_scale + eps);
         }
-        let tensor = Tensor::from_data(TensorData::new(theta, shape), &device).require_grad();
-        Param::from_mapped_value(id, tensor, mapper)
     }
 }
 
@@ -95,12 +141,15 @@ impl Adam {
     }
 
     /// One step on every parameter of `module` that has a gradient in `grads`.
-    pub fn step<M: Module>(&mut self, lr: f64, module: M, grads: Gradients) -> M {
-        module.map(&mut Step {
+    pub fn step<M: Module>(&mut self, lr: f64, module: &mut M, grads: Gradients) {
+        let mut step = Step {
             adam: self,
             grads,
             lr: lr as f32,
-        })
+        };
+        // A panic here is a bug in the step itself (parameters are f32 by construction); it
+        // aborts rather than leave `module` moved out.
+        replace_with::replace_with_or_abort(module, |m| m.map(&mut step));
     }
 
     pub fn save(&self, path: &Path) -> Result<(), FileError> {
@@ -196,7 +245,7 @@ mod tests {
         let mut seen = Vec::new();
         for _ in 0..3 {
             let grads = m.w.val().square().sum().backward();
-            m = adam.step(0.1, m, grads);
+            adam.step(0.1, &mut m, grads);
             seen.push(apex_nets::to_vec(m.w.val()));
         }
         // Step 1: m̂ = g, v̂ = g², update = lr · sign(g).
@@ -236,7 +285,8 @@ mod tests {
         let x = Tensor::<2>::ones([4, 3], &dev);
         let mut adam = Adam::new(AdamConfig::default());
         let grads = net.forward(x).sum().backward();
-        let net = adam.step(1e-3, net, grads);
+        let mut net = net;
+        adam.step(1e-3, &mut net, grads);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("adam.safetensors");
         adam.save(&path).unwrap();

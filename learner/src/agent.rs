@@ -15,6 +15,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
+use std::sync::Arc;
 
 /// SAC's temperature, `α = exp(log_alpha)`, as a module so Adam and checkpoints treat it like
 /// any other parameter.
@@ -85,6 +86,10 @@ pub struct Agent {
     pub(crate) opt_critic: Adam,
     pub(crate) opt_alpha: Adam,
     pub(crate) rng: StdRng,
+    /// The threads updates run on (`TrainConfig::threads`): large GEMMs, Adam and Polyak steps
+    /// split over it, and inside it the caller is itself a worker, so a split op does not wait
+    /// for a sleeping thread to wake.
+    pool: Arc<rayon::ThreadPool>,
     /// RL updates done (OFENet pre-training steps not counted).
     pub grad_steps: u64,
     /// OFENet auxiliary steps done, pre-training included.
@@ -130,6 +135,7 @@ impl Agent {
             opt_critic: Adam::new(AdamConfig::default()),
             opt_alpha: Adam::new(AdamConfig::default()),
             rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
+            pool: thread_pool(cfg.threads),
             grad_steps: 0,
             aux_steps: 0,
             data,
@@ -186,6 +192,11 @@ impl Agent {
 
     /// One OFENet auxiliary step alone (pre-training).
     pub fn aux_update(&mut self, batch: &Batch) -> Option<f32> {
+        let pool = Arc::clone(&self.pool);
+        pool.install(|| self.aux_update_here(batch))
+    }
+
+    fn aux_update_here(&mut self, batch: &Batch) -> Option<f32> {
         let t = self.tensors(batch, None);
         let loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
         self.aux_steps += u64::from(loss.is_some());
@@ -200,6 +211,11 @@ impl Agent {
     /// [`Agent::update`] on a prioritized batch: the critic loss of each row is scaled by its
     /// importance weight (Schaul et al. 2016), and `td_abs` holds its new priority.
     pub fn update_weighted(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
+        let pool = Arc::clone(&self.pool);
+        pool.install(|| self.update_here(batch, weights))
+    }
+
+    fn update_here(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
         let t = self.tensors(batch, weights);
         let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
         self.aux_steps += u64::from(aux_loss.is_some());
@@ -232,16 +248,18 @@ impl Agent {
         };
         let value = loss.clone().into_scalar::<f32>();
         let grads = loss.backward();
-        self.critic = self
-            .opt_critic
-            .step(self.cfg.lr.critic, self.critic.clone(), grads);
+        self.opt_critic
+            .step(self.cfg.lr.critic, &mut self.critic, grads);
         (value, q_mean, td_abs)
     }
 
     /// Target critics (and TD3's target actor) follow the online ones.
     pub(crate) fn track_targets(&mut self) {
         let tau = self.cfg.tau;
-        self.critic_target = polyak(self.critic_target.clone(), &self.critic, tau);
+        // Moved through, not cloned, so `polyak` updates the targets' buffers in place.
+        replace_with::replace_with_or_abort(&mut self.critic_target, |t| {
+            polyak(t, &self.critic, tau)
+        });
         if let Some(t) = self.actor_target.take() {
             self.actor_target = Some(polyak(t, &self.actor, tau));
         }
@@ -296,4 +314,14 @@ impl Agent {
         self.critic_target = nets.critic_target;
         self.temperature = nets.temperature;
     }
+}
+
+/// A pool of `threads` workers (0 = one per core; `TrainConfig::validate` bounds it).
+fn thread_pool(threads: usize) -> Arc<rayon::ThreadPool> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("apex-learner-{i}"))
+        .build()
+        .unwrap_or_else(|e| panic!("cannot start the learner's {threads} threads: {e}"));
+    Arc::new(pool)
 }

@@ -93,6 +93,9 @@ pub struct TrainConfig {
     /// Env steps of the whole run.
     pub total_steps: usize,
     pub device: DeviceChoice,
+    /// Threads the learner's tensor ops may use (large GEMMs are split across them); 0 = every
+    /// core.
+    pub threads: usize,
     /// Envs stepped together by the single-process trainer.
     pub num_envs: usize,
     /// Feed the agent OFENet features (`false` = the raw observation, plain SAC/TD3).
@@ -148,6 +151,7 @@ impl Default for TrainConfig {
             seed: 0,
             total_steps: 1_000_000,
             device: DeviceChoice::Cpu,
+            threads: 0,
             num_envs: 1,
             use_ofenet: true,
             batch_size: 256,
@@ -195,6 +199,9 @@ pub enum ConfigError {
         source: std::io::Error,
     },
 }
+
+/// More learner threads than this is a typo, not a machine.
+const MAX_THREADS: usize = 1024;
 
 fn invalid(key: &'static str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
@@ -333,6 +340,12 @@ impl TrainConfig {
                 return Err(invalid("ofenet.target_tau", "must be in (0, 1]"));
             }
         }
+        if self.threads > MAX_THREADS {
+            return Err(invalid(
+                "threads",
+                format!("must be at most {MAX_THREADS} (0 = every core)"),
+            ));
+        }
         if !(0.0..1.0).contains(&self.gamma) {
             return Err(invalid("gamma", "must be in [0, 1)"));
         }
@@ -425,6 +438,16 @@ mod tests {
             ..TrainConfig::default()
         };
         assert!(cfg.validate().unwrap_err().to_string().contains("`gamma`"));
+        let cfg = TrainConfig {
+            threads: 1 << 20,
+            ..TrainConfig::default()
+        };
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("`threads`")
+        );
         let mut cfg = TrainConfig::default();
         cfg.critic.units = 0;
         assert!(

@@ -41,14 +41,13 @@ impl Features {
 
     /// One step on the auxiliary loss (BatchNorm in train mode); `None` without OFENet.
     pub fn aux_step(&mut self, s: &Tensor<2>, a: &Tensor<2>, s_next: &Tensor<2>) -> Option<f32> {
-        let ofenet = self.ofenet.take()?;
+        let ofenet = self.ofenet.as_mut()?;
         let loss = ofenet.aux_loss(s.clone(), a.clone(), s_next.clone());
         let value = loss.clone().into_scalar::<f32>();
-        let ofenet = self.optim.step(self.lr, ofenet, loss.backward());
+        self.optim.step(self.lr, ofenet, loss.backward());
         if let (Some(target), Some(tau)) = (self.target.take(), self.tau) {
-            self.target = Some(polyak(target, &ofenet, tau));
+            self.target = Some(polyak(target, ofenet, tau));
         }
-        self.ofenet = Some(ofenet);
         Some(value)
     }
 

@@ -34,9 +34,9 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
     let actor_loss = (logp.clone().mul_scalar(alpha) - q).mean();
     let actor_loss_value = actor_loss.clone().into_scalar::<f32>();
     let grads = actor_loss.backward();
-    agent.actor = agent
+    agent
         .opt_actor
-        .step(agent.cfg.lr.actor, agent.actor.clone(), grads);
+        .step(agent.cfg.lr.actor, &mut agent.actor, grads);
 
     // Temperature: min_α −α (log π + H̄), with H̄ = −dim(A) by default.
     if agent.cfg.sac.learn_alpha {
@@ -45,11 +45,11 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
             .sac
             .target_entropy
             .unwrap_or(-(agent.act_dim as f64));
-        let temperature = agent.temperature.take().expect("checked above");
+        let temperature = agent.temperature.as_mut().expect("checked above");
         let logp = logp.without_autodiff().add_scalar(target_entropy).mean();
         let loss = -(temperature.log_alpha.val() * logp).mean();
         let grads = loss.backward();
-        agent.temperature = Some(agent.opt_alpha.step(agent.cfg.lr.alpha, temperature, grads));
+        agent.opt_alpha.step(agent.cfg.lr.alpha, temperature, grads);
     }
 
     agent.track_targets();

@@ -35,9 +35,9 @@ pub fn update(agent: &mut Agent, t: &BatchTensors, f: &FeatureView) -> UpdateSta
         let loss = -q1.mean();
         actor_loss = Some(loss.clone().into_scalar::<f32>());
         let grads = loss.backward();
-        agent.actor = agent
+        agent
             .opt_actor
-            .step(agent.cfg.lr.actor, agent.actor.clone(), grads);
+            .step(agent.cfg.lr.actor, &mut agent.actor, grads);
         agent.track_targets();
     }
     UpdateStats {

@@ -302,6 +302,8 @@ impl Trainer {
         if !self.state.ofenet_pretrained {
             self.pretrain_ofenet()?;
         }
+        // Dropped before the updates so Adam finds the actor's weights unshared.
+        self.policy = None;
         for _ in 0..self.cfg.updates_per_step * n {
             self.replay
                 .sample(self.cfg.batch_size, &mut self.rng, &mut self.batch)?;

@@ -1,4 +1,4 @@
-use crate::{Torso, TorsoConfig};
+use crate::{Torso, TorsoConfig, dense};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, activation};
@@ -63,7 +63,7 @@ impl Actor {
 
     /// Gaussian: `(mean, log_std)` with log std clamped; deterministic: `(pre-tanh output, _)`.
     fn heads(&self, x: Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
-        let y = self.out.forward(self.torso.forward(x));
+        let y = dense(self.torso.forward(x), &self.out, None);
         match self.kind {
             ActorKind::Deterministic => (y, None),
             ActorKind::Gaussian => {

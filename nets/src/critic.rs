@@ -1,4 +1,4 @@
-use crate::{Torso, TorsoConfig};
+use crate::{Torso, TorsoConfig, dense};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
@@ -38,8 +38,8 @@ impl TwinCritic {
     /// `(Q1(x), Q2(x))`, each `batch × 1`.
     pub fn forward(&self, x: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         (
-            self.q1.out.forward(self.q1.torso.forward(x.clone())),
-            self.q2.out.forward(self.q2.torso.forward(x)),
+            dense(self.q1.torso.forward(x.clone()), &self.q1.out, None),
+            dense(self.q2.torso.forward(x), &self.q2.out, None),
         )
     }
 

@@ -4,6 +4,7 @@
 //! - [`Torso`]: the hidden layers in one of four connectivities, MLP-DenseNet among them.
 //! - [`Ofenet`]: `phi_s`, `phi_sa` and the linear head of the auxiliary task (thesis §2.3).
 //! - [`Actor`] (tanh-Gaussian for SAC, deterministic for TD3) and [`TwinCritic`].
+//! - [`dense`]: the fused `σ(x W + b)` every layer above runs through.
 //! - [`polyak`]: target-network tracking; [`Policy`]: batched inference from `f32` slices.
 //!
 //! Linear weights are stored `[in, out]` (burn's row layout), so a `safetensors` checkpoint holds
@@ -12,6 +13,7 @@
 mod activation;
 mod actor;
 mod critic;
+mod dense;
 mod device;
 mod ofenet;
 mod policy;
@@ -22,11 +24,12 @@ mod torso;
 pub use activation::Activation;
 pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
 pub use critic::TwinCritic;
+pub use dense::dense;
 pub use device::{DeviceChoice, DeviceError, device};
 pub use ofenet::{Ofenet, OfenetConfig};
 pub use policy::{Policy, PolicyError, PolicySpec};
 pub use polyak::{polyak, stable_ids};
-pub use tensor::{from_rows, to_vec};
+pub use tensor::{from_rows, to_vec, with_values};
 pub use torso::{Arch, Torso, TorsoConfig};
 
 pub use burn;

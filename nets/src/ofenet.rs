@@ -1,4 +1,4 @@
-use crate::{Activation, Arch, Torso, TorsoConfig};
+use crate::{Activation, Arch, Torso, TorsoConfig, dense};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor};
@@ -105,7 +105,7 @@ impl Ofenet {
 
     /// The head's prediction of (the chosen dimensions of) `s'`.
     pub fn predict(&self, s: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
-        self.head.forward(self.z_sa(self.z_s(s), a))
+        dense(self.z_sa(self.z_s(s), a), &self.head, None)
     }
 
     /// `s'` restricted to the predicted dimensions.

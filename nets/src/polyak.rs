@@ -1,5 +1,7 @@
+use crate::with_values;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
+use rayon::prelude::*;
 
 struct Collect(Vec<Tensor<1>>);
 
@@ -12,31 +14,53 @@ impl ModuleVisitor for Collect {
 
 struct Track {
     online: std::vec::IntoIter<Tensor<1>>,
-    tau: f64,
+    tau: f32,
 }
+
+/// Elements per task when a parameter is tracked on several threads.
+const PARALLEL_CHUNK: usize = 1 << 16;
 
 impl ModuleMapper for Track {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let Some(online) = self.online.next() else {
+            return param;
+        };
         let tau = self.tau;
-        match self.online.next() {
-            Some(online) => param.map(|t| {
-                let online = online.reshape(t.dims());
-                t.mul_scalar(1.0 - tau) + online.mul_scalar(tau)
-            }),
-            None => param,
-        }
+        let (id, target, mapper) = param.consume();
+        let device = target.device();
+        // One pass over the target's own buffer (unshared: `polyak` owns the target module).
+        let mut data = target.into_data();
+        let Ok(theta_t) = data.as_mut_slice::<f32>() else {
+            panic!("networks compute in f32");
+        };
+        with_values(online, |theta| {
+            let track = |(t, o): (&mut [f32], &[f32])| {
+                t.iter_mut()
+                    .zip(o)
+                    .for_each(|(t, &o)| *t = (1.0 - tau) * *t + tau * o);
+            };
+            match theta.len() >= 2 * PARALLEL_CHUNK {
+                true => theta_t
+                    .par_chunks_mut(PARALLEL_CHUNK)
+                    .zip(theta.par_chunks(PARALLEL_CHUNK))
+                    .for_each(track),
+                false => track((theta_t, theta)),
+            }
+        });
+        Param::from_mapped_value(id, Tensor::from_data(data, &device), mapper)
     }
 }
 
 /// `θ' ← τ θ + (1 − τ) θ'` for every float parameter, matched by traversal order (the two
 /// modules must share one definition). BatchNorm running statistics are visited as floats by
-/// burn, so a target OFENet tracks them the same way.
+/// burn, so a target OFENet tracks them the same way. Large parameters are split over the
+/// current rayon pool.
 pub fn polyak<M: Module>(target: M, online: &M, tau: f64) -> M {
     let mut collect = Collect(Vec::new());
     online.visit(&mut collect);
     target.map(&mut Track {
         online: collect.0.into_iter(),
-        tau,
+        tau: tau as f32,
     })
 }
 

@@ -1,4 +1,4 @@
-use crate::Activation;
+use crate::{Activation, dense};
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
@@ -117,11 +117,10 @@ impl Torso {
                 (Arch::D2rl, 1..) => Tensor::cat(vec![h.clone(), x.clone()], 1),
                 _ => h.clone(),
             };
-            let mut y = layer.forward(input);
-            if let Some(bn) = self.norms.get(i) {
-                y = bn.forward(y);
-            }
-            let y = self.activation.apply(y);
+            let y = match self.norms.get(i) {
+                Some(bn) => self.activation.apply(bn.forward(dense(input, layer, None))),
+                None => dense(input, layer, Some(self.activation)),
+            };
             h = match (self.arch, i) {
                 (Arch::Densenet, _) => Tensor::cat(vec![h, y], 1),
                 (Arch::Resnet, 1..) => y + h,
