@@ -20,7 +20,7 @@ use std::path::Path;
 
 const FORMAT: &str = "apex-adam";
 /// Elements per task when a parameter's update is split over threads.
-const PARALLEL_CHUNK: usize = 1 << 15;
+pub(crate) const PARALLEL_CHUNK: usize = 1 << 15;
 const VERSION: &str = "1";
 
 /// Hyper-parameters as in PyTorch and the SAC/TD3 reference code.

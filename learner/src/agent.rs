@@ -1,11 +1,11 @@
 //! The networks and optimisers of one agent, and the pieces SAC and TD3 share: batch upload,
 //! the critic regression step and target tracking.
 
-use crate::adam::{Adam, AdamConfig};
+use crate::adam::{Adam, AdamConfig, PARALLEL_CHUNK};
 use crate::config::{Algo, TrainConfig};
 use crate::features::Features;
 use crate::srank::srank;
-use apex_nets::burn::module::{Module, Param};
+use apex_nets::burn::module::{Module, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::{
     Actor, ActorKind, Policy, PolicySpec, TwinCritic, from_rows, polyak, stable_ids, to_vec,
@@ -88,8 +88,10 @@ pub struct Agent {
     pub(crate) rng: StdRng,
     /// The threads updates run on (`TrainConfig::threads`): large GEMMs, Adam and Polyak steps
     /// split over it, and inside it the caller is itself a worker, so a split op does not wait
-    /// for a sleeping thread to wake.
-    pool: Arc<rayon::ThreadPool>,
+    /// for a sleeping thread to wake. `None` when the networks are too small for any op to
+    /// split: then handing each update to the pool costs more than it could gain (Pendulum's
+    /// preset: 45 s instead of 39 s).
+    pool: Option<Arc<rayon::ThreadPool>>,
     /// RL updates done (OFENet pre-training steps not counted).
     pub grad_steps: u64,
     /// OFENet auxiliary steps done, pre-training included.
@@ -122,6 +124,12 @@ impl Agent {
                 TEMPERATURE_IDS,
             )
         });
+        let mut largest = Largest(0);
+        actor.visit(&mut largest);
+        critic.visit(&mut largest);
+        if let Some(o) = &features.ofenet {
+            o.visit(&mut largest);
+        }
         Self {
             obs_dim,
             act_dim,
@@ -135,7 +143,7 @@ impl Agent {
             opt_critic: Adam::new(AdamConfig::default()),
             opt_alpha: Adam::new(AdamConfig::default()),
             rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
-            pool: thread_pool(cfg.threads),
+            pool: splits(cfg.batch_size, largest.0).then(|| thread_pool(cfg.threads)),
             grad_steps: 0,
             aux_steps: 0,
             data,
@@ -192,8 +200,10 @@ impl Agent {
 
     /// One OFENet auxiliary step alone (pre-training).
     pub fn aux_update(&mut self, batch: &Batch) -> Option<f32> {
-        let pool = Arc::clone(&self.pool);
-        pool.install(|| self.aux_update_here(batch))
+        match self.pool.clone() {
+            Some(pool) => pool.install(|| self.aux_update_here(batch)),
+            None => self.aux_update_here(batch),
+        }
     }
 
     fn aux_update_here(&mut self, batch: &Batch) -> Option<f32> {
@@ -211,8 +221,10 @@ impl Agent {
     /// [`Agent::update`] on a prioritized batch: the critic loss of each row is scaled by its
     /// importance weight (Schaul et al. 2016), and `td_abs` holds its new priority.
     pub fn update_weighted(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
-        let pool = Arc::clone(&self.pool);
-        pool.install(|| self.update_here(batch, weights))
+        match self.pool.clone() {
+            Some(pool) => pool.install(|| self.update_here(batch, weights)),
+            None => self.update_here(batch, weights),
+        }
     }
 
     fn update_here(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
@@ -314,6 +326,21 @@ impl Agent {
         self.critic_target = nets.critic_target;
         self.temperature = nets.temperature;
     }
+}
+
+/// Largest parameter, in values.
+struct Largest(usize);
+
+impl ModuleVisitor for Largest {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0 = self.0.max(param.shape().num_elements());
+    }
+}
+
+/// Whether an update whose largest parameter has `largest` values has an op big enough to
+/// split over threads (that layer's GEMM at this batch size, or Adam on its weights).
+fn splits(batch: usize, largest: usize) -> bool {
+    batch * largest >= apex_nets::PARALLEL_MACS || largest >= 2 * PARALLEL_CHUNK
 }
 
 /// A pool of `threads` workers (0 = one per core; `TrainConfig::validate` bounds it).

@@ -131,7 +131,7 @@ pub trait DenseBackend: Backend {
         b: FloatTensor<Self>,
         act: Act,
     ) -> FloatTensor<Self>;
-    /// `σ(z)`, a new tensor.
+    /// `σ(z)`, a new tensor (σ alone, for layers with BatchNorm between the GEMM and σ).
     fn dense_activate(z: FloatTensor<Self>, act: Act) -> FloatTensor<Self>;
     /// `dy ⊙ σ'` from what the forward pass kept (see `Act::grad`).
     fn dense_act_grad(
@@ -153,6 +153,14 @@ fn packed(t: FlexTensor) -> FlexTensor {
         && t.as_slice::<f32>()
             .is_some_and(|s| s.len() * 4 == t.bytes().len());
     if exact { t } else { t.to_contiguous() }
+}
+
+/// A 2-d tensor a GEMM can read as it lies: any non-negative strides and offset (a column
+/// slice of a DenseNet gradient, a transposed view); anything else is copied once.
+fn strided(t: FlexTensor) -> FlexTensor {
+    let layout = t.layout();
+    let readable = layout.num_dims() == 2 && layout.strides().iter().all(|&s| s >= 0);
+    if readable { t } else { t.to_contiguous() }
 }
 
 fn values(t: &FlexTensor) -> &[f32] {
@@ -179,24 +187,26 @@ struct Mat<'a> {
 }
 
 impl<'a> Mat<'a> {
-    /// A packed 2-d tensor, or its transpose (by strides, without moving it).
+    /// A [`strided`] 2-d tensor, or its transpose (by strides, without moving it).
     fn of(t: &'a FlexTensor, transposed: bool) -> Self {
         let [r, c] = dims2(t);
-        let data = values(t);
+        let layout = t.layout();
+        let data = &t.storage::<f32>()[layout.start_offset()..];
+        let (rs, cs) = (layout.strides()[0], layout.strides()[1]);
         match transposed {
             false => Self {
                 data,
                 rows: r,
                 cols: c,
-                rs: c as isize,
-                cs: 1,
+                rs,
+                cs,
             },
             true => Self {
                 data,
                 rows: c,
                 cols: r,
-                rs: 1,
-                cs: c as isize,
+                rs: cs,
+                cs: rs,
             },
         }
     }
@@ -211,7 +221,7 @@ impl<'a> Mat<'a> {
 /// GEMMs with at least this many multiply-adds are split over the current rayon pool: below
 /// it, waking the other threads costs more than they save (measured on 2 cores: 256×256×256
 /// gains 30 %, 256×1024×12 loses 40 %).
-const PARALLEL_MACS: usize = 1 << 23;
+pub const PARALLEL_MACS: usize = 1 << 23;
 /// Narrowest column block a thread gets.
 const MIN_BLOCK_COLS: usize = 64;
 
@@ -292,7 +302,7 @@ fn gemm(dst: &mut [f32], accumulate: bool, lhs: Mat, rhs: Mat) {
 
 impl DenseBackend for Flex {
     fn dense(x: FlexTensor, w: FlexTensor, b: FlexTensor, act: Act) -> FlexTensor {
-        let (x, w, b) = (packed(x), packed(w), packed(b));
+        let (x, w, b) = (strided(x), strided(w), packed(b));
         let ([n, i], [wi, o]) = (dims2(&x), dims2(&w));
         assert!(
             wi == i && values(&b).len() == o,
@@ -350,7 +360,7 @@ impl DenseBackend for Flex {
 
 /// `op(a) · op(b)` as a new tensor, `op` the transpose where asked.
 fn product(a: FlexTensor, a_transposed: bool, b: FlexTensor, b_transposed: bool) -> FlexTensor {
-    let (a, b) = (packed(a), packed(b));
+    let (a, b) = (strided(a), strided(b));
     let (a, b) = (Mat::of(&a, a_transposed), Mat::of(&b, b_transposed));
     let shape = [a.rows, b.cols];
     let mut out = vec![0.0; a.rows * b.cols];
@@ -381,7 +391,24 @@ impl<B: DenseBackend> Backward<B, 3> for DenseStep {
     }
 }
 
-/// Differentiable [`DenseBackend::dense`]; the helpers are not differentiated again (their
+#[derive(Debug)]
+struct ActStep;
+
+impl<B: DenseBackend> Backward<B, 1> for ActStep {
+    /// What σ' needs, σ.
+    type State = (FloatTensor<B>, Act);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (kept, act) = ops.state;
+        let [node] = ops.parents;
+        let dy = grads.consume::<B>(&ops.node);
+        if let Some(node) = node {
+            grads.register::<B>(node.id, B::dense_act_grad(kept, dy, act));
+        }
+    }
+}
+
+/// Differentiable [`DenseBackend::dense`] and [`DenseBackend::dense_activate`]; the helpers are not differentiated again (their
 /// outputs are untracked).
 impl<B: DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
     fn dense(
@@ -414,7 +441,20 @@ impl<B: DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
     }
 
     fn dense_activate(z: FloatTensor<Self>, act: Act) -> FloatTensor<Self> {
-        untracked::<B, C>(B::dense_activate(z.into_primitive(), act))
+        let prep = ActStep.prepare::<C>([z.node()]).compute_bound().stateful();
+        let z = z.into_primitive();
+        match prep {
+            OpsKind::Tracked(prep) => {
+                let y = B::dense_activate(z.clone(), act);
+                let kept = if act.keeps_pre_activation() {
+                    z
+                } else {
+                    y.clone()
+                };
+                prep.finish((kept, act), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::dense_activate(z, act)),
+        }
     }
 
     fn dense_act_grad(
@@ -479,6 +519,14 @@ pub fn dense(x: Tensor<2>, layer: &Linear, act: Option<Activation>) -> Tensor<2>
     ))
 }
 
+/// `σ(x)` for a `batch × features` tensor, by the same kernels as [`dense`].
+pub fn activate(x: Tensor<2>, act: Activation) -> Tensor<2> {
+    match fused(&x) {
+        true => Tensor::from_dispatch(Dispatch::dense_activate(x.into_dispatch(), act.into())),
+        false => act.apply(x),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -513,9 +561,16 @@ mod tests {
             for (track_x, track_w) in [(true, true), (false, true), (true, false)] {
                 let layer = LinearConfig::new(7, 5).init(&dev);
                 let layer = if track_w { layer } else { layer.no_grad() };
-                let x0 = Tensor::<2>::random([9, 7], Distribution::Normal(0.0, 2.0), &dev);
+                // A column slice, so the input is a strided view.
+                let wide = Tensor::<2>::random([9, 10], Distribution::Normal(0.0, 2.0), &dev);
+                let x0 = wide.slice([0..9, 2..9]);
                 let x = if track_x { x0.require_grad() } else { x0 };
-                let probe = Tensor::<2>::random([9, 5], Distribution::Normal(0.0, 1.0), &dev);
+                // Concatenated behind other columns, as in a DenseNet, so the gradient that
+                // reaches the layer is a strided slice too.
+                let other = Tensor::<2>::ones([9, 3], &dev);
+                let probe = Tensor::<2>::random([9, 8], Distribution::Normal(0.0, 1.0), &dev);
+                let loss =
+                    |y: Tensor<2>| (Tensor::cat(vec![other.clone(), y], 1) * probe.clone()).sum();
                 let fused = dense(x.clone(), &layer, act);
                 let stock = layer.forward(x.clone());
                 let stock = act.map_or(stock.clone(), |a| a.apply(stock));
@@ -525,8 +580,8 @@ mod tests {
                     crate::to_vec(stock.clone()),
                     &what,
                 );
-                let g_fused = (fused * probe.clone()).sum().backward();
-                let g_stock = (stock * probe).sum().backward();
+                let g_fused = loss(fused).backward();
+                let g_stock = loss(stock).backward();
                 let grad = |t: &Tensor<2>, g| t.grad(g).map(crate::to_vec);
                 let grad1 = |t: &Tensor<1>, g| t.grad(g).map(crate::to_vec);
                 let w = layer.weight.val();
@@ -542,6 +597,32 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn activation_alone_matches_burns_forward_and_backward() {
+        let dev = Device::flex().autodiff();
+        for act in [
+            Activation::Relu,
+            Activation::Tanh,
+            Activation::LeakyRelu,
+            Activation::Swish,
+            Activation::Selu,
+        ] {
+            let x =
+                Tensor::<2>::random([6, 4], Distribution::Normal(0.0, 2.0), &dev).require_grad();
+            let probe = Tensor::<2>::random([6, 4], Distribution::Normal(0.0, 1.0), &dev);
+            let (fused, stock) = (activate(x.clone(), act), act.apply(x.clone()));
+            close(
+                crate::to_vec(fused.clone()),
+                crate::to_vec(stock.clone()),
+                &format!("{act:?}"),
+            );
+            let g_fused = (fused * probe.clone()).sum().backward();
+            let g_stock = (stock * probe).sum().backward();
+            let grad = |g| x.grad(g).map(crate::to_vec).expect("x is tracked");
+            close(grad(&g_fused), grad(&g_stock), &format!("{act:?} dx"));
         }
     }
 

@@ -1,4 +1,4 @@
-use crate::{Activation, dense};
+use crate::{Activation, activate, dense};
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
@@ -118,7 +118,7 @@ impl Torso {
                 _ => h.clone(),
             };
             let y = match self.norms.get(i) {
-                Some(bn) => self.activation.apply(bn.forward(dense(input, layer, None))),
+                Some(bn) => activate(bn.forward(dense(input, layer, None)), self.activation),
                 None => dense(input, layer, Some(self.activation)),
             };
             h = match (self.arch, i) {
