@@ -200,9 +200,14 @@ impl Agent {
 
     /// One OFENet auxiliary step alone (pre-training).
     pub fn aux_update(&mut self, batch: &Batch) -> Option<f32> {
+        self.on_pool(|a| a.aux_update_here(batch))
+    }
+
+    /// Runs `f` on the learner's pool when it has one.
+    fn on_pool<R: Send>(&mut self, f: impl FnOnce(&mut Self) -> R + Send) -> R {
         match self.pool.clone() {
-            Some(pool) => pool.install(|| self.aux_update_here(batch)),
-            None => self.aux_update_here(batch),
+            Some(pool) => pool.install(|| f(self)),
+            None => f(self),
         }
     }
 
@@ -221,10 +226,7 @@ impl Agent {
     /// [`Agent::update`] on a prioritized batch: the critic loss of each row is scaled by its
     /// importance weight (Schaul et al. 2016), and `td_abs` holds its new priority.
     pub fn update_weighted(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
-        match self.pool.clone() {
-            Some(pool) => pool.install(|| self.update_here(batch, weights)),
-            None => self.update_here(batch, weights),
-        }
+        self.on_pool(|a| a.update_here(batch, weights))
     }
 
     fn update_here(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
