@@ -13,14 +13,13 @@
 
 use apex_nets::burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Gradients, Tensor};
+use apex_nets::{PARALLEL_CHUNK, update_values};
 use apex_proto::tensor_file::{self, FileError, Named};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 const FORMAT: &str = "apex-adam";
-/// Elements per task when a parameter's update is split over threads.
-pub(crate) const PARALLEL_CHUNK: usize = 1 << 15;
 const VERSION: &str = "1";
 
 /// Hyper-parameters as in PyTorch and the SAC/TD3 reference code.
@@ -65,15 +64,11 @@ impl ModuleMapper for Step<'_> {
         let Some(grad) = param.val().grad_remove(&mut self.grads) else {
             return param;
         };
-        let (id, value, mapper) = param.consume();
-        let device = value.device();
-        let mut theta = value.without_autodiff().into_data();
+        let id = param.id.val();
         let grad = grad.into_data();
-        let (Ok(p), Ok(g)) = (theta.as_mut_slice::<f32>(), grad.as_slice::<f32>()) else {
-            panic!("networks compute in f32");
-        };
+        let g = grad.as_slice::<f32>().expect("networks compute in f32");
         let Adam { cfg, moments } = &mut *self.adam;
-        let s = moments.entry(id.val()).or_insert_with(|| Moments {
+        let s = moments.entry(id).or_insert_with(|| Moments {
             m: vec![0.0; g.len()],
             v: vec![0.0; g.len()],
             t: 0,
@@ -89,7 +84,7 @@ impl ModuleMapper for Step<'_> {
         };
         // Large parameters are split over the learner's threads (the update runs in its pool).
         let n = PARALLEL_CHUNK;
-        match g.len() >= 2 * n {
+        update_values(param, |p| match g.len() >= 2 * n {
             true => p
                 .par_chunks_mut(n)
                 .zip(g.par_chunks(n))
@@ -97,9 +92,7 @@ impl ModuleMapper for Step<'_> {
                 .zip(s.v.par_chunks_mut(n))
                 .for_each(|(((p, g), m), v)| k.apply(p, g, m, v)),
             false => k.apply(p, g, &mut s.m, &mut s.v),
-        }
-        let tensor = Tensor::from_data(theta, &device).require_grad();
-        Param::from_mapped_value(id, tensor, mapper)
+        })
     }
 }
 

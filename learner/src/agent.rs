@@ -1,7 +1,7 @@
 //! The networks and optimisers of one agent, and the pieces SAC and TD3 share: batch upload,
 //! the critic regression step and target tracking.
 
-use crate::adam::{Adam, AdamConfig, PARALLEL_CHUNK};
+use crate::adam::{Adam, AdamConfig};
 use crate::config::{Algo, TrainConfig};
 use crate::features::Features;
 use crate::srank::srank;
@@ -342,7 +342,7 @@ impl ModuleVisitor for Largest {
 /// Whether an update whose largest parameter has `largest` values has an op big enough to
 /// split over threads (that layer's GEMM at this batch size, or Adam on its weights).
 fn splits(batch: usize, largest: usize) -> bool {
-    batch * largest >= apex_nets::PARALLEL_MACS || largest >= 2 * PARALLEL_CHUNK
+    batch * largest >= apex_nets::PARALLEL_MACS || largest >= 2 * apex_nets::PARALLEL_CHUNK
 }
 
 /// A pool of `threads` workers (0 = one per core; `TrainConfig::validate` bounds it).

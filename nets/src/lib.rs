@@ -29,7 +29,7 @@ pub use device::{DeviceChoice, DeviceError, device};
 pub use ofenet::{Ofenet, OfenetConfig};
 pub use policy::{Policy, PolicyError, PolicySpec};
 pub use polyak::{polyak, stable_ids};
-pub use tensor::{from_rows, to_vec, with_values};
+pub use tensor::{PARALLEL_CHUNK, from_rows, to_vec, update_values, with_values};
 pub use torso::{Arch, Torso, TorsoConfig};
 
 pub use burn;

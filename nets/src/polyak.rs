@@ -1,4 +1,4 @@
-use crate::with_values;
+use crate::{PARALLEL_CHUNK, update_values, with_values};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
@@ -17,37 +17,29 @@ struct Track {
     tau: f32,
 }
 
-/// Elements per task when a parameter is tracked on several threads.
-const PARALLEL_CHUNK: usize = 1 << 16;
-
 impl ModuleMapper for Track {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let Some(online) = self.online.next() else {
             return param;
         };
         let tau = self.tau;
-        let (id, target, mapper) = param.consume();
-        let device = target.device();
         // One pass over the target's own buffer (unshared: `polyak` owns the target module).
-        let mut data = target.into_data();
-        let Ok(theta_t) = data.as_mut_slice::<f32>() else {
-            panic!("networks compute in f32");
-        };
-        with_values(online, |theta| {
-            let track = |(t, o): (&mut [f32], &[f32])| {
-                t.iter_mut()
-                    .zip(o)
-                    .for_each(|(t, &o)| *t = (1.0 - tau) * *t + tau * o);
-            };
-            match theta.len() >= 2 * PARALLEL_CHUNK {
-                true => theta_t
-                    .par_chunks_mut(PARALLEL_CHUNK)
-                    .zip(theta.par_chunks(PARALLEL_CHUNK))
-                    .for_each(track),
-                false => track((theta_t, theta)),
-            }
-        });
-        Param::from_mapped_value(id, Tensor::from_data(data, &device), mapper)
+        update_values(param, |theta_t| {
+            with_values(online, |theta| {
+                let track = |(t, o): (&mut [f32], &[f32])| {
+                    t.iter_mut()
+                        .zip(o)
+                        .for_each(|(t, &o)| *t = (1.0 - tau) * *t + tau * o);
+                };
+                match theta.len() >= 2 * PARALLEL_CHUNK {
+                    true => theta_t
+                        .par_chunks_mut(PARALLEL_CHUNK)
+                        .zip(theta.par_chunks(PARALLEL_CHUNK))
+                        .for_each(track),
+                    false => track((theta_t, theta)),
+                }
+            })
+        })
     }
 }
 
