@@ -1,4 +1,3 @@
-//! The `apex` command's library side: benchmarks, and the launcher of the distributed mode.
+//! The `apex` command's library side: the benchmarks (`apex bench`).
 
 pub mod bench;
-pub mod launch;

@@ -2,11 +2,16 @@
 
 use anyhow::{Context, Result, bail};
 use apex_learner::checkpoint;
-use apex_learner::{Algo, TrainConfig, Trainer};
+use apex_learner::{Status, TrainSummary};
 use apex_nets::{Arch, DeviceChoice};
+use apex_proto::{Algo, Mode};
+use apex_run::{SingleRun, TrainConfig, launch, run_dir};
 use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 use serde::de::{DeserializeOwned, IntoDeserializer, value::Error as DeError};
+use std::io::Write;
 use std::path::PathBuf;
+use std::sync::OnceLock;
 
 #[derive(Parser)]
 #[command(
@@ -65,7 +70,7 @@ struct TrainArgs {
     /// cpu | gpu (gpu needs a `--features gpu` build)
     #[arg(long, value_parser = parse_enum::<DeviceChoice>)]
     device: Option<DeviceChoice>,
-    /// TOML run config, layered on the paper defaults (learner/src/config.rs).
+    /// TOML run config, layered on the env's preset (run/src/config.rs).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Where config, metrics and checkpoint go (default: runs/<env>-<algo>-s<seed>-<time>).
@@ -102,58 +107,92 @@ struct EvalArgs {
 }
 
 fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
-    let mut cfg = match &args.config {
-        Some(path) => TrainConfig::from_file(path)?,
-        None => TrainConfig::preset(args.env.as_deref().unwrap_or("Pendulum-v1")),
+    let mode = if args.no_apex {
+        Mode::Single
+    } else {
+        Mode::Apex
     };
-    if let Some(env) = &args.env {
-        cfg.env_id = env.clone();
-    }
-    if let Some(algo) = args.algo {
-        cfg.algo = algo;
-    }
-    if args.no_ofe {
-        cfg.use_ofenet = false;
-    }
-    for torso in [&mut cfg.actor, &mut cfg.critic] {
-        if let Some(arch) = args.arch {
-            torso.arch = arch;
+    let cfg = apex_run::resolve(args.env.as_deref(), args.config.as_deref(), mode, |cfg| {
+        let l = &mut cfg.learner;
+        if let Some(algo) = args.algo {
+            l.algo = algo;
         }
-        if let Some(u) = args.units {
-            torso.units = u;
+        if args.no_ofe {
+            l.use_ofenet = false;
         }
-        if let Some(l) = args.layers {
-            torso.layers = l;
+        for torso in [&mut l.actor, &mut l.critic] {
+            if let Some(arch) = args.arch {
+                torso.arch = arch;
+            }
+            if let Some(u) = args.units {
+                torso.units = u;
+            }
+            if let Some(n) = args.layers {
+                torso.layers = n;
+            }
         }
-    }
-    if let Some(steps) = args.steps {
-        cfg.total_steps = steps;
-    }
-    if let Some(seed) = args.seed {
-        cfg.seed = seed;
-    }
-    if let Some(device) = args.device {
-        cfg.device = device;
-    }
-    if let Some(n) = args.actors {
-        cfg.actors.count = n;
-    }
-    if let Some(n) = args.envs_per_actor {
-        cfg.actors.envs_per_actor = n;
-    }
-    cfg.validate()?;
+        if let Some(steps) = args.steps {
+            l.total_steps = steps;
+        }
+        if let Some(seed) = args.seed {
+            l.seed = seed;
+        }
+        if let Some(device) = args.device {
+            l.device = device;
+        }
+        if let Some(n) = args.actors {
+            cfg.actors.count = n;
+        }
+        if let Some(n) = args.envs_per_actor {
+            cfg.actors.envs_per_actor = n;
+        }
+    })?;
     Ok(cfg)
 }
 
-fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    let algo = format!("{:?}", cfg.algo).to_lowercase();
-    PathBuf::from("runs").join(format!("{}-{algo}-s{}-{secs}", cfg.env_id, cfg.seed))
+/// The progress bar of `apex train`; log lines are written around it.
+static BAR: OnceLock<ProgressBar> = OnceLock::new();
+
+/// stderr, with the progress bar lifted off for the length of each write.
+struct AroundBar;
+
+impl Write for AroundBar {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match BAR.get() {
+            Some(bar) => bar.suspend(|| std::io::stderr().write(buf)),
+            None => std::io::stderr().write(buf),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
 }
 
-fn print_summary(s: &apex_learner::TrainSummary) {
+/// Draws the bar for a run of `total` env steps; the returned closure moves it.
+fn progress(total: u64, quiet: bool) -> impl FnMut(&Status) + 'static {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    let style = ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps, ETA {eta} {msg}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar());
+    bar.set_style(style);
+    let bar = BAR.get_or_init(|| bar).clone();
+    move |s: &Status| {
+        bar.set_position(s.env_steps);
+        let ret = s.last_eval_return.map_or("-".into(), |r| format!("{r:.1}"));
+        bar.set_message(format!("{} grad steps, return {ret}", s.grad_steps));
+    }
+}
+
+fn print_summary(s: &TrainSummary) {
+    if let Some(bar) = BAR.get() {
+        bar.finish_and_clear();
+    }
     println!(
         "done: {} env steps, {} grad steps in {:.0} s; last eval return {}, best {}; run dir {}",
         s.env_steps,
@@ -166,31 +205,33 @@ fn print_summary(s: &apex_learner::TrainSummary) {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
-    let mut trainer = match &args.resume {
-        Some(dir) if apex::launch::is_distributed(dir) => {
-            print_summary(&apex::launch::resume(dir, args.steps, args.quiet)?);
-            return Ok(());
-        }
-        Some(dir) => Trainer::resume(dir, args.steps)?,
+    let (cfg, dir, resumed) = match &args.resume {
+        Some(dir) => (run_dir::resumable(dir, args.steps)?, dir.clone(), true),
         None => {
             let cfg = resolve(&args)?;
             let dir = args
                 .run_dir
                 .clone()
-                .unwrap_or_else(|| default_run_dir(&cfg));
-            if !args.no_apex {
-                print_summary(&apex::launch::run(&cfg, &dir, args.quiet)?);
-                return Ok(());
-            }
-            Trainer::new(cfg, &dir)?
+                .unwrap_or_else(|| run_dir::default_dir(&cfg));
+            (cfg, dir, false)
         }
     };
-    if !args.quiet {
-        trainer = trainer.with_progress();
-    }
-    // Ctrl-C ends the run with an evaluation and a checkpoint, like a finished one.
-    trainer = trainer.stop_on(apex_telemetry::process::stop_flag()?);
-    print_summary(&trainer.run()?);
+    let status = progress(cfg.learner.total_steps as u64, args.quiet);
+    let summary = match (cfg.mode, resumed) {
+        (Mode::Apex, false) => launch::run(&cfg, &dir, status)?,
+        (Mode::Apex, true) => launch::resume(&cfg, &dir, status)?,
+        (Mode::Single, resumed) => {
+            let run = if resumed {
+                SingleRun::resume(cfg, &dir)?
+            } else {
+                SingleRun::new(cfg, &dir)?
+            };
+            // Ctrl-C ends the run with an evaluation and a checkpoint, like a finished one.
+            let stop = apex_process::stop_flag()?;
+            run.on_status(status).run(&stop)?
+        }
+    };
+    print_summary(&summary);
     Ok(())
 }
 
@@ -207,16 +248,17 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     let seed = args.seed.unwrap_or(cfg.eval_seed());
     let id = cfg.env_id.clone();
-    let r = apex_actor::evaluate(
-        &restored.agent.policy(),
+    let policy = restored.agent.policy();
+    let r = apex_envs::evaluate(
+        |obs| policy.act(obs, None),
         || apex_envs::make(&id),
         episodes,
         seed,
     )?;
     println!(
-        "{} {:?}: mean return {:.1} ± {:.1} over {} episodes (checkpoint at {} env steps, probe verified)",
+        "{} {}: mean return {:.1} ± {:.1} over {} episodes (checkpoint at {} env steps, probe verified)",
         cfg.env_id,
-        cfg.algo,
+        cfg.algo.name(),
         r.mean,
         r.std,
         r.returns.len(),
@@ -248,13 +290,7 @@ fn envs() {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    apex_process::init_logging_to(|| AroundBar);
     match Cli::parse().command {
         Command::Train(a) => train(a),
         Command::Eval(a) => eval(a),

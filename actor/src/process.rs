@@ -9,9 +9,9 @@
 
 use crate::{Collector, Exploration};
 use apex_envs::{EnvError, VecEnv, make};
-use apex_nets::{Policy, PolicyError};
+use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::wire::{Heartbeat, Hello, Role, TransitionBatch, WeightSnapshot, WireError};
-use apex_proto::{RunDir, RunDirError, RunId, Service};
+use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError};
 use serde::{Deserialize, Serialize};
@@ -80,8 +80,21 @@ pub enum ActorError {
     Transport(#[from] TransportError),
     #[error(transparent)]
     Wire(#[from] WireError),
-    #[error("algo = {0:?}: expected \"sac\" or \"td3\"")]
-    Algo(String),
+    #[error("{0}")]
+    Mismatch(String),
+}
+
+/// The keys of the run config an actor reads besides its sections: the env, the algorithm
+/// (its exploration) and the networks it loads weights into.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+struct ActorRun {
+    env_id: String,
+    algo: Algo,
+    seed: u64,
+    use_ofenet: Option<bool>,
+    ofenet: OfenetConfig,
+    actor: TorsoConfig,
 }
 
 struct ActorMetrics {
@@ -147,6 +160,8 @@ pub struct ActorProcess {
     control: Sender,
     policy: Option<Policy>,
     version: Option<u64>,
+    /// Of the networks this actor's config describes: weights for others are refused.
+    net_hash: u64,
     cfg: ActorsConfig,
     batch: TransitionBatch,
     buf: Vec<u8>,
@@ -170,16 +185,35 @@ impl ActorProcess {
     ) -> Result<Self, ActorError> {
         let cfg: ActorsConfig = run_dir.section("actors")?;
         let transport: TransportConfig = run_dir.section("transport")?;
-        let env_id = run_dir.string("env_id", &run_dir.spec.env_id)?;
-        let seed = ActorsConfig::seed(run_dir.integer("seed", 0)?, id, incarnation);
-        let exploration = match run_dir.string("algo", "sac")?.as_str() {
-            "sac" => Exploration::Sample,
-            "td3" => Exploration::Gaussian {
+        let run_cfg: ActorRun = run_dir.top_level()?;
+        let spec = &run_dir.spec;
+        let env_id = if run_cfg.env_id.is_empty() {
+            spec.env_id.clone()
+        } else {
+            run_cfg.env_id.clone()
+        };
+        let seed = ActorsConfig::seed(run_cfg.seed, id, incarnation);
+        let exploration = match run_cfg.algo {
+            Algo::Sac => Exploration::Sample,
+            Algo::Td3 => Exploration::Gaussian {
                 sigma: cfg.sigma(id as usize) as f32,
             },
-            other => return Err(ActorError::Algo(other.to_string())),
         };
         let envs = VecEnv::new(cfg.envs_per_actor.max(1), seed, || make(&env_id))?;
+        // This build's env must be the one the run was started with.
+        if envs.spec() != spec {
+            return Err(ActorError::Mismatch(format!(
+                "this build's {env_id} is {:?}; the run's spec.json says {spec:?}",
+                envs.spec()
+            )));
+        }
+        let net = PolicySpec {
+            kind: run_cfg.algo.into(),
+            obs_dim: spec.obs_dim(),
+            act_dim: spec.act_dim(),
+            ofenet: run_cfg.use_ofenet.unwrap_or(true).then_some(run_cfg.ofenet),
+            actor: run_cfg.actor,
+        };
         let link = Link::new(run, &transport, &format!("apex-actor-{id}"))?;
         let transitions = link.sender(Service::Transitions)?;
         let control = link.sender(Service::Control)?;
@@ -190,7 +224,8 @@ impl ActorProcess {
             role: Role::Actor,
             id,
             pid: std::process::id(),
-            spec_hash: 0,
+            spec_hash: spec.hash(),
+            net_hash: net.hash(),
         }
         .encode(run.hash(), &mut buf);
         control.send(&buf)?;
@@ -211,6 +246,7 @@ impl ActorProcess {
             policy: None,
             version: None,
             batch: empty_batch(id),
+            net_hash: net.hash(),
             buf,
             obs_dim,
             act_dim,
@@ -243,28 +279,27 @@ impl ActorProcess {
 
     /// Loads the newest weight snapshot, if one arrived; a bad one is counted and skipped.
     fn refresh_weights(&mut self) {
-        // Decoded in place: the one copy out of shared memory is the snapshot's own.
-        let run = self.run;
+        // Decoded in place: the one copy out of shared memory is the one the loader keeps.
+        let (run, net_hash) = (self.run, self.net_hash);
         let mut newest = None;
-        let drained = self
-            .weights
-            .drain(|b| newest = Some(WeightSnapshot::decode(b, run, None)));
+        let drained = self.weights.drain(|b| {
+            newest = Some(
+                WeightSnapshot::view(b, run, Some(net_hash))
+                    .map(|w| (w.version, w.safetensors.to_vec())),
+            )
+        });
         if let Err(e) = drained {
             tracing::warn!(error = %e, "weights receive failed");
         }
         let Some(snapshot) = newest else { return };
-        let loaded = snapshot.map_err(|e| e.to_string()).and_then(|w| {
-            let device = apex_nets::burn::tensor::Device::flex();
-            let (policy, spec) = Policy::from_bytes(&w.safetensors, &device)
-                .map_err(|e: PolicyError| e.to_string())?;
-            if (spec.obs_dim, spec.act_dim) != (self.obs_dim, self.act_dim) {
-                return Err(format!(
-                    "weights for obs_dim {}, act_dim {}; this run has {}, {}",
-                    spec.obs_dim, spec.act_dim, self.obs_dim, self.act_dim
-                ));
-            }
-            Ok((w.version, policy))
-        });
+        let loaded = snapshot
+            .map_err(|e| e.to_string())
+            .and_then(|(version, bytes)| {
+                let device = apex_nets::burn::tensor::Device::flex();
+                let (policy, _) =
+                    Policy::from_bytes(bytes, &device).map_err(|e: PolicyError| e.to_string())?;
+                Ok((version, policy))
+            });
         match loaded {
             Ok((version, policy)) => {
                 if self.version.is_none() {

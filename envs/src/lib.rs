@@ -5,12 +5,14 @@
 //! - [`TimeLimit`]: gymnasium's `TimeLimit` wrapper; [`make`] applies it from the registry.
 //! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on.
 //! - [`registry`]: gymnasium ids to constructors, and the catalogue `apex envs` prints.
+//! - [`evaluate`]: the deterministic evaluation episodes of a policy.
 //! - classic control (plain equations), [`rapier`]: pure-Rust tasks (a planar runner, the
 //!   thesis' placement task), and, with the `mujoco` feature, [`mujoco`]: the locomotion tasks
 //!   of the paper on real MuJoCo.
 
 mod classic;
 mod env;
+mod evaluate;
 #[cfg(feature = "mujoco")]
 pub mod mujoco;
 pub mod rapier;
@@ -21,6 +23,7 @@ mod vec_env;
 pub use apex_proto::{BoxSpace, RunSpec};
 pub use classic::{MountainCarContinuous, Pendulum};
 pub use env::{Env, EnvError, Outcome, RewardTerm};
+pub use evaluate::{EvalResult, evaluate};
 pub use registry::make;
 pub use time_limit::TimeLimit;
 pub use vec_env::{VecEnv, VecStep};

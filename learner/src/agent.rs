@@ -2,7 +2,7 @@
 //! the critic regression step and target tracking.
 
 use crate::adam::{Adam, AdamConfig};
-use crate::config::{Algo, TrainConfig};
+use crate::config::LearnerConfig;
 use crate::features::Features;
 use crate::srank::srank;
 use apex_nets::burn::module::{Module, ModuleVisitor, Param};
@@ -10,6 +10,7 @@ use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::{
     Actor, ActorKind, Policy, PolicySpec, TwinCritic, from_rows, polyak, stable_ids, to_vec,
 };
+use apex_proto::Algo;
 use apex_replay::Batch;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -71,7 +72,7 @@ const CRITIC_IDS: u64 = 3 << 40;
 const TEMPERATURE_IDS: u64 = 4 << 40;
 
 pub struct Agent {
-    pub(crate) cfg: TrainConfig,
+    pub(crate) cfg: LearnerConfig,
     pub(crate) obs_dim: usize,
     pub(crate) act_dim: usize,
     /// Plain device for data; parameters live on its autodiff twin.
@@ -86,7 +87,7 @@ pub struct Agent {
     pub(crate) opt_critic: Adam,
     pub(crate) opt_alpha: Adam,
     pub(crate) rng: StdRng,
-    /// The threads updates run on (`TrainConfig::threads`): large GEMMs, Adam and Polyak steps
+    /// The threads updates run on (`LearnerConfig::threads`): large GEMMs, Adam and Polyak steps
     /// split over it, and inside it the caller is itself a worker, so a split op does not wait
     /// for a sleeping thread to wake. `None` when the networks are too small for any op to
     /// split: then handing each update to the pool costs more than it could gain (Pendulum's
@@ -100,7 +101,7 @@ pub struct Agent {
 
 impl Agent {
     /// Fresh networks for `obs_dim`/`act_dim`, initialised from `cfg.seed`.
-    pub fn new(cfg: &TrainConfig, obs_dim: usize, act_dim: usize, data: Device) -> Self {
+    pub fn new(cfg: &LearnerConfig, obs_dim: usize, act_dim: usize, data: Device) -> Self {
         data.seed(cfg.seed);
         let dev = data.clone().autodiff();
         let ofe_cfg = cfg.use_ofenet.then_some(&cfg.ofenet);
@@ -109,10 +110,7 @@ impl Agent {
             Some(o) => (o.z_s_dim(obs_dim), o.z_sa_dim(obs_dim, act_dim)),
             None => (obs_dim, obs_dim + act_dim),
         };
-        let kind = match cfg.algo {
-            Algo::Sac => ActorKind::Gaussian,
-            Algo::Td3 => ActorKind::Deterministic,
-        };
+        let kind = ActorKind::from(cfg.algo);
         let actor = stable_ids(Actor::new(kind, zs, act_dim, &cfg.actor, &dev), ACTOR_IDS);
         let critic = stable_ids(TwinCritic::new(zsa, &cfg.critic, &dev), CRITIC_IDS);
         let temperature = (cfg.algo == Algo::Sac).then(|| {
@@ -151,7 +149,7 @@ impl Agent {
         }
     }
 
-    pub fn config(&self) -> &TrainConfig {
+    pub fn config(&self) -> &LearnerConfig {
         &self.cfg
     }
 
@@ -166,13 +164,7 @@ impl Agent {
 
     /// The shape of [`Agent::policy`], sent with its weights.
     pub fn policy_spec(&self) -> PolicySpec {
-        PolicySpec {
-            kind: self.actor.kind(),
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
-            ofenet: self.cfg.use_ofenet.then(|| self.cfg.ofenet.clone()),
-            actor: self.cfg.actor.clone(),
-        }
+        self.cfg.policy_spec(self.obs_dim, self.act_dim)
     }
 
     pub(crate) fn tensors(&self, b: &Batch, weights: Option<&[f32]>) -> BatchTensors {
@@ -345,7 +337,7 @@ fn splits(batch: usize, largest: usize) -> bool {
     batch * largest >= apex_nets::PARALLEL_MACS || largest >= 2 * apex_nets::PARALLEL_CHUNK
 }
 
-/// A pool of `threads` workers (0 = one per core; `TrainConfig::validate` bounds it).
+/// A pool of `threads` workers (0 = one per core; `LearnerConfig::validate` bounds it).
 fn thread_pool(threads: usize) -> Arc<rayon::ThreadPool> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -4,9 +4,9 @@
 //! |---|---|
 //! | `model.safetensors` | every network, keys = field paths (`actor.torso.layers.0.weight`, `critic_target.q1.out.bias`, `ofenet.phi_s.norms.0.running_mean`, …); Linear weights are `[in, out]`. Loads with `safetensors.torch.load_file`. |
 //! | `optim-{ofenet,actor,critic,alpha}.safetensors` | Adam moments per parameter id (format in `adam.rs`) |
-//! | `replay.safetensors` | the replay buffer (format in `apex_replay::snapshot`) |
+//! | `replay.safetensors` | single-process runs: the replay buffer (format in `apex_replay::snapshot`); the replay server of a distributed run keeps its own data |
 //! | `state.json` | [`TrainState`]: counters, best return, the probe |
-//! | `config.toml` | the resolved [`TrainConfig`] |
+//! | `config.toml` | the learner's keys of the run config ([`LearnerConfig`]) |
 //!
 //! The probe is a few observations and the greedy actions the saved policy gives them; loading
 //! recomputes and compares them bit for bit, so a checkpoint that does not restore exactly the
@@ -15,7 +15,7 @@
 
 use crate::adam::{Adam, AdamConfig};
 use crate::agent::{Agent, OPTIMISERS};
-use crate::config::{ConfigError, TrainConfig};
+use crate::config::{ConfigError, LearnerConfig};
 use apex_nets::burn::store::{ModuleSnapshot, SafetensorsStore};
 use apex_nets::burn::tensor::Device;
 use apex_replay::ReplayBuffer;
@@ -80,11 +80,12 @@ fn optim_file(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("optim-{name}.safetensors"))
 }
 
-/// Writes a checkpoint of `agent`, `replay` and `state` to `dir`, replacing any there.
+/// Writes a checkpoint of `agent`, `replay` (where this process owns one) and `state` to
+/// `dir`, replacing any there.
 pub fn save(
     dir: &Path,
     agent: &Agent,
-    replay: &ReplayBuffer,
+    replay: Option<&ReplayBuffer>,
     state: &TrainState,
 ) -> Result<(), CheckpointError> {
     let tmp = dir.with_extension("tmp");
@@ -101,10 +102,13 @@ pub fn save(
     for (name, optim) in OPTIMISERS.iter().zip(agent.optimizers()) {
         optim.save(&optim_file(&tmp, name))?;
     }
-    replay.save(&tmp.join("replay.safetensors"))?;
+    if let Some(replay) = replay {
+        replay.save(&tmp.join(REPLAY))?;
+    }
     let json = serde_json::to_string_pretty(state).map_err(|e| invalid(&tmp, e))?;
     std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
-    std::fs::write(tmp.join("config.toml"), agent.config().to_toml()).map_err(io(&tmp))?;
+    let cfg = toml::to_string_pretty(agent.config()).map_err(|e| invalid(&tmp, e))?;
+    std::fs::write(tmp.join("config.toml"), cfg).map_err(io(&tmp))?;
     // Never a moment without a complete checkpoint on disk: the previous one is kept as
     // `<dir>.old` until the new one is in place.
     let old = previous(dir);
@@ -128,11 +132,14 @@ pub fn previous(dir: &Path) -> PathBuf {
     dir.with_extension("old")
 }
 
+const REPLAY: &str = "replay.safetensors";
+
 /// A restored checkpoint.
 pub struct Restored {
-    pub cfg: TrainConfig,
+    pub cfg: LearnerConfig,
     pub agent: Agent,
-    pub replay: ReplayBuffer,
+    /// The replay of a single-process run.
+    pub replay: Option<ReplayBuffer>,
     pub state: TrainState,
 }
 
@@ -153,21 +160,20 @@ pub fn find(run_dir: &Path) -> Option<PathBuf> {
 /// Restores a checkpoint with the config, env spec and device it records.
 pub fn restore(dir: &Path) -> Result<Restored, CheckpointError> {
     let cfg = config(dir)?;
-    cfg.validate()?;
     let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
     let data = apex_nets::device(cfg.device)?;
     load(dir, &cfg, spec.obs_dim(), spec.act_dim(), data)
 }
 
-/// Reads the resolved config of a checkpoint.
-pub fn config(dir: &Path) -> Result<TrainConfig, CheckpointError> {
-    Ok(TrainConfig::from_file(&dir.join("config.toml"))?)
+/// Reads (and validates) the learner config of a checkpoint.
+pub fn config(dir: &Path) -> Result<LearnerConfig, CheckpointError> {
+    Ok(LearnerConfig::from_file(&dir.join("config.toml"))?)
 }
 
 /// Restores a checkpoint written by [`save`] and verifies its probe.
 pub fn load(
     dir: &Path,
-    cfg: &TrainConfig,
+    cfg: &LearnerConfig,
     obs_dim: usize,
     act_dim: usize,
     data: Device,
@@ -207,7 +213,11 @@ pub fn load(
     }
     agent.grad_steps = state.grad_steps;
     agent.aux_steps = state.aux_steps;
-    let replay = ReplayBuffer::load(&dir.join("replay.safetensors"), obs_dim, act_dim)?;
+    let replay_file = dir.join(REPLAY);
+    let replay = replay_file
+        .exists()
+        .then(|| ReplayBuffer::load(&replay_file, obs_dim, act_dim))
+        .transpose()?;
     if !state.probe.obs.is_empty() {
         let actions = agent.policy().act(&state.probe.obs, None);
         if actions != state.probe.actions {

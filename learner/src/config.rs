@@ -1,23 +1,13 @@
-//! Every hyper-parameter of a run, in one struct whose `Default` is the thesis' setting
-//! (chapter 3 "Ours": OFENet 8×30 Swish with BatchNorm, actor and critics MLP-DenseNet 2×2048,
-//! the original SAC/TD3 hyper-parameters). Presets (`presets/*.toml`), a `--config` file and flags override
-//! it in that order; unknown keys are errors.
+//! The learner's hyper-parameters: one struct whose `Default` is the thesis' setting (chapter 3
+//! "Ours": OFENet 8×30 Swish with BatchNorm, actor and critics MLP-DenseNet 2×2048, the
+//! original SAC/TD3 hyper-parameters). These are the top-level keys and sections of a run's
+//! `config.toml` that the learner reads; the whole file (with the keys of the other roles) is
+//! `apex_run::TrainConfig`, which flattens this struct into it.
 
-use apex_actor::{ActorsConfig, Exploration};
 use apex_nets::{DeviceChoice, OfenetConfig, TorsoConfig};
-use apex_replay::{PrioritizedConfig, RateLimiter, RateLimiterConfig};
-use apex_telemetry::process::MetricsConfig;
-use apex_transport::TransportConfig;
+use apex_proto::Algo;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Algo {
-    #[default]
-    Sac,
-    Td3,
-}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,9 +73,11 @@ impl Default for Td3Config {
     }
 }
 
+/// Unknown keys are not refused here: the learner reads its keys out of the whole run config.
+/// `apex_run::TrainConfig` refuses unknown keys for the file as a whole.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TrainConfig {
+#[serde(default)]
+pub struct LearnerConfig {
     /// gymnasium id.
     pub env_id: String,
     pub algo: Algo,
@@ -96,21 +88,14 @@ pub struct TrainConfig {
     /// Threads the learner's tensor ops may use (large GEMMs are split across them); 0 = every
     /// core.
     pub threads: usize,
-    /// Envs stepped together by the single-process trainer.
-    pub num_envs: usize,
     /// Feed the agent OFENet features (`false` = the raw observation, plain SAC/TD3).
     pub use_ofenet: bool,
     pub batch_size: usize,
-    pub replay_capacity: usize,
     pub gamma: f64,
     /// Polyak rate of the target critics (and TD3's target actor).
     pub tau: f64,
-    /// Uniform random actions before the policy acts.
-    pub random_steps: usize,
-    /// OFENet updates on the random data before RL starts (thesis Algorithm 1).
+    /// OFENet updates on the warm-up data before RL starts (thesis Algorithm 1).
     pub ofenet_pretrain_steps: usize,
-    /// (OFENet + RL) updates per env step once training starts.
-    pub updates_per_step: usize,
     /// Env steps between evaluations.
     pub eval_every: usize,
     pub eval_episodes: usize,
@@ -129,21 +114,9 @@ pub struct TrainConfig {
     /// Distributed mode: minibatches requested from the replay ahead of the update that
     /// uses them, so sampling overlaps the update.
     pub sample_prefetch: usize,
-    /// Distributed mode: the actor processes.
-    pub actors: ActorsConfig,
-    /// Distributed mode: the replay server's prioritized replay.
-    pub prioritized: PrioritizedConfig,
-    /// Distributed mode: the replay ratio. `min_size` plays the role of `random_steps` (the
-    /// replay serves nothing before it holds that many warm-up transitions), and
-    /// `samples_per_insert = batch_size × updates_per_step` keeps the single-process ratio.
-    pub rate_limiter: RateLimiterConfig,
-    /// Distributed mode: limits of the shared-memory services.
-    pub transport: TransportConfig,
-    /// Distributed mode: the ports of each process's Prometheus `/metrics`.
-    pub metrics: MetricsConfig,
 }
 
-impl Default for TrainConfig {
+impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
             env_id: "Pendulum-v1".into(),
@@ -152,15 +125,11 @@ impl Default for TrainConfig {
             total_steps: 1_000_000,
             device: DeviceChoice::Cpu,
             threads: 0,
-            num_envs: 1,
             use_ofenet: true,
             batch_size: 256,
-            replay_capacity: 1_000_000,
             gamma: 0.99,
             tau: 0.005,
-            random_steps: 10_000,
             ofenet_pretrain_steps: 10_000,
-            updates_per_step: 1,
             eval_every: 5_000,
             eval_episodes: 10,
             srank_delta: 0.01,
@@ -173,11 +142,6 @@ impl Default for TrainConfig {
             td3: Td3Config::default(),
             publish_weights_every: 100,
             sample_prefetch: 4,
-            actors: ActorsConfig::default(),
-            prioritized: PrioritizedConfig::default(),
-            rate_limiter: RateLimiterConfig::default(),
-            transport: TransportConfig::default(),
-            metrics: MetricsConfig::default(),
         }
     }
 }
@@ -186,12 +150,8 @@ impl Default for TrainConfig {
 pub enum ConfigError {
     #[error("config key `{key}`: {reason}")]
     Invalid { key: &'static str, reason: String },
-    #[error("{path}: {source}")]
-    Parse {
-        path: String,
-        #[source]
-        source: Box<toml::de::Error>,
-    },
+    #[error("{path}: {reason}")]
+    Parse { path: String, reason: String },
     #[error("cannot read {path}: {source}")]
     Read {
         path: String,
@@ -203,85 +163,26 @@ pub enum ConfigError {
 /// More learner threads than this is a typo, not a machine.
 const MAX_THREADS: usize = 1024;
 
-fn invalid(key: &'static str, reason: impl Into<String>) -> ConfigError {
+pub fn invalid(key: &'static str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key,
         reason: reason.into(),
     }
 }
 
-macro_rules! mujoco_preset {
-    ($id:literal, $extra:literal) => {
-        (
-            $id,
-            concat!(
-                "env_id = \"",
-                $id,
-                "\"\n",
-                $extra,
-                include_str!("../presets/mujoco-v5.toml")
-            ),
-        )
-    };
-}
-
-/// Presets shipped in the binary, picked by env id when no `--config` is given: sizes that
-/// learn the classic-control tasks in minutes on two cores, and the MuJoCo tasks' setting.
-const PRESETS: &[(&str, &str)] = &[
-    ("Pendulum-v1", include_str!("../presets/Pendulum-v1.toml")),
-    (
-        "MountainCarContinuous-v0",
-        include_str!("../presets/MountainCarContinuous-v0.toml"),
-    ),
-    mujoco_preset!("HalfCheetah-v5", ""),
-    mujoco_preset!("Hopper-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Walker2d-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Ant-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Humanoid-v5", ""),
-];
-
-impl TrainConfig {
-    /// Parses TOML layered on the paper defaults.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: origin.to_string(),
-            source: Box::new(e),
-        })
-    }
-
+impl LearnerConfig {
+    /// The learner's keys of the run config at `path` (a run directory's `config.toml`).
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.display().to_string(),
             source,
         })?;
-        Self::from_toml(&text, &path.display().to_string())
-    }
-
-    /// The embedded preset for `env_id`, or the paper defaults for that env.
-    pub fn preset(env_id: &str) -> Self {
-        PRESETS
-            .iter()
-            .find(|(id, _)| *id == env_id)
-            .and_then(|(id, text)| Self::from_toml(text, id).ok())
-            .unwrap_or_else(|| Self {
-                env_id: env_id.to_string(),
-                ..Self::default()
-            })
-    }
-
-    /// Fills in what the env decides where the config leaves it open: OFENet predicts
-    /// `env.aux_target_dims()` (the paper leaves out Ant's and Humanoid's contact forces) unless
-    /// `ofenet.target_dims` names dims. A new run calls this before writing its `config.toml`.
-    pub fn apply_env_defaults(&mut self, env: &dyn apex_envs::Env) {
-        if self.ofenet.target_dims.is_empty()
-            && let Some(dims) = env.aux_target_dims()
-        {
-            self.ofenet.target_dims = dims;
-        }
-    }
-
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# unserialisable config: {e}\n"))
+        let cfg: Self = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// First seed of the evaluation episodes: offset from the run seed so evaluation never
@@ -290,13 +191,14 @@ impl TrainConfig {
         self.seed.wrapping_add(1_000_000)
     }
 
-    /// How the trainer's collector explores.
-    pub fn exploration(&self) -> Exploration {
-        match self.algo {
-            Algo::Sac => Exploration::Sample,
-            Algo::Td3 => Exploration::Gaussian {
-                sigma: self.td3.exploration_noise as f32,
-            },
+    /// The shape of the policy these settings build for an env, as weight snapshots carry it.
+    pub fn policy_spec(&self, obs_dim: usize, act_dim: usize) -> apex_nets::PolicySpec {
+        apex_nets::PolicySpec {
+            kind: self.algo.into(),
+            obs_dim,
+            act_dim,
+            ofenet: self.use_ofenet.then(|| self.ofenet.clone()),
+            actor: self.actor.clone(),
         }
     }
 
@@ -304,10 +206,7 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let positive = [
             ("total_steps", self.total_steps),
-            ("num_envs", self.num_envs),
             ("batch_size", self.batch_size),
-            ("replay_capacity", self.replay_capacity),
-            ("updates_per_step", self.updates_per_step),
             ("eval_every", self.eval_every),
             ("eval_episodes", self.eval_episodes),
             ("actor.units", self.actor.units),
@@ -315,9 +214,6 @@ impl TrainConfig {
             ("td3.policy_delay", self.td3.policy_delay),
             ("publish_weights_every", self.publish_weights_every),
             ("sample_prefetch", self.sample_prefetch),
-            ("actors.count", self.actors.count),
-            ("actors.envs_per_actor", self.actors.envs_per_actor),
-            ("actors.flush_rows", self.actors.flush_rows),
         ];
         for (key, v) in positive {
             if v == 0 {
@@ -377,29 +273,26 @@ impl TrainConfig {
                 return Err(invalid(key, "must be a non-negative number"));
             }
         }
-        self.prioritized
-            .validate()
-            .map_err(|e| invalid("prioritized", e.to_string()))?;
-        RateLimiter::new(self.rate_limiter.clone())
-            .map_err(|e| invalid("rate_limiter", e.to_string()))?;
-        let rl = &self.rate_limiter;
-        let burst =
-            (self.actors.flush_rows as f64 * rl.samples_per_insert).max(self.batch_size as f64);
-        if rl.samples_per_insert > 0.0 && rl.tolerance < burst {
-            return Err(invalid(
-                "rate_limiter.tolerance",
-                format!(
-                    "must cover one actor batch (actors.flush_rows × samples_per_insert = {burst}), or inserts could stall"
-                ),
-            ));
-        }
-        if self.transport.max_actors < self.actors.count {
-            return Err(invalid(
-                "transport.max_actors",
-                format!("must be at least actors.count ({})", self.actors.count),
-            ));
-        }
         Ok(())
+    }
+
+    /// Checks the config against the env it trains on.
+    pub fn validate_for(&self, spec: &apex_proto::RunSpec) -> Result<(), ConfigError> {
+        match self
+            .ofenet
+            .target_dims
+            .iter()
+            .find(|&&d| d >= spec.obs_dim())
+        {
+            Some(&d) if self.use_ofenet => Err(invalid(
+                "ofenet.target_dims",
+                format!(
+                    "dimension {d} is outside the {}-dim observation",
+                    spec.obs_dim()
+                ),
+            )),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -408,100 +301,40 @@ mod tests {
     use super::*;
 
     #[test]
-    fn presets_parse_and_validate() {
-        for (id, text) in PRESETS {
-            let cfg = TrainConfig::from_toml(text, id).unwrap();
-            assert_eq!(cfg.env_id, *id);
-            cfg.validate().unwrap();
-        }
-        TrainConfig::default().validate().unwrap();
-        let hopper = TrainConfig::preset("Hopper-v5");
-        assert_eq!((hopper.actor.units, hopper.ofenet.layers), (256, 6));
-        assert_eq!(TrainConfig::preset("HalfCheetah-v5").ofenet.layers, 8);
-        assert_eq!(TrainConfig::preset("Swimmer-v5").actor.units, 2048);
-    }
-
-    #[test]
-    fn unknown_keys_are_errors_that_name_the_key() {
-        let err = TrainConfig::from_toml("batch_sise = 3", "run.toml").unwrap_err();
-        assert!(err.to_string().contains("batch_sise"), "{err}");
-        let err = TrainConfig::from_toml("[actor]\nunits = 3\nwidth = 2", "run.toml").unwrap_err();
-        assert!(err.to_string().contains("width"), "{err}");
-    }
-
-    #[test]
     fn impossible_values_name_the_key() {
-        let err = TrainConfig::from_toml("batch_size = -1", "run.toml").unwrap_err();
-        assert!(err.to_string().contains("batch_size"), "{err}");
-        let cfg = TrainConfig {
+        let cfg = LearnerConfig {
             gamma: 1.5,
-            ..TrainConfig::default()
+            ..LearnerConfig::default()
         };
         assert!(cfg.validate().unwrap_err().to_string().contains("`gamma`"));
-        let cfg = TrainConfig {
+        let cfg = LearnerConfig {
             threads: 1 << 20,
-            ..TrainConfig::default()
+            ..LearnerConfig::default()
         };
-        assert!(
-            cfg.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("`threads`")
-        );
-        let mut cfg = TrainConfig::default();
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("`threads`"), "{err}");
+        let mut cfg = LearnerConfig::default();
         cfg.critic.units = 0;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("critic.units"), "{err}");
+        LearnerConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn reads_its_keys_out_of_a_whole_run_config() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("config.toml");
+        std::fs::write(
+            &path,
+            "batch_size = 64\nnum_envs = 3\n[actors]\ncount = 5\n",
+        )
+        .unwrap();
+        assert_eq!(LearnerConfig::from_file(&path).unwrap().batch_size, 64);
+        std::fs::write(&path, "batch_size = -1\n").unwrap();
+        let err = LearnerConfig::from_file(&path).unwrap_err().to_string();
         assert!(
-            cfg.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("critic.units")
+            err.contains("batch_size") && err.contains("config.toml"),
+            "{err}"
         );
-    }
-
-    /// An env whose last two observation dims are contact forces.
-    struct WithContacts(apex_envs::RunSpec);
-
-    impl apex_envs::Env for WithContacts {
-        fn spec(&self) -> &apex_envs::RunSpec {
-            &self.0
-        }
-        fn reset(&mut self, _: Option<u64>, _: &mut [f32]) -> Result<(), apex_envs::EnvError> {
-            Ok(())
-        }
-        fn step(
-            &mut self,
-            _: &[f32],
-            _: &mut [f32],
-        ) -> Result<apex_envs::Outcome, apex_envs::EnvError> {
-            Err(apex_envs::EnvError::NotReset(self.0.env_id.clone()))
-        }
-        fn aux_target_dims(&self) -> Option<Vec<usize>> {
-            Some(vec![0, 1])
-        }
-    }
-
-    #[test]
-    fn the_env_picks_ofenets_targets_unless_the_config_names_them() {
-        let env = WithContacts(apex_envs::RunSpec {
-            env_id: "Contacts-v0".into(),
-            observation_space: apex_envs::BoxSpace::uniform(4, -1.0, 1.0),
-            action_space: apex_envs::BoxSpace::uniform(1, -1.0, 1.0),
-            max_episode_steps: 10,
-        });
-        let mut cfg = TrainConfig::default();
-        cfg.apply_env_defaults(&env);
-        assert_eq!(cfg.ofenet.target_dims, vec![0, 1]);
-        cfg.ofenet.target_dims = vec![3];
-        cfg.apply_env_defaults(&env);
-        assert_eq!(cfg.ofenet.target_dims, vec![3]);
-        let mut pendulum = TrainConfig::preset("Pendulum-v1");
-        pendulum.apply_env_defaults(&*apex_envs::make("Pendulum-v1").unwrap());
-        assert!(pendulum.ofenet.target_dims.is_empty());
-    }
-
-    #[test]
-    fn round_trips_through_toml() {
-        let cfg = TrainConfig::preset("Pendulum-v1");
-        assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), "x").unwrap(), cfg);
     }
 }

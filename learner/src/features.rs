@@ -104,12 +104,17 @@ impl FeatureView {
 
 #[cfg(test)]
 pub(crate) mod tests {
-    use crate::{Agent, TrainConfig};
+    use crate::{Agent, LearnerConfig};
     use apex_envs::{VecEnv, make};
     use apex_nets::burn::tensor::Device;
     use apex_replay::{Batch, ReplayBuffer};
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
+
+    /// The learner's keys of the embedded Pendulum-v1 preset: small networks.
+    pub(crate) fn pendulum_config() -> LearnerConfig {
+        toml::from_str(include_str!("../../run/presets/Pendulum-v1.toml")).unwrap()
+    }
 
     /// Random-policy Pendulum transitions, as the thesis collects for the auxiliary score.
     pub(crate) fn pendulum_replay(steps: usize) -> ReplayBuffer {
@@ -139,7 +144,7 @@ pub(crate) mod tests {
 
     #[test]
     fn aux_loss_falls_on_pendulum_data() {
-        let cfg = TrainConfig::preset("Pendulum-v1");
+        let cfg = pendulum_config();
         let mut agent = Agent::new(&cfg, 3, 1, Device::flex());
         let replay = pendulum_replay(500);
         let (mut rng, mut batch) = (StdRng::seed_from_u64(1), Batch::default());

@@ -1,25 +1,29 @@
-//! The learner: SAC and TD3 on OFENet features, as in Kei Ota's thesis (Part I).
+//! The learner: SAC and TD3 on OFENet features, as in Kei Ota's thesis (Part I), and the one
+//! training loop that both modes of a run share.
 //!
-//! Read in this order: [`config`] (every hyper-parameter), [`features`] (OFENet's auxiliary
-//! step), [`agent`] (networks, optimisers, the shared critic step), [`adam`], [`sac`] and [`td3`] (one
-//! update each, top to bottom), [`srank`], [`checkpoint`] (on-disk format), [`trainer`] (the
-//! single-process loop: the thesis' "w/o Ape-X" mode), [`apex`] (the learner process of the
-//! distributed mode).
+//! Read in this order: [`config`] (every hyper-parameter of the learner), [`features`]
+//! (OFENet's auxiliary step), [`agent`] (networks, optimisers, the shared critic step),
+//! [`adam`], [`sac`] and [`td3`] (one update each, top to bottom), [`srank`], [`checkpoint`]
+//! (on-disk format), [`learner`] (the loop, fed by an [`Experience`] and feeding a
+//! [`WeightSink`]), [`remote`] (the replay server and the weight broadcast of the distributed
+//! mode). The single-process mode's experience lives with the run assembly (`apex-run`), which
+//! owns the actors' collector too: this crate knows nothing of actors.
 
 pub mod adam;
 pub mod agent;
-pub mod apex;
 pub mod checkpoint;
 pub mod config;
+mod evaluator;
 pub mod features;
+pub mod learner;
 pub mod metrics;
+pub mod remote;
 pub mod sac;
 pub mod srank;
 pub mod td3;
 #[cfg(test)]
 mod tests;
-pub mod trainer;
 
 pub use agent::{Agent, UpdateStats};
-pub use config::{Algo, ConfigError, TrainConfig};
-pub use trainer::{TrainError, TrainSummary, Trainer};
+pub use config::{ConfigError, LearnerConfig};
+pub use learner::{Draw, Experience, Learner, Status, TrainError, TrainSummary, WeightSink};

@@ -2,7 +2,7 @@
 //! a crashed run keeps every line written before the crash.
 
 use crate::agent::UpdateStats;
-use apex_actor::EvalResult;
+use apex_envs::EvalResult;
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};

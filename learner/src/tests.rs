@@ -1,11 +1,11 @@
 //! Properties of one update that the method relies on.
 
-use crate::config::{Algo, TrainConfig};
-use crate::features::tests::pendulum_replay;
+use crate::features::tests::{pendulum_config, pendulum_replay};
 use crate::{Agent, sac, td3};
 use apex_nets::burn::module::{Module, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::to_vec;
+use apex_proto::Algo;
 use apex_replay::Batch;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -25,7 +25,7 @@ fn params<M: Module>(m: &M) -> Vec<f32> {
 }
 
 fn agent_and_batch(algo: Algo) -> (Agent, Batch) {
-    let mut cfg = TrainConfig::preset("Pendulum-v1");
+    let mut cfg = pendulum_config();
     cfg.algo = algo;
     cfg.td3.policy_delay = 1;
     let agent = Agent::new(&cfg, 3, 1, Device::flex());

@@ -17,6 +17,15 @@ pub enum ActorKind {
     Deterministic,
 }
 
+impl From<apex_proto::Algo> for ActorKind {
+    fn from(algo: apex_proto::Algo) -> Self {
+        match algo {
+            apex_proto::Algo::Sac => Self::Gaussian,
+            apex_proto::Algo::Td3 => Self::Deterministic,
+        }
+    }
+}
+
 /// The policy network. Actions live in `[-1, 1]^act_dim`; the env boundary rescales them.
 #[derive(Module, Debug)]
 pub struct Actor {

@@ -20,12 +20,7 @@ impl PolicySpec {
     /// FNV-1a of the spec's JSON: weight snapshots carry it, so a receiver can tell at once
     /// whether they fit the networks it holds.
     pub fn hash(&self) -> u64 {
-        serde_json::to_string(self)
-            .unwrap_or_default()
-            .bytes()
-            .fold(0xcbf2_9ce4_8422_2325, |h, b| {
-                (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-            })
+        apex_proto::fnv1a(serde_json::to_string(self).unwrap_or_default().as_bytes())
     }
 }
 
@@ -101,8 +96,10 @@ impl Policy {
     }
 
     /// Rebuilds a policy from [`Policy::to_bytes`]; every tensor must fit the spec it carries.
-    pub fn from_bytes(bytes: &[u8], device: &Device) -> Result<(Self, PolicySpec), PolicyError> {
-        let spec = read_spec(bytes)?;
+    /// Takes the bytes by value: the loader keeps them, so a caller holding a borrowed
+    /// snapshot makes the one copy here.
+    pub fn from_bytes(bytes: Vec<u8>, device: &Device) -> Result<(Self, PolicySpec), PolicyError> {
+        let spec = read_spec(&bytes)?;
         let phi_s = spec
             .ofenet
             .as_ref()
@@ -110,7 +107,7 @@ impl Policy {
         let z_s = phi_s.as_ref().map_or(spec.obs_dim, Torso::out_dim);
         let actor = Actor::new(spec.kind, z_s, spec.act_dim, &spec.actor, device);
         let mut nets = PolicyNets { phi_s, actor };
-        let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()));
+        let mut store = SafetensorsStore::from_bytes(Some(bytes));
         let applied = nets
             .load_from(&mut store)
             .map_err(|e| PolicyError::Weights(e.to_string()))?;
@@ -198,7 +195,7 @@ mod tests {
             actor: torso,
         };
         let bytes = policy.to_bytes(&spec).unwrap();
-        let (back, got) = Policy::from_bytes(&bytes, &device).unwrap();
+        let (back, got) = Policy::from_bytes(bytes, &device).unwrap();
         assert_eq!(got, spec);
         let obs = [0.1, -0.5, 2.0, 1.0, 0.0, -3.0];
         assert_eq!(back.act(&obs, None), policy.act(&obs, None));
@@ -210,7 +207,7 @@ mod tests {
         let mut other = spec.clone();
         other.actor.units = 8;
         let wrong = policy.to_bytes(&other).unwrap();
-        assert!(Policy::from_bytes(&wrong, &device).is_err());
-        assert!(Policy::from_bytes(b"garbage", &device).is_err());
+        assert!(Policy::from_bytes(wrong, &device).is_err());
+        assert!(Policy::from_bytes(b"garbage".to_vec(), &device).is_err());
     }
 }

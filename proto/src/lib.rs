@@ -4,15 +4,19 @@
 //! directory every process reads ([`run_dir`]), and the versioned tensor files that on-disk
 //! state is written in. No transport code lives here.
 
+mod atomic;
 pub mod run_dir;
 pub mod services;
 mod space;
 mod spec;
 pub mod tensor_file;
+mod vocab;
 pub mod wire;
 
+pub use atomic::{write_atomic, write_atomic_with};
 pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};
 pub use spec::RunSpec;
 pub use tensor_file::FileError;
+pub use vocab::{Algo, Mode, fnv1a};

@@ -67,16 +67,16 @@ impl RunDir {
         }
     }
 
-    /// A top-level string key (e.g. `env_id`), or `default` where absent.
-    pub fn string(&self, key: &str, default: &str) -> Result<String, RunDirError> {
-        match self.config.get(key) {
-            None => Ok(default.to_string()),
-            Some(toml::Value::String(s)) => Ok(s.clone()),
-            Some(v) => Err(RunDirError::Invalid {
+    /// The top-level keys (and sections) that `T` names, as `T`; other keys are left to the
+    /// roles that read them.
+    pub fn top_level<T: DeserializeOwned>(&self) -> Result<T, RunDirError> {
+        self.config
+            .clone()
+            .try_into()
+            .map_err(|e| RunDirError::Invalid {
                 path: self.path.join("config.toml").display().to_string(),
-                reason: format!("{key} = {v} is not a string"),
-            }),
-        }
+                reason: e.to_string(),
+            })
     }
 
     /// A top-level integer key (e.g. `seed`), or `default` where absent.
@@ -129,6 +129,12 @@ mod tests {
         let run = RunDir::open(dir.path()).unwrap();
         assert_eq!(run.spec, spec);
         assert_eq!(run.integer("seed", 0).unwrap(), 3);
+        #[derive(Debug, Default, Deserialize)]
+        #[serde(default)]
+        struct Top {
+            seed: u64,
+        }
+        assert_eq!(run.top_level::<Top>().unwrap().seed, 3);
         assert_eq!(
             run.section::<Part>("part").unwrap(),
             Part {

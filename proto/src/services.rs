@@ -58,6 +58,11 @@ impl RunId {
     pub fn service(&self, service: Service) -> String {
         format!("apex/{}/{}", self.0, service.name())
     }
+
+    /// `apex/<run>/wake-<role>`: the event a role sleeps on until a message for it arrives.
+    pub fn wake(&self, role: crate::wire::Role) -> String {
+        format!("apex/{}/wake-{}", self.0, role.name())
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -99,6 +104,10 @@ mod tests {
         assert_eq!(
             run.service(Service::Transitions),
             "apex/pendulum_0-a/transitions"
+        );
+        assert_eq!(
+            run.wake(crate::wire::Role::Learner),
+            "apex/pendulum_0-a/wake-learner"
         );
         for bad in ["", "a/b", "has space", "dots.are.out", &"x".repeat(65)] {
             assert!(RunId::new(bad).is_err(), "{bad:?}");

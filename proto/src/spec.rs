@@ -21,6 +21,12 @@ impl RunSpec {
     pub fn act_dim(&self) -> usize {
         self.action_space.dim()
     }
+
+    /// FNV-1a of the spec's JSON: what [`crate::wire::Hello`] carries, so a process started
+    /// for another env (or other bounds) is refused before it sends a transition.
+    pub fn hash(&self) -> u64 {
+        crate::fnv1a(serde_json::to_string(self).unwrap_or_default().as_bytes())
+    }
 }
 
 #[cfg(test)]

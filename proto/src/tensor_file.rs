@@ -30,7 +30,11 @@ fn invalid(path: &Path, reason: impl ToString) -> FileError {
     }
 }
 
-/// Writes `tensors` with `format`, `version` and `meta` as metadata.
+// The file is little-endian; the in-memory f32s are written and read as they are.
+const _: () = assert!(cfg!(target_endian = "little"));
+
+/// Writes `tensors` with `format`, `version` and `meta` as metadata, whole or not at all.
+/// The tensors' own buffers are streamed to the file: no copy of the data is made.
 pub fn save(
     path: &Path,
     format: &str,
@@ -38,15 +42,10 @@ pub fn save(
     meta: &[(String, String)],
     tensors: &[Named<'_>],
 ) -> Result<(), FileError> {
-    let bytes: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|(_, _, data)| data.iter().flat_map(|v| v.to_le_bytes()).collect())
-        .collect();
     let views = tensors
         .iter()
-        .zip(&bytes)
-        .map(|((name, shape, _), b)| {
-            TensorView::new(Dtype::F32, shape.clone(), b)
+        .map(|(name, shape, data)| {
+            TensorView::new(Dtype::F32, shape.clone(), bytemuck::cast_slice(data))
                 .map(|v| (name.as_str(), v))
                 .map_err(|e| invalid(path, e))
         })
@@ -56,8 +55,11 @@ pub fn save(
         ("version".to_string(), version.to_string()),
     ]);
     header.extend(meta.iter().cloned());
-    let buf = safetensors::serialize(views, Some(header)).map_err(|e| invalid(path, e))?;
-    std::fs::write(path, buf).map_err(|source| FileError::Io {
+    let header = Some(header);
+    crate::write_atomic_with(path, |tmp| {
+        safetensors::serialize_to_file(views, header, tmp).map_err(std::io::Error::other)
+    })
+    .map_err(|source| FileError::Io {
         path: path.display().to_string(),
         source,
     })
@@ -92,11 +94,7 @@ pub fn load(path: &Path, format: &str, version: &str) -> Result<Loaded, FileErro
                 format!("{name} is {:?}, not F32", view.dtype()),
             ));
         }
-        let data: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let data: Vec<f32> = bytemuck::pod_collect_to_vec(view.data());
         if data.iter().any(|x| !x.is_finite()) {
             return Err(invalid(path, format!("{name} holds non-finite values")));
         }

@@ -1,10 +1,12 @@
-//! Experience replay: the uniform FIFO buffer of the single-process trainer, and the
-//! prioritized replay with its rate limiter, and the `apex-replay` server built on them
-//! ([`server`]).
+//! Experience replay: the uniform FIFO buffer of the single-process mode, the prioritized
+//! replay with its rate limiter, and (feature `server`, on by default) the `apex-replay`
+//! server built on them ([`server`]). Without the feature this is a plain library: no
+//! shared memory, no metrics, no process code.
 
 mod error;
 mod prioritized;
 mod rate_limiter;
+#[cfg(feature = "server")]
 pub mod server;
 mod snapshot;
 mod storage;

@@ -7,7 +7,8 @@
 //! queued and the actors wait: back-pressure, not loss), applies priority updates, records
 //! actor heartbeats, then answers sample requests while the limiter allows sampling. Every
 //! message is decoded and validated first; a bad one is counted under its reason and dropped,
-//! and the server carries on.
+//! and the server carries on. An actor whose hello names another env spec is refused, and its
+//! transitions with it, until it says hello with the run's spec.
 
 use crate::{
     PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
@@ -18,13 +19,13 @@ use apex_proto::wire::{
     Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReplyRef, SampleRequest,
     TransitionBatch, WireError,
 };
-use apex_proto::{RunId, Service};
+use apex_proto::{RunId, RunSpec, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError, Wake};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -126,6 +127,9 @@ struct State {
     replay: PrioritizedReplay,
     limiter: RateLimiter,
     expect: Expect,
+    spec_hash: u64,
+    /// Actors whose hello was refused: their transitions are dropped too.
+    refused: HashSet<u32>,
     rng: StdRng,
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
@@ -149,12 +153,12 @@ impl Server {
     pub fn new(
         run: &RunId,
         cfg: &ServerConfig,
-        obs_dim: usize,
-        act_dim: usize,
+        spec: &RunSpec,
         seed: u64,
         metrics: &Metrics,
         snapshot: Option<&Path>,
     ) -> Result<Self, ServerError> {
+        let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
         let replay = match snapshot {
             Some(path) => PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
             None => PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
@@ -180,6 +184,8 @@ impl Server {
                 obs_dim,
                 act_dim,
             },
+            spec_hash: spec.hash(),
+            refused: HashSet::new(),
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
             pending: VecDeque::new(),
             sample: PrioritizedBatch::default(),
@@ -209,12 +215,7 @@ impl Server {
 
     /// Writes the replay (rows, priorities, keys) to `path`, whole or not at all.
     pub fn save(&self, path: &Path) -> Result<(), FileError> {
-        let tmp = path.with_extension("tmp");
-        self.state.replay.save(&tmp)?;
-        std::fs::rename(&tmp, path).map_err(|source| FileError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        self.state.replay.save(path)
     }
 
     /// Serves until `stop` is set.
@@ -257,6 +258,14 @@ impl State {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
+        if self.refused.contains(&batch.actor) {
+            let e = WireError::OtherSpec {
+                what: "env spec",
+                expected: self.spec_hash,
+                got: 0,
+            };
+            return self.reject(Service::Transitions, &e);
+        }
         let before = self.replay.len() as u64;
         match self.replay.insert_view(&batch) {
             Ok(_) => {
@@ -305,10 +314,18 @@ impl State {
         let kind = apex_proto::wire::Header::peek(bytes).map(|h| h.kind);
         match kind {
             Ok(Kind::Hello) => match Hello::decode(bytes, self.expect.run) {
-                Ok(h) => {
-                    self.m.actors.inc(1);
-                    tracing::info!(actor = h.id, pid = h.pid, "actor connected");
-                }
+                Ok(h) => match h.check(self.spec_hash, None) {
+                    Ok(()) => {
+                        self.refused.remove(&h.id);
+                        self.m.actors.inc(1);
+                        tracing::info!(actor = h.id, pid = h.pid, "actor connected");
+                    }
+                    Err(e) => {
+                        tracing::error!(actor = h.id, pid = h.pid, error = %e, "actor refused");
+                        self.refused.insert(h.id);
+                        self.reject(Service::Control, &e);
+                    }
+                },
                 Err(e) => self.reject(Service::Control, &e),
             },
             Ok(Kind::Heartbeat) => match Heartbeat::decode(bytes, self.expect.run) {

@@ -3,7 +3,7 @@
 
 use super::BenchArgs;
 use anyhow::Result;
-use apex_learner::{Agent, TrainConfig};
+use apex_learner::{Agent, LearnerConfig};
 use apex_nets::{Activation, Arch, OfenetConfig, TorsoConfig};
 use apex_replay::Batch;
 use rand::rngs::StdRng;
@@ -19,7 +19,7 @@ const INFER_BATCH: usize = 32;
 
 /// The peer's exact networks: OFENet 8×30 Swish DenseNet without BatchNorm, SAC actor and
 /// critics as 2×U ReLU MLPs, Adam 3e-4 everywhere.
-fn peer_config(units: usize) -> TrainConfig {
+fn peer_config(units: usize) -> LearnerConfig {
     let mlp = TorsoConfig {
         arch: Arch::Mlp,
         units,
@@ -27,7 +27,7 @@ fn peer_config(units: usize) -> TrainConfig {
         activation: Activation::Relu,
         batch_norm: false,
     };
-    TrainConfig {
+    LearnerConfig {
         batch_size: BATCH,
         ofenet: OfenetConfig {
             layers: 8,
@@ -39,7 +39,7 @@ fn peer_config(units: usize) -> TrainConfig {
         },
         actor: mlp.clone(),
         critic: mlp,
-        ..TrainConfig::default()
+        ..LearnerConfig::default()
     }
 }
 

@@ -11,11 +11,12 @@
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
 use super::BenchArgs;
-use crate::launch::{sibling, signal};
 use anyhow::{Context, Result, bail};
+use apex_process::endpoint;
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
-use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_run::launch::{sibling, signal};
+use apex_telemetry::{fetch, scrape_value};
 use apex_transport::{Link, TransportConfig};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};

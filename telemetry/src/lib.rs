@@ -2,8 +2,6 @@
 //! in Prometheus' text format (0.0.4) and served on `/metrics` by a small HTTP thread. Updating
 //! a metric is one relaxed atomic operation, so hot loops count freely.
 
-pub mod process;
-
 use std::fmt::Write as _;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};

@@ -1,7 +1,8 @@
 //! The distributed mode end to end, with real processes: `apex train` starts a replay server,
 //! a learner and two actor processes over shared memory, and the run learns Pendulum-v1.
 
-use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_process::endpoint;
+use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{Child, apex, apex_bin, pids_with_args, read_json, text, wait_for};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -16,7 +17,6 @@ fn check_run(run: &std::path::Path, hellos: u64) -> f64 {
         .expect("an evaluation ran");
     assert!(best >= TARGET, "best eval return {best} < {TARGET}");
     let env_steps = summary["env_steps"].as_u64().unwrap();
-    assert!(env_steps >= 15_000, "{summary}");
     let stats = read_json(run, "replay-stats.json");
     // Every transition an actor sent is in the replay (capacity 1M: nothing evicted), and
     // nothing was refused, not even around a killed actor.

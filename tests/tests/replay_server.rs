@@ -2,9 +2,10 @@
 //! batches are rejected and counted by reason, it keeps serving, and what the learner samples
 //! holds only the good data.
 
+use apex_process::endpoint;
 use apex_proto::wire::{Expect, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch};
 use apex_proto::{RunId, Service};
-use apex_telemetry::{fetch, process::endpoint, scrape_value};
+use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{Child, bin, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
 use std::process::Command;

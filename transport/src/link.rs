@@ -58,14 +58,6 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
     }
 }
 
-fn role_name(role: Role) -> &'static str {
-    match role {
-        Role::Replay => "replay",
-        Role::Learner => "learner",
-        Role::Actor => "actor",
-    }
-}
-
 /// One process's attachment to a run's services.
 pub struct Link {
     node: Node<Ipc>,
@@ -96,14 +88,13 @@ impl Link {
         })
     }
 
-    fn service_name(&self, what: &str) -> Result<ServiceName, TransportError> {
-        let name = format!("apex/{}/{what}", self.run.as_str());
-        ServiceName::new(&name).map_err(|e| ipc(format!("service name {name}"))(&e))
+    fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+        ServiceName::new(name).map_err(|e| ipc(format!("service name {name}"))(&e))
     }
 
     fn pubsub(&self, service: Service) -> Result<(BytesFactory, Qos), TransportError> {
         let q = qos(service, &self.cfg);
-        let name = self.service_name(service.name())?;
+        let name = Self::service_name(&self.run.service(service))?;
         let factory = self
             .node
             .service_builder(&name)
@@ -121,7 +112,7 @@ impl Link {
     }
 
     fn event(&self, role: Role) -> Result<EventFactory<Ipc>, TransportError> {
-        let name = self.service_name(&format!("wake-{}", role_name(role)))?;
+        let name = Self::service_name(&self.run.wake(role))?;
         self.node
             .service_builder(&name)
             .event()
@@ -129,7 +120,7 @@ impl Link {
             .max_listeners(4)
             .max_nodes(self.cfg.max_actors + 8)
             .open_or_create()
-            .map_err(|e| ipc(format!("open wake-{}", role_name(role)))(&e))
+            .map_err(|e| ipc(format!("open wake-{}", role.name()))(&e))
     }
 
     /// A sender of `service`'s messages.

@@ -1,12 +1,13 @@
 //! `apex-actor --run-dir DIR --actor-id I`: one actor process of a run. Reads `[actors]`,
-//! `[transport]`, `[metrics]`, `env_id`, `algo` and `seed` from `DIR/config.toml`; acts until
+//! `[transport]`, `[metrics]`, `env_id`, `algo`, `seed` and the
+//! policy's networks (`use_ofenet`, `[ofenet]`, `[actor]`) from `DIR/config.toml`; acts until
 //! SIGINT/SIGTERM.
 
 use anyhow::{Context, Result};
 use apex_actor::ActorProcess;
+use apex_process::{self as process, RunArgs};
 use apex_proto::RunDir;
 use apex_telemetry::Metrics;
-use apex_telemetry::process::{self, RunArgs};
 use clap::Parser;
 use std::time::Duration;
 

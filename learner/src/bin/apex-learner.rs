@@ -1,11 +1,14 @@
-//! `apex-learner --run-dir DIR`: the learner process of a distributed run. Reads the whole
-//! `DIR/config.toml`; trains until the replay has taken `total_steps` transitions or
-//! SIGINT/SIGTERM, then writes a final checkpoint and `DIR/summary.json`.
+//! `apex-learner --run-dir DIR`: the learner process of a distributed run. Reads its keys of
+//! `DIR/config.toml` and `DIR/spec.json`; trains on the replay server's batches until the
+//! replay has taken `total_steps` transitions or SIGINT/SIGTERM, then writes a final
+//! checkpoint and `DIR/summary.json`.
 
 use anyhow::{Context, Result};
-use apex_learner::apex::ApexLearner;
+use apex_learner::checkpoint::{self, TrainState};
+use apex_learner::{Agent, Learner, LearnerConfig, TrainError};
+use apex_process::{self as process, RunArgs};
+use apex_proto::RunDir;
 use apex_telemetry::Metrics;
-use apex_telemetry::process::{self, RunArgs};
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -24,10 +27,32 @@ fn main() -> Result<()> {
     let run_id = args.run_id()?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
-    let mut learner = ApexLearner::new(&args.run_dir, &run_id, &metrics, resume)
-        .context("starting the learner")?;
-    args.serve(&metrics, &learner.config().metrics, "learner")?;
-    let summary = learner.run(&stop)?;
+    let dir = RunDir::open(&args.run_dir)?;
+    let cfg = LearnerConfig::from_file(&args.run_dir.join("config.toml"))?;
+    cfg.validate_for(&dir.spec)?;
+    let (d, a) = (dir.spec.obs_dim(), dir.spec.act_dim());
+    let (agent, state) = if resume {
+        let ckpt = checkpoint::find(&args.run_dir)
+            .ok_or_else(|| TrainError::NoCheckpoint(args.run_dir.display().to_string()))?;
+        let restored = checkpoint::restore(&ckpt).context("restoring the checkpoint")?;
+        (restored.agent, restored.state)
+    } else {
+        let device = apex_nets::device(cfg.device)?;
+        (Agent::new(&cfg, d, a, device), TrainState::default())
+    };
+    args.serve(&metrics, &dir.section("metrics")?, "learner")?;
+    let (mut replay, mut broadcast) = apex_learner::remote::connect(
+        &run_id,
+        &dir.section("transport")?,
+        d,
+        a,
+        cfg.batch_size,
+        cfg.sample_prefetch,
+        &metrics,
+    )
+    .context("connecting to the replay server")?;
+    let mut learner = Learner::new(cfg, &args.run_dir, agent, state, &metrics)?;
+    let summary = learner.run(&mut replay, &mut broadcast, &stop)?;
     tracing::info!(
         env_steps = summary.env_steps,
         grad_steps = summary.grad_steps,

@@ -8,15 +8,28 @@ pub enum Role {
     Actor = 3,
 }
 
-/// Sent by a process once it has opened its services, and answered by its peer: each side
-/// knows the other is connected before it sends anything that must not be lost. Body: role
-/// u8, reserved u8 × 3, pid u32, spec hash u64 (of the run spec: both sides must agree).
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Replay => "replay",
+            Self::Learner => "learner",
+            Self::Actor => "actor",
+        }
+    }
+}
+
+/// Sent by a process once it has opened its services: who it is and what it was started for.
+/// The protocol version travels in every header; the receiver refuses a sender whose env spec
+/// or networks differ from its own ([`Hello::check`]) and drops what it sends. Body: role u8,
+/// reserved u8 × 3, pid u32, env spec hash u64 ([`crate::RunSpec::hash`]), network spec hash
+/// u64 (of the policy it loads weights into; 0 = says nothing about networks).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Hello {
     pub role: Role,
     pub id: u32,
     pub pid: u32,
     pub spec_hash: u64,
+    pub net_hash: u64,
 }
 
 impl Hello {
@@ -32,6 +45,29 @@ impl Hello {
         w.bytes(&[0; 3]);
         w.u32(self.pid);
         w.u64(self.spec_hash);
+        w.u64(self.net_hash);
+    }
+
+    /// Refuses a peer started for another env or other networks, naming which differs.
+    /// `net_hash` = `None`: this side does not know the networks (the replay).
+    pub fn check(&self, spec_hash: u64, net_hash: Option<u64>) -> Result<(), WireError> {
+        if self.spec_hash != spec_hash {
+            return Err(WireError::OtherSpec {
+                what: "env spec",
+                expected: spec_hash,
+                got: self.spec_hash,
+            });
+        }
+        match net_hash {
+            Some(expected) if self.net_hash != 0 && self.net_hash != expected => {
+                Err(WireError::OtherSpec {
+                    what: "networks",
+                    expected,
+                    got: self.net_hash,
+                })
+            }
+            _ => Ok(()),
+        }
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
@@ -50,12 +86,14 @@ impl Hello {
         r.take(3, "reserved")?;
         let pid = r.u32("pid")?;
         let spec_hash = r.u64("spec_hash")?;
+        let net_hash = r.u64("net_hash")?;
         r.finish()?;
         Ok(Self {
             role,
             id: h.sender,
             pid,
             spec_hash,
+            net_hash,
         })
     }
 }

@@ -29,12 +29,13 @@ pub use control::{Heartbeat, Hello, Role};
 pub use priorities::PriorityUpdate;
 pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
 pub use transitions::{TransitionBatch, TransitionView};
-pub use weights::WeightSnapshot;
+pub use weights::{WeightSnapshot, WeightView};
 
 use codec::{Reader, Writer};
 
 pub const MAGIC: [u8; 4] = *b"APXW";
-pub const VERSION: u16 = 1;
+/// 2: [`Hello`] carries the network spec hash.
+pub const VERSION: u16 = 2;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.
@@ -99,8 +100,14 @@ pub enum WireError {
     NotFinite { field: &'static str, index: usize },
     #[error("{field}[{index}] is negative")]
     Negative { field: &'static str, index: usize },
-    #[error("weights are for other networks (config hash {got:#x}, this run {expected:#x})")]
-    OtherNetworks { expected: u64, got: u64 },
+    #[error(
+        "{what} differ from this run's (hash {got:#x}, this run {expected:#x}): the sender was started with another config or build"
+    )]
+    OtherSpec {
+        what: &'static str,
+        expected: u64,
+        got: u64,
+    },
     #[error("{field}[{index}] = {value}, a flag must be 0 or 1")]
     BadFlag {
         field: &'static str,
@@ -131,7 +138,7 @@ impl WireError {
             Self::Insane { .. } => "out_of_range",
             Self::NotFinite { .. } => "not_finite",
             Self::Negative { .. } => "negative",
-            Self::OtherNetworks { .. } => "other_networks",
+            Self::OtherSpec { .. } => "other_spec",
             Self::BadFlag { .. } => "bad_flag",
             Self::Mismatch { .. } => "mismatch",
             Self::TrailingBytes { .. } => "length",
@@ -141,9 +148,7 @@ impl WireError {
 
 /// FNV-1a of the run id: a cheap, stable tag that keeps two runs on one host apart.
 pub fn run_hash(run_id: &str) -> u64 {
-    run_id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
+    crate::fnv1a(run_id.as_bytes())
 }
 
 /// The message header.

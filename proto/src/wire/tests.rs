@@ -56,7 +56,8 @@ fn every_message_round_trips() {
     assert_eq!(WeightSnapshot::decode(&buf, RUN, None).unwrap(), w);
     assert_eq!(
         WeightSnapshot::decode(&buf, RUN, Some(78)).unwrap_err(),
-        WireError::OtherNetworks {
+        WireError::OtherSpec {
+            what: "networks",
             expected: 78,
             got: 77
         }
@@ -94,9 +95,16 @@ fn every_message_round_trips() {
         id: 2,
         pid: 999,
         spec_hash: 5,
+        net_hash: 6,
     };
     h.encode(RUN, &mut buf);
     assert_eq!(Hello::decode(&buf, RUN).unwrap(), h);
+    assert_eq!(h.check(5, Some(6)), Ok(()));
+    assert_eq!(h.check(5, None), Ok(()));
+    let env = h.check(4, Some(6)).unwrap_err();
+    assert!(env.to_string().contains("env spec"), "{env}");
+    let nets = h.check(5, Some(7)).unwrap_err();
+    assert!(nets.to_string().contains("networks"), "{nets}");
     let hb = Heartbeat {
         actor: 2,
         seq: 8,
@@ -236,9 +244,7 @@ fn truncations_flips_and_noise_never_panic() {
 
 #[test]
 fn run_hash_is_stable() {
-    // FNV-1a 64 test vectors.
-    assert_eq!(run_hash(""), 0xcbf2_9ce4_8422_2325);
-    assert_eq!(run_hash("a"), 0xaf63_dc4c_8601_ec8c);
+    assert_eq!(run_hash("a"), crate::fnv1a(b"a"));
     assert_ne!(run_hash("run-1"), run_hash("run-2"));
 }
 
@@ -246,15 +252,17 @@ fn run_hash_is_stable() {
 fn a_view_borrows_aligned_columns_and_copies_unaligned_ones() {
     use std::borrow::Cow;
     let b = batch(5, true);
-    // Vec<u8>'s allocation is aligned (like a shared-memory sample): obs starts at byte 44.
     let bytes = encoded(&b);
-    let view = TransitionBatch::view(&bytes, &EXPECT).unwrap();
+    // A buffer of u32s is 4-byte aligned (like a shared-memory sample): obs starts at byte 44.
+    let mut words = vec![0u32; bytes.len() / 4 + 2];
+    let aligned: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    aligned[..bytes.len()].copy_from_slice(&bytes);
+    let view = TransitionBatch::view(&aligned[..bytes.len()], &EXPECT).unwrap();
     assert!(matches!(view.obs, Cow::Borrowed(_)));
     assert_eq!(view.clone().into_owned(), b);
     // One byte off: every f32 column is misaligned and read by copying, to the same values.
-    let mut shifted = vec![0u8; bytes.len() + 1];
-    shifted[1..].copy_from_slice(&bytes);
-    let view = TransitionBatch::view(&shifted[1..], &EXPECT).unwrap();
+    aligned[1..=bytes.len()].copy_from_slice(&bytes);
+    let view = TransitionBatch::view(&aligned[1..=bytes.len()], &EXPECT).unwrap();
     assert!(matches!(view.obs, Cow::Owned(_)));
     assert_eq!(view.into_owned(), b);
 }

@@ -27,11 +27,27 @@ impl WeightSnapshot {
 
     /// Decodes a snapshot; with `config_hash`, one for other networks is refused.
     pub fn decode(bytes: &[u8], run: u64, config_hash: Option<u64>) -> Result<Self, WireError> {
+        let v = Self::view(bytes, run, config_hash)?;
+        Ok(Self {
+            version: v.version,
+            config_hash: v.config_hash,
+            safetensors: v.safetensors.to_vec(),
+        })
+    }
+
+    /// [`WeightSnapshot::decode`] in place: the safetensors bytes are borrowed from `bytes`
+    /// (a shared-memory sample), so the receiver makes the one copy its loader needs.
+    pub fn view(
+        bytes: &[u8],
+        run: u64,
+        config_hash: Option<u64>,
+    ) -> Result<WeightView<'_>, WireError> {
         let (_, mut r) = open(bytes, Kind::Weights, run)?;
         let version = r.u64("version")?;
         let hash = r.u64("config_hash")?;
         if let Some(expected) = config_hash.filter(|&e| e != hash) {
-            return Err(WireError::OtherNetworks {
+            return Err(WireError::OtherSpec {
+                what: "networks",
                 expected,
                 got: hash,
             });
@@ -43,12 +59,20 @@ impl WeightSnapshot {
                 value: len,
             });
         }
-        let safetensors = r.take(len as usize, "safetensors")?.to_vec();
+        let safetensors = r.take(len as usize, "safetensors")?;
         r.finish()?;
-        Ok(Self {
+        Ok(WeightView {
             version,
             config_hash: hash,
             safetensors,
         })
     }
+}
+
+/// A [`WeightSnapshot`] read in place.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WeightView<'a> {
+    pub version: u64,
+    pub config_hash: u64,
+    pub safetensors: &'a [u8],
 }

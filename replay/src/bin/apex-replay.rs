@@ -4,10 +4,10 @@
 //! `DIR/replay.safetensors` (loaded again with `--resume`) and `DIR/replay-stats.json`.
 
 use anyhow::{Context, Result};
+use apex_process::{self as process, RunArgs};
 use apex_proto::RunDir;
 use apex_replay::server::{Server, ServerConfig};
 use apex_telemetry::Metrics;
-use apex_telemetry::process::{self, RunArgs};
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -36,7 +36,7 @@ fn main() -> Result<()> {
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
     let snapshot = args.run_dir.join("replay.safetensors");
     let from = resume.then_some(snapshot.as_path());
-    let mut server = Server::new(&run_id, &cfg, d, a, seed, &metrics, from)
+    let mut server = Server::new(&run_id, &cfg, &run.spec, seed, &metrics, from)
         .context("starting the replay server")?;
     args.serve(&metrics, &run.section("metrics")?, "replay")?;
     tracing::info!(

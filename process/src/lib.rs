@@ -1,11 +1,12 @@
-//! What every apex binary does on start: logging, a stop flag raised by SIGINT/SIGTERM, and
-//! its metrics server, whose address it writes to `<run-dir>/endpoints/<role>.metrics` (the
-//! bare `host:port`, for the launcher and tests) and `<role>.json` (a Prometheus `file_sd`
-//! target group), so a port picked at random can still be found and scraped.
+//! What every apex binary does on start: the flags of a run ([`RunArgs`]), logging, a stop
+//! flag raised by SIGINT/SIGTERM, and its metrics server, whose address it writes to
+//! `<run-dir>/endpoints/<role>.metrics` (the bare `host:port`, for the launcher and tests) and
+//! `<role>.json` (a Prometheus `file_sd` target group), so a port picked at random can still
+//! be found and scraped.
 
-use crate::Metrics;
 use apex_proto::RunId;
 use apex_proto::services::BadRunId;
+use apex_telemetry::Metrics;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::Path;
@@ -78,11 +79,19 @@ impl MetricsConfig {
 
 /// Logs to stderr; `RUST_LOG` filters (default `info`).
 pub fn init_logging() {
+    init_logging_to(std::io::stderr);
+}
+
+/// Logs to `writer` (say, stderr around a progress bar); `RUST_LOG` filters (default `info`).
+pub fn init_logging_to<W>(writer: W)
+where
+    W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
+{
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(writer)
         .try_init();
 }
 
@@ -110,19 +119,13 @@ pub fn serve_metrics(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let sd = format!(
-        "[{{\"targets\": [\"{addr}\"], \"labels\": {{\"job\": \"apex\", \"role\": \"{role}\", \"run\": \"{}\"}}}}]\n",
-        run.replace('"', "")
-    );
-    // Written whole, then renamed: a reader never sees half an address.
-    for (name, text) in [
-        (format!("{role}.json"), sd),
-        (format!("{role}.metrics"), format!("{addr}\n")),
-    ] {
-        let tmp = dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, text)?;
-        std::fs::rename(&tmp, dir.join(name))?;
-    }
+    let sd = serde_json::json!([{
+        "targets": [addr.to_string()],
+        "labels": { "job": "apex", "role": role, "run": run },
+    }]);
+    // Written whole: a reader never sees half an address.
+    apex_proto::write_atomic(&dir.join(format!("{role}.json")), format!("{sd}\n"))?;
+    apex_proto::write_atomic(&dir.join(format!("{role}.metrics")), format!("{addr}\n"))?;
     tracing::info!(role, "metrics on http://{addr}/metrics");
     Ok(addr)
 }

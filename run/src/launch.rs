@@ -8,11 +8,12 @@
 //! - Each process logs to `<run-dir>/logs/<role>.log` and serves Prometheus metrics on a free
 //!   port recorded in `<run-dir>/endpoints/<role>.metrics`.
 
-use anyhow::{Context, Result, bail};
-use apex_learner::{TrainConfig, TrainSummary};
+use crate::TrainConfig;
+use crate::run_dir::{self, RunError, io};
+use apex_learner::{Status, TrainSummary};
+use apex_process as process;
 use apex_proto::RunId;
-use apex_telemetry::{fetch, process, scrape_value};
-use indicatif::{ProgressBar, ProgressStyle};
+use apex_telemetry::{fetch, scrape_value};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::Ordering;
@@ -28,20 +29,25 @@ struct Proc {
     child: Child,
 }
 
+type Result<T> = std::result::Result<T, RunError>;
+
 /// The workspace binary `name` installed next to this one.
-pub(crate) fn sibling(name: &str) -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating the apex binary")?;
+pub fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().map_err(io(Path::new("the apex binary")))?;
     let path = exe.with_file_name(format!("{name}{}", std::env::consts::EXE_SUFFIX));
     if !path.exists() {
-        bail!(
-            "{} is missing: the distributed mode needs apex-replay, apex-learner and apex-actor next to apex (cargo build --release --bins), or use --no-apex",
-            path.display()
-        );
+        return Err(RunError::Process {
+            what: format!(
+                "{} is missing: the distributed mode needs apex-replay, apex-learner and apex-actor next to apex (cargo build --release --bins), or use --no-apex",
+                path.display()
+            ),
+            log: String::new(),
+        });
     }
     Ok(path)
 }
 
-pub(crate) fn signal(child: &Child, sig: i32) {
+pub fn signal(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid; a stale pid only yields ESRCH.
     unsafe {
         libc::kill(child.id() as libc::pid_t, sig);
@@ -55,6 +61,14 @@ fn log_tail(run_dir: &Path, role: &str) -> String {
     lines[lines.len().saturating_sub(15)..].join("\n")
 }
 
+/// The error of a process that failed, with the end of its log.
+fn failed(run_dir: &Path, role: &str, what: String) -> RunError {
+    RunError::Process {
+        what,
+        log: log_tail(run_dir, role),
+    }
+}
+
 struct Launcher {
     run_dir: PathBuf,
     run_id: RunId,
@@ -64,11 +78,14 @@ struct Launcher {
 impl Launcher {
     fn spawn(&mut self, bin: &str, role: &str, extra: &[String]) -> Result<()> {
         let logs = self.run_dir.join("logs");
-        std::fs::create_dir_all(&logs)?;
+        std::fs::create_dir_all(&logs).map_err(io(&logs))?;
+        let path = logs.join(format!("{role}.log"));
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(logs.join(format!("{role}.log")))?;
+            .open(&path)
+            .map_err(io(&path))?;
+        let log2 = log.try_clone().map_err(io(&path))?;
         let mut cmd = Command::new(sibling(bin)?);
         // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
         // the launcher dies, so a killed launcher never leaves a run behind.
@@ -86,10 +103,10 @@ impl Launcher {
             .args(["--run-id", self.run_id.as_str()])
             .args(extra)
             .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
+            .stdout(log2)
             .stderr(log)
             .spawn()
-            .with_context(|| format!("starting {bin}"))?;
+            .map_err(io(Path::new(bin)))?;
         self.procs.push(Proc {
             role: role.to_string(),
             child,
@@ -141,60 +158,31 @@ fn exited(p: &mut Proc) -> Option<ExitStatus> {
 }
 
 /// Runs `cfg` in the distributed mode in `run_dir` (created; must not hold a checkpoint).
-pub fn run(cfg: &TrainConfig, run_dir: &Path, quiet: bool) -> Result<TrainSummary> {
-    cfg.validate()?;
-    let env = apex_envs::make(&cfg.env_id)?;
+pub fn run(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    on_status: impl FnMut(&Status),
+) -> Result<TrainSummary> {
     let mut cfg = cfg.clone();
-    cfg.apply_env_defaults(&*env);
-    let cfg = &cfg;
-    let spec = env.spec().clone();
-    std::fs::create_dir_all(run_dir)?;
-    if run_dir.join("checkpoint").exists() {
-        bail!(
-            "{} holds a checkpoint already; use another --run-dir (a single-process run continues with --resume)",
-            run_dir.display()
-        );
-    }
-    let run_dir = run_dir.canonicalize()?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())?;
-    std::fs::write(
-        run_dir.join("spec.json"),
-        serde_json::to_string_pretty(&spec)?,
-    )?;
-    supervise(cfg, &run_dir, quiet, None)
+    run_dir::create(&mut cfg, run_dir)?;
+    let run_dir = run_dir.canonicalize().map_err(io(run_dir))?;
+    supervise(&cfg, &run_dir, None, on_status)
 }
 
-/// Whether `run_dir` holds a distributed run that [`resume`] can continue: its replay server
-/// left a snapshot (single-process runs keep their replay inside `checkpoint/`).
-pub fn is_distributed(run_dir: &Path) -> bool {
-    run_dir.join(REPLAY_SNAPSHOT).exists()
-}
-
-const REPLAY_SNAPSHOT: &str = "replay.safetensors";
-
-/// Continues the distributed run in `run_dir`: the learner from its checkpoint, the replay
-/// from its snapshot; `total_steps` extends the run.
-pub fn resume(run_dir: &Path, total_steps: Option<usize>, quiet: bool) -> Result<TrainSummary> {
-    let run_dir = run_dir.canonicalize()?;
-    let path = run_dir.join("config.toml");
-    let mut cfg = TrainConfig::from_file(&path)?;
-    if let Some(steps) = total_steps {
-        cfg.total_steps = steps;
-    }
-    cfg.validate()?;
+/// Continues the distributed run in `run_dir` (whose config [`run_dir::resumable`] read): the
+/// learner from its checkpoint, the replay from its snapshot.
+pub fn resume(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    on_status: impl FnMut(&Status),
+) -> Result<TrainSummary> {
+    let run_dir = run_dir.canonicalize().map_err(io(run_dir))?;
     let state = apex_learner::checkpoint::find(&run_dir)
         .map(|d| d.join("state.json"))
         .and_then(|p| std::fs::read_to_string(p).ok())
         .and_then(|t| serde_json::from_str::<apex_learner::checkpoint::TrainState>(&t).ok())
-        .with_context(|| format!("{} has no readable checkpoint", run_dir.display()))?;
-    if state.env_steps >= cfg.total_steps as u64 {
-        bail!(
-            "the run has {} env steps already; pass --steps beyond that to extend it",
-            state.env_steps
-        );
-    }
-    std::fs::write(&path, cfg.to_toml())?;
-    supervise(&cfg, &run_dir, quiet, Some(state.env_steps))
+        .ok_or_else(|| apex_learner::TrainError::NoCheckpoint(run_dir.display().to_string()))?;
+    supervise(cfg, &run_dir, Some(state.env_steps), on_status)
 }
 
 /// Starts and watches the processes of a run whose directory is ready. `resumed_at`: the env
@@ -202,8 +190,8 @@ pub fn resume(run_dir: &Path, total_steps: Option<usize>, quiet: bool) -> Result
 fn supervise(
     cfg: &TrainConfig,
     run_dir: &Path,
-    quiet: bool,
     resumed_at: Option<u64>,
+    mut on_status: impl FnMut(&Status),
 ) -> Result<TrainSummary> {
     let run_dir = run_dir.to_path_buf();
     let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
@@ -214,8 +202,12 @@ fn supervise(
     };
     // The directory name plus our pid: unique on this host, readable in iceoryx2's tools.
     let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
-    let run_id = RunId::new(&format!("{base}-{}", std::process::id()))?;
-    let stop = process::stop_flag()?;
+    let run_id =
+        RunId::new(&format!("{base}-{}", std::process::id())).map_err(|e| RunError::Process {
+            what: e.to_string(),
+            log: String::new(),
+        })?;
+    let stop = process::stop_flag().map_err(io(Path::new("signal handlers")))?;
     let mut l = Launcher {
         run_dir: run_dir.clone(),
         run_id,
@@ -226,16 +218,12 @@ fn supervise(
     let started = Instant::now();
     while process::endpoint(&run_dir, "replay").is_none() {
         if let Some(status) = l.find("replay").and_then(exited) {
-            bail!(
-                "the replay server exited ({status}):\n{}",
-                log_tail(&run_dir, "replay")
-            );
+            let what = format!("the replay server exited ({status})");
+            return Err(failed(&run_dir, "replay", what));
         }
         if started.elapsed() > Duration::from_secs(30) {
-            bail!(
-                "the replay server did not come up:\n{}",
-                log_tail(&run_dir, "replay")
-            );
+            let what = "the replay server did not come up".to_string();
+            return Err(failed(&run_dir, "replay", what));
         }
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -261,33 +249,19 @@ fn supervise(
         "distributed run started (logs in <run-dir>/logs)"
     );
 
-    let bar = if quiet {
-        ProgressBar::hidden()
-    } else {
-        let bar = ProgressBar::new(cfg.total_steps as u64);
-        let style = ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps, ETA {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
-        bar.set_style(style);
-        bar
-    };
     let mut restarts = vec![0u64; cfg.actors.count];
-    bar.set_position(resumed_at.unwrap_or(0));
     let mut last_poll = Instant::now();
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
-            bar.suspend(|| tracing::info!("stopping: learner first, for its final checkpoint"));
+            tracing::info!("stopping: learner first, for its final checkpoint");
             break None;
         }
         if let Some(status) = l.find("learner").and_then(exited) {
             break Some(status);
         }
         if let Some(status) = l.find("replay").and_then(exited) {
-            bail!(
-                "the replay server exited ({status}):\n{}",
-                log_tail(&run_dir, "replay")
-            );
+            let what = format!("the replay server exited ({status})");
+            return Err(failed(&run_dir, "replay", what));
         }
         for (i, count) in restarts.iter_mut().enumerate() {
             let role = format!("actor-{i}");
@@ -296,14 +270,10 @@ fn supervise(
             };
             *count += 1;
             if *count > MAX_RESTARTS {
-                bail!(
-                    "{role} crashed {MAX_RESTARTS} times:\n{}",
-                    log_tail(&run_dir, &role)
-                );
+                let what = format!("{role} crashed {MAX_RESTARTS} times");
+                return Err(failed(&run_dir, &role, what));
             }
-            bar.suspend(
-                || tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it"),
-            );
+            tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it");
             l.procs.retain(|p| p.role != role);
             l.spawn("apex-actor", &role, &actor_args(i, *count))?;
         }
@@ -313,12 +283,12 @@ fn supervise(
                 process::endpoint(&run_dir, "learner").and_then(|a| fetch(a, "/metrics").ok())
             {
                 let v = |s: &str| scrape_value(&page, s).filter(|x| x.is_finite());
-                if let Some(steps) = v("apex_learner_env_steps") {
-                    bar.set_position(steps as u64);
-                }
-                let grad = v("apex_learner_grad_steps_total").unwrap_or(0.0);
-                let ret = v("apex_learner_eval_return").map_or("-".into(), |r| format!("{r:.1}"));
-                bar.set_message(format!("{grad:.0} grad steps, return {ret}"));
+                on_status(&Status {
+                    env_steps: v("apex_learner_env_steps").unwrap_or(0.0) as u64,
+                    grad_steps: v("apex_learner_grad_steps_total").unwrap_or(0.0) as u64,
+                    last_eval_return: v("apex_learner_eval_return"),
+                    best_eval_return: None,
+                });
             }
         }
         std::thread::sleep(Duration::from_millis(50));
@@ -327,22 +297,19 @@ fn supervise(
         l.stop(&["learner"]);
     }
     l.stop(&["actor", "replay"]);
-    bar.finish_and_clear();
     let learner_status = outcome.or_else(|| l.find("learner").and_then(exited));
     if let Some(status) = learner_status
         && !status.success()
     {
-        bail!(
-            "the learner exited ({status}):\n{}",
-            log_tail(&run_dir, "learner")
-        );
+        let what = format!("the learner exited ({status})");
+        return Err(failed(&run_dir, "learner", what));
     }
-    let path = run_dir.join("summary.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("the learner wrote no {}", path.display()))?;
     let restarted: u64 = restarts.iter().sum();
     if restarted > 0 {
         tracing::info!(restarts = restarted, "actors were restarted during the run");
     }
-    Ok(serde_json::from_str(&text)?)
+    let path = run_dir.join("summary.json");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    serde_json::from_str(&text)
+        .map_err(|e| failed(&run_dir, "learner", format!("{}: {e}", path.display())))
 }

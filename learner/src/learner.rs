@@ -1,0 +1,463 @@
+//! The one training loop of both modes, as Acme's learner consumes a dataset: minibatches come
+//! from an [`Experience`] (the in-process replay of the single-process mode, or the replay
+//! server of the distributed mode: [`crate::remote`]), and the updated policy goes to a
+//! [`WeightSink`] (the in-process collector, or the broadcast to the actor processes). Which
+//! is which is decided where the run is assembled, not here.
+//!
+//! The loop (thesis Algorithm 1, and its Ape-X form in chapter 3):
+//! 1. a fresh run pre-trains OFENet: `ofenet_pretrain_steps` auxiliary updates on warm-up
+//!    batches, then publishes the policy (before that, actors act uniformly at random);
+//! 2. until the run has `total_steps` env steps, or `stop` is raised: one batch → one OFENet +
+//!    one RL update → its new priorities back to the experience → the policy to the sink every
+//!    `publish_weights_every` updates; an evaluation every `eval_every` env steps (on the
+//!    evaluator thread), a checkpoint every `checkpoint_every`;
+//! 3. a final publish, evaluation and checkpoint, and `summary.json`.
+//!
+//! A run directory holds `config.toml`, `spec.json`, `metrics.jsonl` (one [`Record`] per
+//! evaluation), `checkpoint/` (see [`crate::checkpoint`]) and `summary.json` ([`TrainSummary`]).
+
+use crate::agent::{Agent, UpdateStats};
+use crate::checkpoint::{self, CheckpointError, Probe, TrainState};
+use crate::config::{ConfigError, LearnerConfig};
+use crate::evaluator::{Evaluator, Job};
+use crate::metrics::{MetricsWriter, Record};
+use apex_replay::{Batch, ReplayBuffer, ReplayError};
+use apex_telemetry::{Counter, Gauge, Metrics};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Env(#[from] apex_envs::EnvError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error(transparent)]
+    Device(#[from] apex_nets::DeviceError),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{0} has no checkpoint to resume from")]
+    NoCheckpoint(String),
+    #[error(transparent)]
+    Transport(#[from] apex_transport::TransportError),
+    #[error(transparent)]
+    Wire(#[from] apex_proto::wire::WireError),
+    #[error(transparent)]
+    RunDir(#[from] apex_proto::RunDirError),
+    #[error("weights: {0}")]
+    Weights(String),
+}
+
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// What a batch is drawn for: pre-training batches do not pay for env steps (a source that
+/// meters collection against updates does not count them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Draw {
+    Pretrain,
+    Update,
+}
+
+/// Where minibatches come from.
+pub trait Experience {
+    /// Waits for the next minibatch (the warm-up is the source's to collect first); `false`
+    /// when `stop` was raised before one came.
+    fn next_batch(&mut self, draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError>;
+    /// The last batch.
+    fn batch(&self) -> &Batch;
+    /// Importance-sampling weights of the last batch; `None` = uniform.
+    fn weights(&self) -> Option<&[f32]>;
+    /// The last batch's new priorities, `|TD error|` per row, after update `grad_step`.
+    fn priorities(&mut self, grad_step: u64, td_abs: Vec<f32>) -> Result<(), TrainError>;
+    /// Env steps of the run so far (transitions collected).
+    fn env_steps(&self) -> u64;
+    /// Returns of the training episodes finished since the last call, where the source sees
+    /// episodes (the distributed mode's actors report theirs in their own metrics).
+    fn finished_returns(&mut self) -> Vec<f64>;
+    /// The replay to keep in the checkpoint, where this process owns it; the replay server
+    /// keeps its own.
+    fn replay(&self) -> Option<&ReplayBuffer>;
+}
+
+/// Where the policy goes after updates.
+pub trait WeightSink {
+    fn publish(&mut self, agent: &Agent) -> Result<(), TrainError>;
+}
+
+/// What a finished run reports (`summary.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub run_dir: PathBuf,
+    pub env_steps: u64,
+    pub grad_steps: u64,
+    pub best_eval_return: Option<f64>,
+    pub last_eval_return: Option<f64>,
+    pub wall_s: f64,
+}
+
+/// A view of the run for a progress display.
+pub struct Status {
+    pub env_steps: u64,
+    pub grad_steps: u64,
+    pub last_eval_return: Option<f64>,
+    pub best_eval_return: Option<f64>,
+}
+
+struct LearnerMetrics {
+    grad_steps: Counter,
+    env_steps: Gauge,
+    critic_loss: Gauge,
+    actor_loss: Gauge,
+    aux_loss: Gauge,
+    alpha: Gauge,
+    q_mean: Gauge,
+    eval_return: Gauge,
+    srank: Gauge,
+}
+
+impl LearnerMetrics {
+    fn new(m: &Metrics) -> Self {
+        Self {
+            grad_steps: m.counter("apex_learner_grad_steps_total", "RL updates done.", &[]),
+            env_steps: m.gauge(
+                "apex_learner_env_steps",
+                "Transitions collected (env steps of the run).",
+                &[],
+            ),
+            critic_loss: m.gauge(
+                "apex_learner_critic_loss",
+                "Critic loss of the last update.",
+                &[],
+            ),
+            actor_loss: m.gauge(
+                "apex_learner_actor_loss",
+                "Actor loss of the last actor update.",
+                &[],
+            ),
+            aux_loss: m.gauge(
+                "apex_learner_aux_loss",
+                "OFENet auxiliary loss of the last update.",
+                &[],
+            ),
+            alpha: m.gauge("apex_learner_temperature", "SAC temperature alpha.", &[]),
+            q_mean: m.gauge("apex_learner_q_mean", "Mean Q1 of the last batch.", &[]),
+            eval_return: m.gauge(
+                "apex_learner_eval_return",
+                "Mean return of the last evaluation.",
+                &[],
+            ),
+            srank: m.gauge(
+                "apex_learner_srank",
+                "srank_delta of the critic's penultimate features.",
+                &[],
+            ),
+        }
+    }
+
+    fn record(&self, s: &UpdateStats) {
+        self.grad_steps.inc(1);
+        self.critic_loss.set(s.critic_loss as f64);
+        self.q_mean.set(s.q_mean as f64);
+        for (gauge, v) in [
+            (&self.actor_loss, s.actor_loss),
+            (&self.aux_loss, s.aux_loss),
+            (&self.alpha, s.alpha),
+        ] {
+            if let Some(v) = v {
+                gauge.set(v as f64);
+            }
+        }
+    }
+}
+
+/// A progress display's callback.
+type StatusFn = Box<dyn FnMut(&Status)>;
+
+/// Rows of the last batch kept in a checkpoint's probe.
+const PROBE_ROWS: usize = 8;
+
+pub struct Learner {
+    cfg: LearnerConfig,
+    run_dir: PathBuf,
+    agent: Agent,
+    state: TrainState,
+    evaluator: Evaluator,
+    metrics_file: MetricsWriter,
+    m: LearnerMetrics,
+    last_stats: Option<UpdateStats>,
+    last_eval: Option<f64>,
+    /// Grad step of the last evaluation submitted.
+    evaluated_at: Option<u64>,
+    /// Training episode returns since the last evaluation record.
+    train_returns: Vec<f64>,
+    started: Instant,
+    on_status: Option<StatusFn>,
+}
+
+impl Learner {
+    /// The learner of the run in `run_dir`, continuing from `state` (default for a fresh run).
+    pub fn new(
+        cfg: LearnerConfig,
+        run_dir: &Path,
+        agent: Agent,
+        state: TrainState,
+        metrics: &Metrics,
+    ) -> Result<Self, TrainError> {
+        let path = run_dir.join("metrics.jsonl");
+        Ok(Self {
+            evaluator: Evaluator::new(&cfg),
+            metrics_file: MetricsWriter::append(&path).map_err(io(&path))?,
+            m: LearnerMetrics::new(metrics),
+            run_dir: run_dir.to_path_buf(),
+            last_stats: None,
+            last_eval: None,
+            evaluated_at: None,
+            train_returns: Vec::new(),
+            started: Instant::now(),
+            on_status: None,
+            agent,
+            state,
+            cfg,
+        })
+    }
+
+    /// Calls `f` after every update and evaluation (a progress bar).
+    pub fn on_status(mut self, f: impl FnMut(&Status) + 'static) -> Self {
+        self.on_status = Some(Box::new(f));
+        self
+    }
+
+    pub fn agent(&self) -> &Agent {
+        &self.agent
+    }
+
+    /// Trains to `total_steps` env steps or until `stop`; see the module doc.
+    pub fn run(
+        &mut self,
+        exp: &mut dyn Experience,
+        sink: &mut dyn WeightSink,
+        stop: &AtomicBool,
+    ) -> Result<TrainSummary, TrainError> {
+        let stopping = || stop.load(Ordering::Relaxed);
+        tracing::info!(
+            run_dir = %self.run_dir.display(),
+            env = %self.cfg.env_id,
+            algo = self.cfg.algo.name(),
+            ofenet = self.cfg.use_ofenet,
+            from_step = self.state.env_steps,
+            total = self.cfg.total_steps,
+            "training"
+        );
+        if !self.state.ofenet_pretrained {
+            self.pretrain_ofenet(exp, stop)?;
+        }
+        sink.publish(&self.agent)?;
+        let total = self.cfg.total_steps as u64;
+        let every = self.cfg.eval_every as u64;
+        let next = |steps: u64, every: u64| match every {
+            0 => u64::MAX,
+            e => (steps / e + 1) * e,
+        };
+        let mut next_eval = next(self.state.env_steps, every);
+        let mut next_ckpt = next(self.state.env_steps, self.cfg.checkpoint_every as u64);
+        while self.sync(exp) < total && !stopping() {
+            if !exp.next_batch(Draw::Update, stop)? {
+                break;
+            }
+            let mut stats = self.agent.update_weighted(exp.batch(), exp.weights());
+            exp.priorities(self.agent.grad_steps, std::mem::take(&mut stats.td_abs))?;
+            self.m.record(&stats);
+            self.last_stats = Some(stats);
+            if self
+                .agent
+                .grad_steps
+                .is_multiple_of(self.cfg.publish_weights_every as u64)
+            {
+                sink.publish(&self.agent)?;
+            }
+            let env_steps = self.sync(exp);
+            if env_steps >= next_eval {
+                self.submit_eval(exp);
+                next_eval = next(env_steps, every);
+            }
+            if env_steps >= next_ckpt {
+                self.checkpoint(exp)?;
+                next_ckpt = next(env_steps, self.cfg.checkpoint_every as u64);
+            }
+            self.collect_evals(false)?;
+            self.report();
+        }
+        if stopping() {
+            tracing::info!(
+                env_steps = self.state.env_steps,
+                "stopped: evaluating, checkpointing"
+            );
+        }
+        sink.publish(&self.agent)?;
+        if self.evaluated_at != Some(self.agent.grad_steps) {
+            self.submit_eval(exp);
+        }
+        self.collect_evals(true)?;
+        self.checkpoint(exp)?;
+        let summary = TrainSummary {
+            run_dir: self.run_dir.clone(),
+            env_steps: self.state.env_steps,
+            grad_steps: self.agent.grad_steps,
+            best_eval_return: self.state.best_eval_return,
+            last_eval_return: self.last_eval,
+            wall_s: self.wall_s(),
+        };
+        let path = self.run_dir.join("summary.json");
+        let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        apex_proto::write_atomic(&path, json).map_err(io(&path))?;
+        Ok(summary)
+    }
+
+    /// OFENet pre-training on the warm-up data (thesis: 10k updates before RL starts).
+    fn pretrain_ofenet(
+        &mut self,
+        exp: &mut dyn Experience,
+        stop: &AtomicBool,
+    ) -> Result<(), TrainError> {
+        if self.agent.uses_ofenet() {
+            let mut last = None;
+            for _ in 0..self.cfg.ofenet_pretrain_steps {
+                if !exp.next_batch(Draw::Pretrain, stop)? {
+                    return Ok(());
+                }
+                last = self.agent.aux_update(exp.batch());
+            }
+            let steps = self.cfg.ofenet_pretrain_steps;
+            tracing::info!(steps, aux_loss = ?last, "OFENet pre-trained");
+        }
+        self.state.ofenet_pretrained = true;
+        Ok(())
+    }
+
+    /// Takes the experience's counts into the run state; returns the env steps.
+    fn sync(&mut self, exp: &mut dyn Experience) -> u64 {
+        self.state.env_steps = self.state.env_steps.max(exp.env_steps());
+        self.m.env_steps.set(self.state.env_steps as f64);
+        self.state.env_steps
+    }
+
+    fn wall_s(&self) -> f64 {
+        self.state.wall_s + self.started.elapsed().as_secs_f64()
+    }
+
+    fn report(&mut self) {
+        if let Some(f) = &mut self.on_status {
+            f(&Status {
+                env_steps: self.state.env_steps,
+                grad_steps: self.agent.grad_steps,
+                last_eval_return: self.last_eval,
+                best_eval_return: self.state.best_eval_return,
+            });
+        }
+    }
+
+    fn submit_eval(&mut self, exp: &mut dyn Experience) {
+        self.evaluated_at = Some(self.agent.grad_steps);
+        let batch = exp.batch();
+        let srank = if batch.n > 0 {
+            self.agent.srank(batch)
+        } else {
+            0
+        };
+        self.m.srank.set(srank as f64);
+        let returns = exp.finished_returns();
+        self.state.episodes += returns.len() as u64;
+        self.train_returns.extend(returns);
+        self.evaluator.submit(Job {
+            policy: self.agent.policy(),
+            env_steps: self.state.env_steps,
+            grad_steps: self.agent.grad_steps,
+            srank,
+        });
+    }
+
+    fn collect_evals(&mut self, block: bool) -> Result<(), TrainError> {
+        for e in self.evaluator.poll(block) {
+            let result = match e.result {
+                Ok(r) => r,
+                Err(err) => {
+                    tracing::error!(error = %err, "evaluation failed");
+                    continue;
+                }
+            };
+            let train_return = (!self.train_returns.is_empty())
+                .then(|| self.train_returns.iter().sum::<f64>() / self.train_returns.len() as f64);
+            self.train_returns.clear();
+            let record = Record {
+                train_return,
+                episodes: self.state.episodes,
+                ..Record::new(
+                    e.env_steps,
+                    e.grad_steps,
+                    self.agent.aux_steps,
+                    self.wall_s(),
+                    &result,
+                    e.srank,
+                    self.last_stats.as_ref(),
+                )
+            };
+            let path = self.run_dir.join("metrics.jsonl");
+            self.metrics_file.write(&record).map_err(io(&path))?;
+            self.m.eval_return.set(result.mean);
+            self.last_eval = Some(result.mean);
+            let best = self
+                .state
+                .best_eval_return
+                .map_or(result.mean, |b| b.max(result.mean));
+            self.state.best_eval_return = Some(best);
+            tracing::info!(
+                env_steps = e.env_steps,
+                grad_steps = e.grad_steps,
+                eval_return = format!("{:.1} ± {:.1}", result.mean, result.std),
+                srank = e.srank,
+                env_steps_per_s = format!("{:.0}", record.env_steps_per_s),
+                "evaluation"
+            );
+            self.report();
+        }
+        Ok(())
+    }
+
+    /// Writes `checkpoint/`, with a probe of the current policy on the last batch's
+    /// observations and the experience's replay where this process owns it.
+    fn checkpoint(&mut self, exp: &mut dyn Experience) -> Result<(), TrainError> {
+        let batch = exp.batch();
+        let d = self.agent.obs_dim;
+        let obs = batch.obs[..batch.n.min(PROBE_ROWS) * d].to_vec();
+        let actions = self.agent.policy().act(&obs, None);
+        let state = TrainState {
+            grad_steps: self.agent.grad_steps,
+            aux_steps: self.agent.aux_steps,
+            wall_s: self.wall_s(),
+            probe: Probe { obs, actions },
+            ..self.state.clone()
+        };
+        checkpoint::save(
+            &self.run_dir.join("checkpoint"),
+            &self.agent,
+            exp.replay(),
+            &state,
+        )?;
+        Ok(())
+    }
+}

@@ -1,0 +1,216 @@
+//! The distributed mode's side of the loop: minibatches from the replay server, prefetched so
+//! sampling overlaps the update, with new priorities sent back after every update
+//! ([`ReplayClient`]), and the policy broadcast to the actor processes ([`Broadcast`]), all
+//! over the run's shared-memory services ([`apex_transport`]).
+
+use crate::agent::Agent;
+use crate::learner::{Draw, Experience, TrainError, WeightSink};
+use apex_proto::wire::{Expect, PriorityUpdate, Role, SampleReply, SampleRequest, WeightSnapshot};
+use apex_proto::{RunId, Service};
+use apex_replay::{Batch, ReplayBuffer};
+use apex_telemetry::{Counter, Gauge, Metrics};
+use apex_transport::{Link, Receiver, Sender, TransportConfig, Wake};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// How long the learner waits for the replay server to come up.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Opens the learner's services of a run: the client of the replay and the broadcast.
+pub fn connect(
+    run: &RunId,
+    transport: &TransportConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    batch_size: usize,
+    prefetch: usize,
+    metrics: &Metrics,
+) -> Result<(ReplayClient, Broadcast), TrainError> {
+    let link = Link::new(run, transport, "apex-learner")?;
+    let requests = link.sender(Service::SampleRequest)?;
+    let priorities = link.sender(Service::Priorities)?;
+    requests.wait_for_receivers(1, CONNECT_TIMEOUT)?;
+    priorities.wait_for_receivers(1, CONNECT_TIMEOUT)?;
+    let broadcast = Broadcast {
+        weights: link.sender(Service::Weights)?,
+        run: run.hash(),
+        buf: Vec::new(),
+        published: metrics.counter(
+            "apex_learner_weights_published_total",
+            "Weight snapshots broadcast.",
+            &[],
+        ),
+    };
+    let client = ReplayClient {
+        replies: link.receiver(Service::SampleReply)?,
+        wake: link.wake(Role::Learner)?,
+        requests,
+        priorities,
+        expect: Expect {
+            run: run.hash(),
+            obs_dim,
+            act_dim,
+        },
+        batch_size,
+        prefetch,
+        outstanding: 0,
+        seq: 0,
+        buf: Vec::new(),
+        batch: Batch::default(),
+        weights: Vec::new(),
+        keys: Vec::new(),
+        inserted: 0,
+        waited: Duration::ZERO,
+        wait_s: metrics.gauge(
+            "apex_learner_sample_wait_seconds",
+            "Seconds spent waiting for minibatches, in total.",
+            &[],
+        ),
+        _link: link,
+    };
+    tracing::info!("learner connected to the replay");
+    Ok((client, broadcast))
+}
+
+pub struct ReplayClient {
+    requests: Sender,
+    replies: Receiver,
+    priorities: Sender,
+    wake: Wake,
+    expect: Expect,
+    batch_size: usize,
+    prefetch: usize,
+    outstanding: usize,
+    seq: u64,
+    buf: Vec<u8>,
+    batch: Batch,
+    /// Importance weights and replay keys of `batch`.
+    weights: Vec<f32>,
+    keys: Vec<u64>,
+    /// Transitions the replay has taken, from its newest reply.
+    inserted: u64,
+    waited: Duration,
+    wait_s: Gauge,
+    _link: Link,
+}
+
+impl Experience for ReplayClient {
+    /// Keeps `sample_prefetch` requests in flight and waits for the next reply. The replay's
+    /// rate limiter decides when it answers; pre-training batches are requested like others.
+    fn next_batch(&mut self, _draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
+        while self.outstanding < self.prefetch {
+            SampleRequest {
+                seq: self.seq,
+                batch_size: self.batch_size as u32,
+                batches: 1,
+            }
+            .encode(self.expect.run, &mut self.buf);
+            self.requests.send(&self.buf)?;
+            self.seq += 1;
+            self.outstanding += 1;
+        }
+        let start = Instant::now();
+        loop {
+            let mut got = None;
+            self.replies
+                .take_one(|b| got = Some(SampleReply::decode(b, &self.expect)))?;
+            match got {
+                Some(Ok(reply)) => {
+                    self.outstanding -= 1;
+                    self.take(reply);
+                    self.waited += start.elapsed();
+                    self.wait_s.set(self.waited.as_secs_f64());
+                    return Ok(true);
+                }
+                Some(Err(e)) => {
+                    // The replay is ours; a bad reply is a bug worth a loud line, not a crash.
+                    self.outstanding -= 1;
+                    tracing::error!(error = %e, "bad sample reply dropped");
+                }
+                None => {
+                    if stop.load(Ordering::Relaxed) {
+                        return Ok(false);
+                    }
+                    self.wake.wait(Duration::from_millis(20))?;
+                }
+            }
+        }
+    }
+
+    fn batch(&self) -> &Batch {
+        &self.batch
+    }
+
+    fn weights(&self) -> Option<&[f32]> {
+        Some(&self.weights)
+    }
+
+    fn priorities(&mut self, grad_step: u64, td_abs: Vec<f32>) -> Result<(), TrainError> {
+        PriorityUpdate {
+            seq: grad_step,
+            keys: std::mem::take(&mut self.keys),
+            priorities: td_abs,
+        }
+        .encode(self.expect.run, &mut self.buf)?;
+        self.priorities.send(&self.buf)?;
+        Ok(())
+    }
+
+    fn env_steps(&self) -> u64 {
+        self.inserted
+    }
+
+    fn finished_returns(&mut self) -> Vec<f64> {
+        Vec::new()
+    }
+
+    fn replay(&self) -> Option<&ReplayBuffer> {
+        None
+    }
+}
+
+impl ReplayClient {
+    /// Moves a reply's columns into the batch: no copy.
+    fn take(&mut self, r: SampleReply) {
+        self.inserted = self.inserted.max(r.inserted);
+        self.batch = Batch {
+            n: r.reward.len(),
+            obs: r.obs,
+            action: r.action,
+            reward: r.reward,
+            next_obs: r.next_obs,
+            done: r.done,
+        };
+        self.weights = r.weights;
+        self.keys = r.keys;
+    }
+}
+
+/// The newest policy to every actor: the weights service keeps one snapshot and overwrites
+/// it, so a slow actor skips versions instead of queueing stale ones.
+pub struct Broadcast {
+    weights: Sender,
+    run: u64,
+    buf: Vec<u8>,
+    published: Counter,
+}
+
+impl WeightSink for Broadcast {
+    fn publish(&mut self, agent: &Agent) -> Result<(), TrainError> {
+        let spec = agent.policy_spec();
+        let bytes = agent
+            .policy()
+            .to_bytes(&spec)
+            .map_err(|e| TrainError::Weights(e.to_string()))?;
+        WeightSnapshot {
+            version: agent.grad_steps,
+            config_hash: spec.hash(),
+            safetensors: bytes,
+        }
+        .encode(self.run, &mut self.buf);
+        self.weights.refresh()?;
+        self.weights.send(&self.buf)?;
+        self.published.inc(1);
+        Ok(())
+    }
+}
