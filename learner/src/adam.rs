@@ -277,7 +277,7 @@ mod tests {
         let net = apex_nets::stable_ids(LinearConfig::new(3, 2).init(&dev), 100);
         let x = Tensor::<2>::ones([4, 3], &dev);
         let mut adam = Adam::new(AdamConfig::default());
-        let grads = net.forward(x).sum().backward();
+        let grads = net.forward(x.clone()).sum().backward();
         let mut net = net;
         adam.step(1e-3, &mut net, grads);
         let dir = tempfile::tempdir().unwrap();
@@ -286,6 +286,20 @@ mod tests {
         let back = Adam::load(AdamConfig::default(), &path).unwrap();
         assert_eq!(back.moments, adam.moments);
         back.check(&net).unwrap();
+        // The next step after a reload is the step without one, bit for bit.
+        let mut back = back;
+        let (mut a, mut b) = (net.clone(), net.clone());
+        let ga = a.forward(x.clone()).sum().backward();
+        adam.step(1e-3, &mut a, ga);
+        let gb = b.forward(x).sum().backward();
+        back.step(1e-3, &mut b, gb);
+        let bits = |l: &apex_nets::burn::nn::Linear| {
+            let mut v = apex_nets::to_vec(l.weight.val());
+            v.extend(apex_nets::to_vec(l.bias.as_ref().unwrap().val()));
+            v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&a), bits(&b));
+        assert_eq!(back.moments, adam.moments);
         let other = apex_nets::stable_ids(LinearConfig::new(4, 2).init(&dev), 100);
         assert!(back.check(&other).is_err());
         std::fs::write(&path, b"garbage").unwrap();

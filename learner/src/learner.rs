@@ -443,7 +443,11 @@ impl Learner {
     fn checkpoint(&mut self, exp: &mut dyn Experience) -> Result<(), TrainError> {
         let batch = exp.batch();
         let d = self.agent.obs_dim;
-        let obs = batch.obs[..batch.n.min(PROBE_ROWS) * d].to_vec();
+        let obs = match exp.replay() {
+            // No batch was drawn yet (a run shorter than its warm-up): the replay's first rows.
+            Some(replay) if batch.n == 0 => replay.first_observations(PROBE_ROWS),
+            _ => batch.obs[..batch.n.min(PROBE_ROWS) * d].to_vec(),
+        };
         let actions = self.agent.policy().act(&obs, None);
         let state = TrainState {
             grad_steps: self.agent.grad_steps,

@@ -60,6 +60,8 @@ pub fn connect(
         weights: Vec::new(),
         keys: Vec::new(),
         inserted: 0,
+        resumed_at: 0,
+        offset: None,
         waited: Duration::ZERO,
         wait_s: metrics.gauge(
             "apex_learner_sample_wait_seconds",
@@ -89,6 +91,10 @@ pub struct ReplayClient {
     keys: Vec<u64>,
     /// Transitions the replay has taken, from its newest reply.
     inserted: u64,
+    /// Env steps of the run before this learner, and what the replay's count lacks of them
+    /// (a replay that lost its data restarts its count from 0).
+    resumed_at: u64,
+    offset: Option<u64>,
     waited: Duration,
     wait_s: Gauge,
     _link: Link,
@@ -157,7 +163,7 @@ impl Experience for ReplayClient {
     }
 
     fn env_steps(&self) -> u64 {
-        self.inserted
+        self.inserted + self.offset.unwrap_or(0)
     }
 
     fn finished_returns(&mut self) -> Vec<f64> {
@@ -170,8 +176,16 @@ impl Experience for ReplayClient {
 }
 
 impl ReplayClient {
+    /// Counts env steps on from `env_steps`, the run's before this learner started.
+    pub fn resume_at(&mut self, env_steps: u64) {
+        self.resumed_at = env_steps;
+    }
+
     /// Moves a reply's columns into the batch: no copy.
     fn take(&mut self, r: SampleReply) {
+        let resumed_at = self.resumed_at;
+        self.offset
+            .get_or_insert_with(|| resumed_at.saturating_sub(r.inserted));
         self.inserted = self.inserted.max(r.inserted);
         self.batch = Batch {
             n: r.reward.len(),

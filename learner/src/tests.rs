@@ -108,3 +108,41 @@ fn importance_weights_scale_the_critic_loss_and_td_errors_come_back() {
         "w = 0 gives the critics no gradient"
     );
 }
+
+#[test]
+fn the_update_after_a_checkpoint_reload_is_the_update_without_one() {
+    // TD3 without target noise: an update draws nothing from the agent's generator (which a
+    // checkpoint does not keep), so reloading may change nothing at all.
+    let (mut agent, batch) = agent_and_batch(Algo::Td3);
+    agent.cfg.td3.policy_noise = 0.0;
+    for _ in 0..3 {
+        agent.update(&batch);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let state = crate::checkpoint::TrainState {
+        grad_steps: agent.grad_steps,
+        aux_steps: agent.aux_steps,
+        ..Default::default()
+    };
+    crate::checkpoint::save(&ckpt, &agent, None, &state).unwrap();
+    let cfg = crate::checkpoint::config(&ckpt).unwrap();
+    let mut back = crate::checkpoint::load(&ckpt, &cfg, 3, 1, Device::flex())
+        .unwrap()
+        .agent;
+    assert_eq!(back.grad_steps, agent.grad_steps);
+    agent.update(&batch);
+    back.update(&batch);
+    let bits = |v: Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (a, b) in [
+        (params(&agent.actor), params(&back.actor)),
+        (params(&agent.critic), params(&back.critic)),
+        (params(&agent.critic_target), params(&back.critic_target)),
+        (
+            params(agent.features.ofenet().unwrap()),
+            params(back.features.ofenet().unwrap()),
+        ),
+    ] {
+        assert_eq!(bits(a), bits(b));
+    }
+}

@@ -288,8 +288,8 @@ fn preset_table(env_id: &str) -> Result<toml::Table, ConfigError> {
 
 /// Builds a run's config: the preset of the env (`env`, else the file's `env_id`, else
 /// Pendulum-v1) on the thesis defaults, the `file` on top, then `flags`, in `mode`. A key of
-/// the file that `mode` does not read is refused where the other mode has its own name for
-/// it, and warned about otherwise.
+/// the file that `mode` does not read is refused where `mode` has its own name for it (unless
+/// the file sets that too) in a distributed run, and warned about otherwise.
 pub fn resolve(
     env: Option<&str>,
     file: Option<&Path>,
@@ -313,10 +313,14 @@ pub fn resolve(
     Ok(cfg)
 }
 
+/// A file that sets a key only the single-process mode reads, and not the distributed mode's
+/// name for it, meant it for this run: a distributed run refuses it, naming the key to set
+/// (setting both serves both modes). A single-process run warns about the distributed
+/// mode's keys the same way (a file shared by both modes sets them).
 fn check_mode_keys(layer: &toml::Table, mode: Mode, origin: &str) -> Result<(), ConfigError> {
     for &(single, apex) in SINGLE_ONLY {
         match mode {
-            Mode::Apex if sets(layer, single) => {
+            Mode::Apex if sets(layer, single) && !sets(layer, apex) => {
                 return Err(ConfigError::Parse {
                     path: origin.to_string(),
                     reason: format!(
@@ -324,9 +328,9 @@ fn check_mode_keys(layer: &toml::Table, mode: Mode, origin: &str) -> Result<(), 
                     ),
                 });
             }
-            Mode::Single if sets(layer, apex) => tracing::warn!(
+            Mode::Single if sets(layer, apex) && !sets(layer, single) => tracing::warn!(
                 file = origin,
-                "`{apex}` is not read by the single-process mode; it reads `{single}`"
+                "`{apex}` is read by the distributed mode only; the single-process mode reads `{single}`"
             ),
             _ => {}
         }
@@ -409,6 +413,16 @@ mod tests {
         );
         let single = resolve(None, Some(&file), Mode::Single, |_| {}).unwrap();
         assert_eq!(single.replay_capacity, 5000);
+        // A file for both modes names both keys.
+        std::fs::write(
+            &file,
+            "random_steps = 500\n[rate_limiter]\nmin_size = 500\n",
+        )
+        .unwrap();
+        for mode in [Mode::Apex, Mode::Single] {
+            let cfg = resolve(None, Some(&file), mode, |_| {}).unwrap();
+            assert_eq!((cfg.random_steps, cfg.rate_limiter.min_size), (500, 500));
+        }
     }
 
     #[test]

@@ -50,6 +50,8 @@ pub struct LocalExperience {
     /// The policy the collector acts with.
     acting: Option<Policy>,
     random_steps: u64,
+    /// Collection ends here: the run's `total_steps`.
+    total_steps: u64,
     updates_per_step: usize,
     /// Updates the collected steps have paid for and no batch has been drawn for yet.
     owed: usize,
@@ -87,15 +89,21 @@ impl LocalExperience {
 }
 
 impl Experience for LocalExperience {
+    /// `false` also when the run's steps are all collected and paid for (a run shorter than
+    /// its warm-up only ever collects).
     fn next_batch(&mut self, draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
         while self.env_steps < self.random_steps || self.replay.is_empty() {
-            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) || self.env_steps >= self.total_steps
+            {
                 return Ok(false);
             }
             self.collect()?;
         }
         if draw == Draw::Update {
             while self.owed == 0 {
+                if self.env_steps >= self.total_steps {
+                    return Ok(false);
+                }
                 self.collect()?;
             }
             self.owed -= 1;
@@ -196,6 +204,7 @@ impl SingleRun {
             newest: LocalPolicy::default(),
             acting: None,
             random_steps: cfg.random_steps as u64,
+            total_steps: cfg.learner.total_steps as u64,
             updates_per_step: cfg.updates_per_step,
             owed: 0,
             env_steps: state.env_steps,

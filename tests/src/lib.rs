@@ -1,6 +1,6 @@
 //! Helpers for tests that run the real binaries as separate processes.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -22,7 +22,46 @@ pub fn bin(name: &str) -> PathBuf {
         "{} is missing: run `cargo build --release --bins` before the tests",
         bin.display()
     );
+    assert_fresh(&bin);
     bin
+}
+
+/// Panics when a source file `bin` was built from changed after it was built (by the list
+/// of sources cargo wrote beside it, `bin.d`): the tests would run another tree's binary.
+fn assert_fresh(bin: &Path) {
+    let built = std::fs::metadata(bin).and_then(|m| m.modified());
+    let deps = std::fs::read_to_string(bin.with_extension("d"));
+    let (Ok(built), Ok(deps)) = (built, deps) else {
+        return;
+    };
+    // `bin: src1 src2 …`, spaces in paths escaped with a backslash.
+    let list = deps
+        .split_once(": ")
+        .map_or("", |(_, l)| l)
+        .replace("\\ ", "\u{0}");
+    let sources: Vec<PathBuf> = list
+        .split_whitespace()
+        .map(|p| PathBuf::from(p.replace('\u{0}', " ")))
+        .collect();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .and_then(|r| r.canonicalize().ok());
+    assert!(
+        root.is_none_or(|root| sources.iter().any(|s| s.starts_with(&root))),
+        "{} was built from another checkout than this one: run `cargo build --release --bins` here",
+        bin.display()
+    );
+    for src in sources {
+        let changed = std::fs::metadata(&src).and_then(|m| m.modified());
+        if let Ok(changed) = changed {
+            assert!(
+                changed <= built,
+                "{} is older than its source {}: run `cargo build --release --bins` (scripts/test does) so the tests run this tree's binaries",
+                bin.display(),
+                src.display()
+            );
+        }
+    }
 }
 
 /// Runs `apex args…` to completion, killing it after `limit`.

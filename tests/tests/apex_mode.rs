@@ -136,4 +136,108 @@ fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
         Duration::from_secs(60),
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
+
+    // And the run continues where it stopped: distributed again, its counters and its replay.
+    let first_stats = read_json(&run, "replay-stats.json");
+    let steps = summary["env_steps"].as_u64().unwrap() + 2000;
+    let out = apex(
+        &[
+            "train",
+            "--resume",
+            &run_s,
+            "--steps",
+            &steps.to_string(),
+            "--quiet",
+        ],
+        Duration::from_secs(600),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let resumed = read_json(&run, "summary.json");
+    assert!(resumed["env_steps"].as_u64().unwrap() >= steps, "{resumed}");
+    assert!(
+        resumed["grad_steps"].as_u64() > summary["grad_steps"].as_u64(),
+        "the grad-step counter continues: {summary} then {resumed}"
+    );
+    let stats = read_json(&run, "replay-stats.json");
+    let (before, now, new) = (
+        first_stats["size"].as_u64().unwrap(),
+        stats["size"].as_u64().unwrap(),
+        stats["transitions_received"].as_u64().unwrap(),
+    );
+    assert!(new > 0, "{stats}");
+    assert_eq!(
+        now,
+        before + new,
+        "the first session's transitions came back: {stats}"
+    );
+    assert!(
+        !run.join("checkpoint/replay.safetensors").exists(),
+        "a distributed checkpoint holds no replay of its own"
+    );
+}
+
+/// The pid of the run's process whose binary is `bin` (`apex-replay`, …).
+fn pid_of(run: &str, bin: &str) -> Option<u32> {
+    pids_with_args(&["--run-dir", run]).into_iter().find(|p| {
+        std::fs::read(format!("/proc/{p}/cmdline")).is_ok_and(|c| {
+            let exe = c.split(|&b| b == 0).next().unwrap_or_default();
+            String::from_utf8_lossy(exe).ends_with(bin)
+        })
+    })
+}
+
+#[test]
+fn a_run_whose_replay_was_killed_resumes_distributed() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let cfg = dir.path().join("run.toml");
+    std::fs::write(&cfg, "checkpoint_every = 1000\n").unwrap();
+    let mut launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
+            .arg("--config")
+            .arg(&cfg)
+            .env("RUST_LOG", "warn"),
+    );
+    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
+    let killed = Command::new("kill")
+        .args(["-9", &replay.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let status = wait_for("the launcher to give up", Duration::from_secs(60), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(!status.success(), "a dead replay ends the run: {status:?}");
+    assert!(!run.join("replay.safetensors").exists());
+    let at = read_json(&run, "checkpoint/state.json");
+    let steps = at["env_steps"].as_u64().unwrap() + 1500;
+    let out = apex(
+        &[
+            "train",
+            "--resume",
+            &run_s,
+            "--steps",
+            &steps.to_string(),
+            "--quiet",
+        ],
+        Duration::from_secs(600),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    // Resumed as the run it was: the learner process continued the grad-step counter, the
+    // replay started empty (and said so), and no single-process replay appeared.
+    let summary = read_json(&run, "summary.json");
+    assert!(
+        summary["grad_steps"].as_u64() > at["grad_steps"].as_u64(),
+        "{summary}"
+    );
+    assert!(!run.join("checkpoint/replay.safetensors").exists());
+    let stats = read_json(&run, "replay-stats.json");
+    assert_eq!(stats["size"], stats["transitions_received"], "{stats}");
+    let log = std::fs::read_to_string(run.join("logs/replay.log")).unwrap();
+    assert!(log.contains("no replay snapshot to resume from"), "{log}");
 }

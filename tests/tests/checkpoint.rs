@@ -97,7 +97,10 @@ fn a_damaged_checkpoint_is_refused_with_a_reason() {
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("probe"), "{}", text(&out.stderr));
     std::fs::remove_file(run.join("checkpoint/model.safetensors")).unwrap();
-    let out = apex(&["train", "--resume", run_s, "--quiet"], LIMIT);
+    let out = apex(
+        &["train", "--resume", run_s, "--steps", "600", "--quiet"],
+        LIMIT,
+    );
     assert!(!out.status.success());
     assert!(
         text(&out.stderr).contains("model.safetensors"),

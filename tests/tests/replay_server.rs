@@ -3,7 +3,9 @@
 //! holds only the good data.
 
 use apex_process::endpoint;
-use apex_proto::wire::{Expect, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch};
+use apex_proto::wire::{
+    Expect, Hello, PriorityUpdate, Role, SampleReply, SampleRequest, TransitionBatch,
+};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{Child, bin, test_run_id, wait_for};
@@ -25,32 +27,95 @@ fn batch(n: usize, obs_dim: usize, first: f32) -> TransitionBatch {
     }
 }
 
-#[test]
-fn bad_batches_are_rejected_counted_and_never_sampled() {
-    let dir = tempfile::tempdir().unwrap();
+/// A replay server for Pendulum-v1 in `dir`, and its metrics address.
+fn start_replay(dir: &std::path::Path, id: &str) -> (Child, std::net::SocketAddr) {
     let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
+    std::fs::write(dir.join("spec.json"), serde_json::to_string(&spec).unwrap()).unwrap();
     std::fs::write(
-        dir.path().join("spec.json"),
-        serde_json::to_string(&spec).unwrap(),
-    )
-    .unwrap();
-    std::fs::write(
-        dir.path().join("config.toml"),
+        dir.join("config.toml"),
         "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n",
     )
     .unwrap();
-    let id = test_run_id("replay");
-    let mut server = Child::spawn(
+    let server = Child::spawn(
         Command::new(bin("apex-replay"))
-            .args(["--run-dir", dir.path().to_str().unwrap(), "--run-id", &id])
+            .args(["--run-dir", dir.to_str().unwrap(), "--run-id", id])
             .env("RUST_LOG", "warn")
-            .stderr(std::fs::File::create(dir.path().join("replay.log")).unwrap()),
+            .stderr(std::fs::File::create(dir.join("replay.log")).unwrap()),
     );
     let addr = wait_for(
         "the replay's metrics endpoint",
         Duration::from_secs(20),
-        || endpoint(dir.path(), "replay"),
+        || endpoint(dir, "replay"),
     );
+    (server, addr)
+}
+
+#[test]
+fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
+    let dir = tempfile::tempdir().unwrap();
+    let id = test_run_id("hello");
+    let (mut server, addr) = start_replay(dir.path(), &id);
+    let run = RunId::new(&id).unwrap();
+    let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
+    let control = link.sender(Service::Control).unwrap();
+    let tx = link.sender(Service::Transitions).unwrap();
+    tx.wait_for_receivers(1, Duration::from_secs(10)).unwrap();
+    control
+        .wait_for_receivers(1, Duration::from_secs(10))
+        .unwrap();
+    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
+    let mut other = spec.clone();
+    other.max_episode_steps = 1000;
+    let hello = |spec_hash: u64| {
+        let mut buf = Vec::new();
+        Hello {
+            role: Role::Actor,
+            id: 1,
+            pid: 1,
+            spec_hash,
+            net_hash: 0,
+        }
+        .encode(run.hash(), &mut buf);
+        buf
+    };
+    let mut good = Vec::new();
+    batch(10, 3, 0.0)
+        .encode(run.hash(), 3, 1, &mut good)
+        .unwrap();
+    let scrape = || fetch(addr, "/metrics").ok();
+    let value = |page: &str, s: &str| scrape_value(page, s).unwrap_or(0.0);
+    let refused = "apex_replay_rejected_total{service=\"control\",reason=\"other_spec\"}";
+    let dropped = "apex_replay_rejected_total{service=\"transitions\",reason=\"other_spec\"}";
+    // Started for another time limit: refused, and so is what it sends.
+    control.send(&hello(other.hash())).unwrap();
+    wait_for("the hello to be refused", Duration::from_secs(20), || {
+        (value(&scrape()?, refused) >= 1.0).then_some(())
+    });
+    tx.send(&good).unwrap();
+    wait_for("its batch to be dropped", Duration::from_secs(20), || {
+        (value(&scrape()?, dropped) >= 1.0).then_some(())
+    });
+    // Restarted with the run's spec: accepted.
+    control.send(&hello(spec.hash())).unwrap();
+    wait_for("the actor to be accepted", Duration::from_secs(20), || {
+        (value(&scrape()?, "apex_replay_actor_hellos_total") >= 1.0).then_some(())
+    });
+    tx.send(&good).unwrap();
+    let page = wait_for("its batch to be taken", Duration::from_secs(20), || {
+        let p = scrape()?;
+        (value(&p, "apex_replay_transitions_received_total") >= 10.0).then_some(p)
+    });
+    assert_eq!(value(&page, dropped), 1.0, "{page}");
+    let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap_or_default();
+    assert!(log.contains("env spec differ"), "{log}");
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
+}
+
+#[test]
+fn bad_batches_are_rejected_counted_and_never_sampled() {
+    let dir = tempfile::tempdir().unwrap();
+    let id = test_run_id("replay");
+    let (mut server, addr) = start_replay(dir.path(), &id);
 
     let run = RunId::new(&id).unwrap();
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();

@@ -51,6 +51,7 @@ fn main() -> Result<()> {
         &metrics,
     )
     .context("connecting to the replay server")?;
+    replay.resume_at(state.env_steps);
     let mut learner = Learner::new(cfg, &args.run_dir, agent, state, &metrics)?;
     let summary = learner.run(&mut replay, &mut broadcast, &stop)?;
     tracing::info!(

@@ -1,7 +1,8 @@
 //! `apex-replay --run-dir DIR`: the prioritized replay server of a run, on its own.
 //! Reads `DIR/config.toml` (`[prioritized]`, `[rate_limiter]`, `[transport]`, `[metrics]`,
 //! `seed`) and `DIR/spec.json`; serves until SIGINT/SIGTERM, then writes its data to
-//! `DIR/replay.safetensors` (loaded again with `--resume`) and `DIR/replay-stats.json`.
+//! `DIR/replay.safetensors` (loaded again with `--resume`; without one it starts empty, and
+//! says so) and `DIR/replay-stats.json`.
 
 use anyhow::{Context, Result};
 use apex_process::{self as process, RunArgs};
@@ -35,7 +36,19 @@ fn main() -> Result<()> {
     let metrics = Metrics::new();
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
     let snapshot = args.run_dir.join("replay.safetensors");
-    let from = resume.then_some(snapshot.as_path());
+    // A replay killed before it could write its snapshot has nothing to resume from: say so,
+    // and serve what the actors send from now on.
+    let from = match (resume, snapshot.exists()) {
+        (true, true) => Some(snapshot.as_path()),
+        (true, false) => {
+            tracing::warn!(
+                snapshot = %snapshot.display(),
+                "no replay snapshot to resume from (the last replay did not stop cleanly): starting empty"
+            );
+            None
+        }
+        (false, _) => None,
+    };
     let mut server = Server::new(&run_id, &cfg, &run.spec, seed, &metrics, from)
         .context("starting the replay server")?;
     args.serve(&metrics, &run.section("metrics")?, "replay")?;
