@@ -8,7 +8,7 @@ use crate::learner::{Draw, Experience, TrainError, WeightSink};
 use apex_proto::wire::{Expect, PriorityUpdate, Role, SampleReply, SampleRequest, WeightSnapshot};
 use apex_proto::{RunId, Service};
 use apex_replay::{Batch, ReplayBuffer};
-use apex_telemetry::{Counter, Gauge, Metrics};
+use apex_telemetry::{Counter, Metrics, Seconds};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, Wake};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -62,11 +62,9 @@ pub fn connect(
         inserted: 0,
         resumed_at: 0,
         offset: None,
-        waited: Duration::ZERO,
-        wait_s: metrics.gauge(
-            "apex_learner_sample_wait_seconds",
-            "Seconds spent waiting for minibatches, in total.",
-            &[],
+        waited: metrics.seconds(
+            "apex_learner_sample_wait_seconds_total",
+            "Time spent waiting for minibatches.",
         ),
         _link: link,
     };
@@ -95,8 +93,7 @@ pub struct ReplayClient {
     /// (a replay that lost its data restarts its count from 0).
     resumed_at: u64,
     offset: Option<u64>,
-    waited: Duration,
-    wait_s: Gauge,
+    waited: Seconds,
     _link: Link,
 }
 
@@ -124,8 +121,7 @@ impl Experience for ReplayClient {
                 Some(Ok(reply)) => {
                     self.outstanding -= 1;
                     self.take(reply);
-                    self.waited += start.elapsed();
-                    self.wait_s.set(self.waited.as_secs_f64());
+                    self.waited.add(start.elapsed());
                     return Ok(true);
                 }
                 Some(Err(e)) => {

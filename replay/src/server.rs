@@ -94,6 +94,8 @@ struct ServerMetrics {
     priority_updates: Counter,
     stale_priorities: Counter,
     actors: Counter,
+    /// `rejected_total{service, reason}`, created on first use.
+    rejected: HashMap<(&'static str, &'static str), Counter>,
     metrics: Metrics,
 }
 
@@ -110,16 +112,22 @@ impl ServerMetrics {
             priority_updates: m.counter("apex_replay_priority_updates_total", "Priorities applied.", &[]),
             stale_priorities: m.counter("apex_replay_stale_priorities_total", "Priority updates ignored: their transition was evicted since it was sampled.", &[]),
             actors: m.counter("apex_replay_actor_hellos_total", "Actor processes that said hello (restarts count again).", &[]),
+            rejected: HashMap::new(),
             metrics: m.clone(),
         }
     }
 
-    fn rejected(&self, service: Service, reason: &str) -> Counter {
-        self.metrics.counter(
-            "apex_replay_rejected_total",
-            "Messages refused, by service and reason; nothing of a refused message is kept.",
-            &[("service", service.name()), ("reason", reason)],
-        )
+    fn rejected(&mut self, service: Service, reason: &'static str) -> &Counter {
+        let metrics = &self.metrics;
+        self.rejected
+            .entry((service.name(), reason))
+            .or_insert_with(|| {
+                metrics.counter(
+                    "apex_replay_rejected_total",
+                    "Messages refused, by service and reason; nothing of a refused message is kept.",
+                    &[("service", service.name()), ("reason", reason)],
+                )
+            })
     }
 }
 

@@ -1,74 +1,97 @@
-//! The metrics of one process: counters and gauges registered by name (and labels), rendered
-//! in Prometheus' text format (0.0.4) and served on `/metrics` by a small HTTP thread. Updating
-//! a metric is one relaxed atomic operation, so hot loops count freely.
+//! The metrics of one process: counters and gauges registered by name (and labels) in a
+//! `prometheus-client` registry, encoded in the OpenMetrics text format and served on
+//! `/metrics` by a small HTTP thread (no async runtime). Updating a metric is one relaxed
+//! atomic operation, so hot loops count freely.
 
-use std::fmt::Write as _;
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter as PCounter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge as PGauge;
+use prometheus_client::registry::Registry;
+use std::collections::HashMap;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Kind {
-    Counter,
-    Gauge,
-}
-
-struct Series {
-    name: &'static str,
-    help: &'static str,
-    kind: Kind,
-    labels: String,
-    /// Counter: the count; gauge: f64 bits.
-    value: Arc<AtomicU64>,
-}
+type Labels = Vec<(String, String)>;
+type F64Gauge = PGauge<f64, AtomicU64>;
+type F64Counter = PCounter<f64, AtomicU64>;
 
 /// A monotonically increasing count.
 #[derive(Clone)]
-pub struct Counter(Arc<AtomicU64>);
+pub struct Counter(PCounter);
 
 impl Counter {
     pub fn inc(&self, n: u64) {
-        self.0.fetch_add(n, Ordering::Relaxed);
+        self.0.inc_by(n);
     }
 
     pub fn get(&self) -> u64 {
-        self.0.load(Ordering::Relaxed)
+        self.0.get()
     }
 }
 
 /// A value that goes up and down.
 #[derive(Clone)]
-pub struct Gauge(Arc<AtomicU64>);
+pub struct Gauge(F64Gauge);
 
 impl Gauge {
     pub fn set(&self, v: f64) {
-        self.0.store(v.to_bits(), Ordering::Relaxed);
+        self.0.set(v);
     }
 }
 
-/// The registry; clones share it.
+/// Time spent, summed: a counter of seconds.
+#[derive(Clone)]
+pub struct Seconds(F64Counter);
+
+impl Seconds {
+    pub fn add(&self, d: Duration) {
+        self.0.inc_by(d.as_secs_f64());
+    }
+}
+
+/// A gauge starts at NaN: no value yet.
+fn nan_gauge() -> F64Gauge {
+    let g = F64Gauge::default();
+    g.set(f64::NAN);
+    g
+}
+
+#[derive(Clone)]
+enum Kind {
+    Counter(Family<Labels, PCounter>),
+    Gauge(Family<Labels, F64Gauge, fn() -> F64Gauge>),
+    Seconds(Family<Labels, F64Counter>),
+}
+
+impl Kind {
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Counter(_) => "counter",
+            Self::Gauge(_) => "gauge",
+            Self::Seconds(_) => "seconds counter",
+        }
+    }
+}
+
+#[derive(Default)]
+struct Inner {
+    registry: Registry,
+    families: HashMap<&'static str, Kind>,
+}
+
+/// The registry (Prometheus' own, `prometheus-client`); clones share it. A series is created
+/// on first use of its name and labels; the same name and labels give the same series.
 #[derive(Clone, Default)]
-pub struct Metrics {
-    series: Arc<Mutex<Vec<Series>>>,
-}
+pub struct Metrics(Arc<Mutex<Inner>>);
 
-fn render_labels(labels: &[(&str, &str)]) -> String {
-    if labels.is_empty() {
-        return String::new();
-    }
-    let body: Vec<String> = labels
-        .iter()
-        .map(|(k, v)| {
-            let v = v
-                .replace('\\', "\\\\")
-                .replace('"', "\\\"")
-                .replace('\n', "\\n");
-            format!("{k}=\"{v}\"")
-        })
-        .collect();
-    format!("{{{}}}", body.join(","))
+fn labels(l: &[(&str, &str)]) -> Labels {
+    l.iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
 }
 
 impl Metrics {
@@ -76,74 +99,69 @@ impl Metrics {
         Self::default()
     }
 
-    fn register(
-        &self,
-        name: &'static str,
-        help: &'static str,
-        kind: Kind,
-        labels: &[(&str, &str)],
-        init: u64,
-    ) -> Arc<AtomicU64> {
-        let labels = render_labels(labels);
-        let mut series = self.series.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(s) = series.iter().find(|s| s.name == name && s.labels == labels) {
-            return s.value.clone();
+    /// The family `name`, registered as `make()` makes it on first use. A name registered
+    /// with another type is a bug in the caller, not input: it panics naming both.
+    fn family(&self, name: &'static str, help: &'static str, make: fn() -> Kind) -> Kind {
+        let mut inner = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let want = make();
+        if let Some(k) = inner.families.get(name) {
+            assert_eq!(
+                k.name(),
+                want.name(),
+                "metric {name} registered as a {} and as a {}",
+                k.name(),
+                want.name()
+            );
+            return k.clone();
         }
-        let value = Arc::new(AtomicU64::new(init));
-        series.push(Series {
-            name,
-            help,
-            kind,
-            labels,
-            value: value.clone(),
-        });
-        value
+        // The encoder appends `_total` to counters and a full stop to help texts.
+        let base = name.strip_suffix("_total").unwrap_or(name);
+        let help = help.strip_suffix('.').unwrap_or(help);
+        match &want {
+            Kind::Counter(f) => inner.registry.register(base, help, f.clone()),
+            Kind::Gauge(f) => inner.registry.register(name, help, f.clone()),
+            Kind::Seconds(f) => inner.registry.register(base, help, f.clone()),
+        }
+        inner.families.insert(name, want.clone());
+        want
     }
 
-    /// The counter `name{labels}`, created at 0 on first use.
+    /// The counter `name{labels}` (`name` ends in `_total`), created at 0 on first use.
     pub fn counter(
         &self,
         name: &'static str,
         help: &'static str,
         labels: &[(&str, &str)],
     ) -> Counter {
-        Counter(self.register(name, help, Kind::Counter, labels, 0))
+        match self.family(name, help, || Kind::Counter(Family::default())) {
+            Kind::Counter(f) => Counter(f.get_or_create_owned(&self::labels(labels))),
+            _ => unreachable!("family() checked the kind"),
+        }
     }
 
     /// The gauge `name{labels}`, created at NaN (no value yet) on first use.
     pub fn gauge(&self, name: &'static str, help: &'static str, labels: &[(&str, &str)]) -> Gauge {
-        Gauge(self.register(name, help, Kind::Gauge, labels, f64::NAN.to_bits()))
+        let make = || Kind::Gauge(Family::new_with_constructor(nan_gauge as fn() -> F64Gauge));
+        match self.family(name, help, make) {
+            Kind::Gauge(f) => Gauge(f.get_or_create_owned(&self::labels(labels))),
+            _ => unreachable!("family() checked the kind"),
+        }
     }
 
-    /// Every series in Prometheus text format, grouped by name.
-    pub fn render(&self) -> String {
-        let series = self.series.lock().unwrap_or_else(|p| p.into_inner());
-        let mut names: Vec<&'static str> = Vec::new();
-        for s in series.iter() {
-            if !names.contains(&s.name) {
-                names.push(s.name);
-            }
+    /// The counter of seconds `name` (`…_seconds_total`), created at 0 on first use.
+    pub fn seconds(&self, name: &'static str, help: &'static str) -> Seconds {
+        match self.family(name, help, || Kind::Seconds(Family::default())) {
+            Kind::Seconds(f) => Seconds(f.get_or_create_owned(&Vec::new())),
+            _ => unreachable!("family() checked the kind"),
         }
+    }
+
+    /// Every series in the OpenMetrics text format, which Prometheus scrapes.
+    pub fn render(&self) -> String {
+        let inner = self.0.lock().unwrap_or_else(|p| p.into_inner());
         let mut out = String::new();
-        for name in names {
-            let mut first = true;
-            for s in series.iter().filter(|s| s.name == name) {
-                if first {
-                    let kind = match s.kind {
-                        Kind::Counter => "counter",
-                        Kind::Gauge => "gauge",
-                    };
-                    let _ = writeln!(out, "# HELP {name} {}\n# TYPE {name} {kind}", s.help);
-                    first = false;
-                }
-                let raw = s.value.load(Ordering::Relaxed);
-                let _ = match s.kind {
-                    Kind::Counter => writeln!(out, "{name}{} {raw}", s.labels),
-                    Kind::Gauge => {
-                        writeln!(out, "{name}{} {}", s.labels, fmt_f64(f64::from_bits(raw)))
-                    }
-                };
-            }
+        if let Err(e) = encode(&mut out, &inner.registry) {
+            tracing::error!(error = %e, "metrics encoding failed");
         }
         out
     }
@@ -185,7 +203,11 @@ impl Metrics {
         let request = String::from_utf8_lossy(&buf[..len]);
         let target = request.lines().next().unwrap_or("");
         let (status, ctype, body) = if target.starts_with("GET /metrics ") {
-            ("200 OK", "text/plain; version=0.0.4", self.render())
+            (
+                "200 OK",
+                "application/openmetrics-text; version=1.0.0; charset=utf-8",
+                self.render(),
+            )
         } else if target.starts_with("GET ") {
             ("404 Not Found", "text/plain", "try /metrics\n".to_string())
         } else {
@@ -197,20 +219,6 @@ impl Metrics {
         );
         stream.write_all(head.as_bytes())?;
         stream.write_all(body.as_bytes())
-    }
-}
-
-fn fmt_f64(v: f64) -> String {
-    if v.is_nan() {
-        "NaN".into()
-    } else if v.is_infinite() {
-        if v > 0.0 {
-            "+Inf".into()
-        } else {
-            "-Inf".into()
-        }
-    } else {
-        format!("{v}")
     }
 }
 
@@ -255,11 +263,19 @@ mod tests {
         g.set(2.5);
         // The same name and labels give the same series.
         m.counter("apex_test_total", "Things counted.", &[]).inc(1);
+        m.seconds("apex_wait_seconds_total", "Time waited.")
+            .add(Duration::from_millis(1500));
+        let _ = m.gauge("apex_help", "Help with \\ and\na newline.", &[]);
         let text = m.render();
         assert!(
-            text.contains("# TYPE apex_test_total counter\napex_test_total 4\n"),
+            text.contains("# TYPE apex_test counter\napex_test_total 4\n"),
             "{text}"
         );
+        assert!(text.contains("apex_wait_seconds_total 1.5"), "{text}");
+        assert!(text.contains("apex_size 2.5"), "{text}");
+        assert!(text.contains("apex_help NaN"), "{text}");
+        assert!(!text.contains("newline.\n\n"), "help is escaped: {text}");
+        assert!(text.ends_with("# EOF\n"), "{text}");
         assert!(
             text.contains("apex_rejected_total{reason=\"truncated\"} 1"),
             "{text}"
@@ -285,5 +301,13 @@ mod tests {
                 .unwrap()
                 .contains("apex_test_total 4")
         );
+    }
+
+    #[test]
+    #[should_panic(expected = "registered as a counter and as a gauge")]
+    fn one_name_is_one_type() {
+        let m = Metrics::new();
+        m.counter("apex_thing_total", "A count.", &[]);
+        m.gauge("apex_thing_total", "A value.", &[]);
     }
 }

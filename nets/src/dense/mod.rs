@@ -1,0 +1,97 @@
+//! The dense layer of every network here, `y = σ(x W + b)`, as one fused op on the CPU.
+//!
+//! burn's `Linear` and an activation are three tensor ops forward (matmul, bias add, σ) and more
+//! backward, each allocating, zero-filling and copying its output; at the thesis' widths those
+//! passes cost as much as the GEMMs. On the CPU (`Flex`) backend, [`dense`] is one GEMM that
+//! starts from the bias, with σ applied in the same pass; its backward pass runs only the GEMMs
+//! its tracked inputs need (`d = dy ⊙ σ'`, `dW = xᵀ d`, `db = Σ_rows d`, `dx = d Wᵀ`) straight on
+//! the operands' strides, and splits the large ones over the calling rayon pool's threads.
+//! Other devices (the GPU) keep burn's stock ops.
+//!
+//! Here: the public ops and the backend trait; `act` (σ, σ' and the vectorisable `exp`),
+//! `matmul` (strided operands, the column-split GEMM), `cpu` (the `Flex` kernels), `autodiff`
+//! (the backward steps), `tests` (against burn's stock layers).
+
+mod act;
+mod autodiff;
+mod cpu;
+mod matmul;
+#[cfg(test)]
+mod tests;
+
+use crate::Activation;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Backend, Dispatch, backend_extension};
+use burn::nn::Linear;
+use burn::tensor::{Device, Tensor};
+
+pub use act::Act;
+pub use matmul::PARALLEL_MACS;
+
+/// The backend ops of [`dense`]; the backward helpers are what the `Autodiff` implementation
+/// calls on the backend it wraps.
+#[backend_extension(Flex, Autodiff)]
+pub trait DenseBackend: Backend {
+    /// `σ(x W + b)` for `x: n × i`, `W: i × o`, `b: o`.
+    fn dense(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        act: Act,
+    ) -> FloatTensor<Self>;
+    /// `σ(z)`, a new tensor (σ alone, for layers with BatchNorm between the GEMM and σ).
+    fn dense_activate(z: FloatTensor<Self>, act: Act) -> FloatTensor<Self>;
+    /// `dy ⊙ σ'` from what the forward pass kept (see `Act::grad`).
+    fn dense_act_grad(
+        kept: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        act: Act,
+    ) -> FloatTensor<Self>;
+    /// `xᵀ d`.
+    fn dense_grad_weight(x: FloatTensor<Self>, d: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// `Σ_rows d`.
+    fn dense_grad_bias(d: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// `d Wᵀ`.
+    fn dense_grad_input(d: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+/// Whether `x` lives where the fused kernels run.
+fn fused(x: &Tensor<2>) -> bool {
+    if cfg!(feature = "gpu") {
+        let d = x.device();
+        d == Device::flex() || d == Device::flex().autodiff()
+    } else {
+        true
+    }
+}
+
+/// `σ(x W + b)` through `layer` (`act = None`: the affine map alone).
+pub fn dense(x: Tensor<2>, layer: &Linear, act: Option<Activation>) -> Tensor<2> {
+    if !fused(&x) {
+        let y = layer.forward(x);
+        return match act {
+            Some(a) => a.apply(y),
+            None => y,
+        };
+    }
+    let w = layer.weight.val();
+    let b = match &layer.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([w.dims()[1]], &x.device()),
+    };
+    let act = act.map_or(Act::Identity, Act::from);
+    Tensor::from_dispatch(Dispatch::dense(
+        x.into_dispatch(),
+        w.into_dispatch(),
+        b.into_dispatch(),
+        act,
+    ))
+}
+
+/// `σ(x)` for a `batch × features` tensor, by the same kernels as [`dense`].
+pub fn activate(x: Tensor<2>, act: Activation) -> Tensor<2> {
+    match fused(&x) {
+        true => Tensor::from_dispatch(Dispatch::dense_activate(x.into_dispatch(), act.into())),
+        false => act.apply(x),
+    }
+}
