@@ -40,11 +40,8 @@ pub enum EnvError {
     /// A registered env this build or machine cannot run (MuJoCo without its library).
     #[error("{id} is not available here: {reason}")]
     Unavailable { id: String, reason: String },
-    #[error(
-        "unknown environment id `{id}`; available: {}",
-        crate::registry::ids().join(", ")
-    )]
-    UnknownId { id: String },
+    #[error("unknown environment id `{id}`; available: {available}")]
+    UnknownId { id: String, available: String },
 }
 
 /// One environment with gymnasium's `reset`/`step` semantics.

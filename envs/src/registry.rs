@@ -118,7 +118,10 @@ pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
     ENTRIES
         .iter()
         .find(|e| e.id == id)
-        .ok_or_else(|| EnvError::UnknownId { id: id.to_string() })?
+        .ok_or_else(|| EnvError::UnknownId {
+            id: id.to_string(),
+            available: ids().join(", "),
+        })?
         .make()
 }
 

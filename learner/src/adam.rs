@@ -22,12 +22,14 @@ use std::path::Path;
 const FORMAT: &str = "apex-adam";
 const VERSION: &str = "1";
 
-/// Hyper-parameters as in PyTorch and the SAC/TD3 reference code.
+/// Hyper-parameters as in PyTorch and the SAC/TD3 reference code. In f64, as PyTorch holds
+/// them: each step's coefficients (`1 − β`, the bias corrections) are computed in f64 and
+/// rounded to f32 once, so the f32 arithmetic is PyTorch's to the bit.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AdamConfig {
-    pub beta1: f32,
-    pub beta2: f32,
-    pub eps: f32,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
 }
 
 impl Default for AdamConfig {
@@ -56,7 +58,7 @@ pub struct Adam {
 struct Step<'a> {
     adam: &'a mut Adam,
     grads: Gradients,
-    lr: f32,
+    lr: f64,
 }
 
 impl ModuleMapper for Step<'_> {
@@ -76,11 +78,13 @@ impl ModuleMapper for Step<'_> {
         s.t += 1;
         let (b1, b2) = (cfg.beta1, cfg.beta2);
         let k = Coefs {
-            b1,
-            b2,
-            step: self.lr / (1.0 - b1.powi(s.t)),
-            v_scale: 1.0 / (1.0 - b2.powi(s.t)).sqrt(),
-            eps: cfg.eps,
+            b1: b1 as f32,
+            one_minus_b1: (1.0 - b1) as f32,
+            b2: b2 as f32,
+            one_minus_b2: (1.0 - b2) as f32,
+            step: (self.lr / (1.0 - b1.powi(s.t))) as f32,
+            v_correction: (1.0 - b2.powi(s.t)).sqrt() as f32,
+            eps: cfg.eps as f32,
         };
         // Large parameters are split over the learner's threads (the update runs in its pool).
         let n = PARALLEL_CHUNK;
@@ -99,11 +103,13 @@ impl ModuleMapper for Step<'_> {
 /// One step's coefficients.
 struct Coefs {
     b1: f32,
+    one_minus_b1: f32,
     b2: f32,
+    one_minus_b2: f32,
     /// `lr / (1 − β₁ᵗ)`.
     step: f32,
-    /// `1 / √(1 − β₂ᵗ)`.
-    v_scale: f32,
+    /// `√(1 − β₂ᵗ)`.
+    v_correction: f32,
     eps: f32,
 }
 
@@ -112,15 +118,17 @@ impl Coefs {
     fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         let Self {
             b1,
+            one_minus_b1,
             b2,
+            one_minus_b2,
             step,
-            v_scale,
+            v_correction,
             eps,
         } = *self;
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step * *m / (v.sqrt() * v_scale + eps);
+            *m = b1 * *m + one_minus_b1 * g;
+            *v = b2 * *v + one_minus_b2 * g * g;
+            *p -= step * *m / (v.sqrt() / v_correction + eps);
         }
     }
 }
@@ -138,7 +146,7 @@ impl Adam {
         let mut step = Step {
             adam: self,
             grads,
-            lr: lr as f32,
+            lr,
         };
         // A panic here is a bug in the step itself (parameters are f32 by construction); it
         // aborts rather than leave `module` moved out.
@@ -226,44 +234,38 @@ mod tests {
     use apex_nets::burn::nn::LinearConfig;
     use apex_nets::burn::tensor::Device;
 
-    /// The same steps as `torch.optim.Adam(lr=0.1)` on `f(w) = Σ w²` from `w = [1, -2]`:
-    /// the first step moves each weight by `lr` against its gradient's sign.
+    /// Three steps of `torch.optim.Adam([w], lr=0.1)` on `f(w) = Σ w²` from `w = [1, -2]`,
+    /// as PyTorch 2.15 computes them (`../shared/peers/setup.sh`'s venv):
+    ///
+    /// ```text
+    /// python -c "import torch; w = torch.tensor([1.0, -2.0], requires_grad=True)
+    /// opt = torch.optim.Adam([w], lr=0.1)
+    /// for _ in range(3): opt.zero_grad(); (w ** 2).sum().backward(); opt.step(); print(w.tolist())"
+    /// ```
     #[test]
-    fn matches_the_reference_update() {
+    fn matches_pytorch() {
+        const TORCH: [[f32; 2]; 3] = [
+            [0.900_000_04, -1.9],
+            [0.800_412_24, -1.800_166_5],
+            [0.701_586_3, -1.700_623_4],
+        ];
         let dev = Device::flex().autodiff();
         let mut m = W {
             w: Param::from_tensor(Tensor::<1>::from_floats([1.0f32, -2.0], &dev)),
         };
         let mut adam = Adam::new(AdamConfig::default());
-        let mut seen = Vec::new();
-        for _ in 0..3 {
+        for expected in TORCH {
             let grads = m.w.val().square().sum().backward();
             adam.step(0.1, &mut m, grads);
-            seen.push(apex_nets::to_vec(m.w.val()));
-        }
-        // Step 1: m̂ = g, v̂ = g², update = lr · sign(g).
-        assert!(
-            (seen[0][0] - 0.9).abs() < 1e-6 && (seen[0][1] + 1.9).abs() < 1e-6,
-            "{seen:?}"
-        );
-        // Steps 2 and 3 (worked out with the same formulas in f64).
-        let mut r = [1.0f64, -2.0];
-        let (mut m, mut v) = ([0.0f64; 2], [0.0f64; 2]);
-        for t in 1..=3 {
-            for i in 0..2 {
-                let g = 2.0 * r[i];
-                m[i] = 0.9 * m[i] + 0.1 * g;
-                v[i] = 0.999 * v[i] + 0.001 * g * g;
-                let mh = m[i] / (1.0 - 0.9f64.powi(t));
-                let vh = v[i] / (1.0 - 0.999f64.powi(t));
-                r[i] -= 0.1 * mh / (vh.sqrt() + 1e-8);
+            let got = apex_nets::to_vec(m.w.val());
+            for (g, e) in got.iter().zip(expected) {
+                assert_eq!(
+                    g.to_bits(),
+                    e.to_bits(),
+                    "{got:?} vs PyTorch's {expected:?}"
+                );
             }
         }
-        assert!(
-            (f64::from(seen[2][0]) - r[0]).abs() < 1e-5,
-            "{seen:?} vs {r:?}"
-        );
-        assert!((f64::from(seen[2][1]) - r[1]).abs() < 1e-5);
     }
 
     #[derive(Module, Debug)]

@@ -1,29 +1,20 @@
-//! The networks and optimisers of one agent, and the pieces SAC and TD3 share: batch upload,
-//! the critic regression step and target tracking.
+//! Every network and optimiser of one agent, and one update end to end: batch upload, the
+//! OFENet step, then SAC or TD3 on the part of the agent they change ([`crate::rl`]).
 
 use crate::adam::{Adam, AdamConfig};
 use crate::config::LearnerConfig;
 use crate::features::Features;
+use crate::rl::Rl;
+pub use crate::rl::{BatchTensors, Temperature, UpdateStats};
 use crate::srank::srank;
 use apex_nets::burn::module::{Module, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Device, Tensor};
-use apex_nets::{
-    Actor, ActorKind, Policy, PolicySpec, TwinCritic, from_rows, polyak, stable_ids, to_vec,
-};
+use apex_nets::{Actor, ActorKind, Policy, PolicySpec, TwinCritic, from_rows, stable_ids, to_vec};
 use apex_proto::Algo;
 use apex_replay::Batch;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, StandardNormal};
-use serde::Serialize;
 use std::sync::Arc;
-
-/// SAC's temperature, `α = exp(log_alpha)`, as a module so Adam and checkpoints treat it like
-/// any other parameter.
-#[derive(Module, Debug)]
-pub struct Temperature {
-    pub log_alpha: Param<Tensor<1>>,
-}
 
 /// Every network of an agent, grouped so one `safetensors` file holds them all under their
 /// field names (`actor.torso.layers.0.weight`, …). Targets are eval-mode snapshots.
@@ -38,31 +29,6 @@ pub struct Nets {
     pub temperature: Option<Temperature>,
 }
 
-/// What one update reports.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct UpdateStats {
-    pub critic_loss: f32,
-    pub actor_loss: Option<f32>,
-    pub aux_loss: Option<f32>,
-    pub alpha: Option<f32>,
-    pub q_mean: f32,
-    /// `|Q1(s, a) − y|` per row: the new priorities of a prioritized batch.
-    #[serde(skip)]
-    pub td_abs: Vec<f32>,
-}
-
-/// A minibatch on the device; `not_done = 1 − terminated`.
-pub struct BatchTensors {
-    pub n: usize,
-    pub s: Tensor<2>,
-    pub a: Tensor<2>,
-    pub r: Tensor<2>,
-    pub s_next: Tensor<2>,
-    pub not_done: Tensor<2>,
-    /// Importance-sampling weights of a prioritized batch (`n × 1`); `None` = uniform.
-    pub w: Option<Tensor<2>>,
-}
-
 /// Names of the agent's optimisers, as their checkpoint files are named.
 pub(crate) const OPTIMISERS: [&str; 4] = ["ofenet", "actor", "critic", "alpha"];
 
@@ -75,18 +41,9 @@ pub struct Agent {
     pub(crate) cfg: LearnerConfig,
     pub(crate) obs_dim: usize,
     pub(crate) act_dim: usize,
-    /// Plain device for data; parameters live on its autodiff twin.
-    pub(crate) data: Device,
     pub(crate) features: Features,
-    pub(crate) actor: Actor,
-    pub(crate) actor_target: Option<Actor>,
-    pub(crate) critic: TwinCritic,
-    pub(crate) critic_target: TwinCritic,
-    pub(crate) temperature: Option<Temperature>,
-    pub(crate) opt_actor: Adam,
-    pub(crate) opt_critic: Adam,
-    pub(crate) opt_alpha: Adam,
-    pub(crate) rng: StdRng,
+    /// The actor, critics and temperature with their optimisers: what SAC and TD3 update.
+    pub(crate) rl: Rl,
     /// The threads updates run on (`LearnerConfig::threads`): large GEMMs, Adam and Polyak steps
     /// split over it, and inside it the caller is itself a worker, so a split op does not wait
     /// for a sleeping thread to wake. `None` when the networks are too small for any op to
@@ -128,10 +85,9 @@ impl Agent {
         if let Some(o) = &features.ofenet {
             o.visit(&mut largest);
         }
-        Self {
-            obs_dim,
+        let rl = Rl {
             act_dim,
-            features,
+            data,
             actor_target: (cfg.algo == Algo::Td3).then(|| actor.valid()),
             critic_target: critic.valid(),
             actor,
@@ -141,10 +97,15 @@ impl Agent {
             opt_critic: Adam::new(AdamConfig::default()),
             opt_alpha: Adam::new(AdamConfig::default()),
             rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed_a9e7),
+        };
+        Self {
+            obs_dim,
+            act_dim,
+            features,
+            rl,
             pool: splits(cfg.batch_size, largest.0).then(|| thread_pool(cfg.threads)),
             grad_steps: 0,
             aux_steps: 0,
-            data,
             cfg: cfg.clone(),
         }
     }
@@ -159,7 +120,7 @@ impl Agent {
 
     /// The inference snapshot actors act with.
     pub fn policy(&self) -> Policy {
-        Policy::new(self.features.ofenet(), &self.actor)
+        Policy::new(self.features.ofenet(), &self.rl.actor)
     }
 
     /// The shape of [`Agent::policy`], sent with its weights.
@@ -169,7 +130,7 @@ impl Agent {
 
     pub(crate) fn tensors(&self, b: &Batch, weights: Option<&[f32]>) -> BatchTensors {
         let (n, d, a) = (b.n, self.obs_dim, self.act_dim);
-        let dev = &self.data;
+        let dev = &self.rl.data;
         let not_done: Vec<f32> = b.done.iter().map(|d| 1.0 - d).collect();
         BatchTensors {
             n,
@@ -180,14 +141,6 @@ impl Agent {
             not_done: from_rows(&not_done, n, 1, dev),
             w: weights.map(|w| from_rows(w, n, 1, dev)),
         }
-    }
-
-    /// Standard normal noise, `n × act_dim`, from the agent's own generator.
-    pub(crate) fn randn(&mut self, n: usize) -> Tensor<2> {
-        let v: Vec<f32> = (0..n * self.act_dim)
-            .map(|_| StandardNormal.sample(&mut self.rng))
-            .collect();
-        from_rows(&v, n, self.act_dim, &self.data)
     }
 
     /// One OFENet auxiliary step alone (pre-training).
@@ -226,56 +179,25 @@ impl Agent {
         let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
         self.aux_steps += u64::from(aux_loss.is_some());
         let view = self.features.view();
-        let mut stats = match self.cfg.algo {
-            Algo::Sac => crate::sac::update(self, &t, &view),
-            Algo::Td3 => crate::td3::update(self, &t, &view),
+        let (rl, cfg) = (&mut self.rl, &self.cfg);
+        let mut stats = match cfg.algo {
+            Algo::Sac => crate::sac::update(rl, cfg, &t, &view),
+            Algo::Td3 => crate::td3::update(rl, cfg, &t, &view, self.grad_steps),
         };
         stats.aux_loss = aux_loss;
         self.grad_steps += 1;
         stats
     }
 
-    /// `min_θ Σ_i w (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½; `w` = 1 unless
-    /// the batch is prioritized); returns the loss, the mean of `Q1` and `|Q1 − y|` per row.
-    pub(crate) fn critic_step(
-        &mut self,
-        z_sa: Tensor<2>,
-        y: Tensor<2>,
-        w: Option<&Tensor<2>>,
-    ) -> (f32, f32, Vec<f32>) {
-        let (q1, q2) = self.critic.forward(z_sa);
-        let q1_plain = q1.clone().without_autodiff();
-        let q_mean = q1_plain.clone().mean().into_scalar::<f32>();
-        let td_abs = to_vec((q1_plain - y.clone().without_autodiff()).abs());
-        let (e1, e2) = ((q1 - y.clone()).square(), (q2 - y).square());
-        let loss = match w {
-            Some(w) => (e1 * w.clone()).mean() + (e2 * w.clone()).mean(),
-            None => e1.mean() + e2.mean(),
-        };
-        let value = loss.clone().into_scalar::<f32>();
-        let grads = loss.backward();
-        self.opt_critic
-            .step(self.cfg.lr.critic, &mut self.critic, grads);
-        (value, q_mean, td_abs)
-    }
-
-    /// Target critics (and TD3's target actor) follow the online ones.
-    pub(crate) fn track_targets(&mut self) {
-        let tau = self.cfg.tau;
-        // Moved through, not cloned, so `polyak` updates the targets' buffers in place.
-        replace_with::replace_with_or_abort(&mut self.critic_target, |t| {
-            polyak(t, &self.critic, tau)
-        });
-        if let Some(t) = self.actor_target.take() {
-            self.actor_target = Some(polyak(t, &self.actor, tau));
-        }
-    }
-
     /// `srank_δ` of `Q1`'s penultimate features on this batch (thesis §3.3.1).
     pub fn srank(&self, batch: &Batch) -> usize {
         let t = self.tensors(batch, None);
         let view = self.features.view();
-        let phi = self.critic.valid().features(view.z_sa(view.z_s(t.s), t.a));
+        let phi = self
+            .rl
+            .critic
+            .valid()
+            .features(view.z_sa(view.z_s(t.s), t.a));
         let [n, d] = phi.dims();
         srank(&to_vec(phi), n, d, self.cfg.srank_delta)
     }
@@ -284,18 +206,18 @@ impl Agent {
     pub(crate) fn optimizers(&self) -> [&Adam; 4] {
         [
             &self.features.optim,
-            &self.opt_actor,
-            &self.opt_critic,
-            &self.opt_alpha,
+            &self.rl.opt_actor,
+            &self.rl.opt_critic,
+            &self.rl.opt_alpha,
         ]
     }
 
     pub(crate) fn optimizers_mut(&mut self) -> [&mut Adam; 4] {
         [
             &mut self.features.optim,
-            &mut self.opt_actor,
-            &mut self.opt_critic,
-            &mut self.opt_alpha,
+            &mut self.rl.opt_actor,
+            &mut self.rl.opt_critic,
+            &mut self.rl.opt_alpha,
         ]
     }
 
@@ -303,22 +225,22 @@ impl Agent {
         Nets {
             ofenet: self.features.ofenet.clone(),
             ofenet_target: self.features.target.clone(),
-            actor: self.actor.clone(),
-            actor_target: self.actor_target.clone(),
-            critic: self.critic.clone(),
-            critic_target: self.critic_target.clone(),
-            temperature: self.temperature.clone(),
+            actor: self.rl.actor.clone(),
+            actor_target: self.rl.actor_target.clone(),
+            critic: self.rl.critic.clone(),
+            critic_target: self.rl.critic_target.clone(),
+            temperature: self.rl.temperature.clone(),
         }
     }
 
     pub(crate) fn set_nets(&mut self, nets: Nets) {
         self.features.ofenet = nets.ofenet;
         self.features.target = nets.ofenet_target;
-        self.actor = nets.actor;
-        self.actor_target = nets.actor_target;
-        self.critic = nets.critic;
-        self.critic_target = nets.critic_target;
-        self.temperature = nets.temperature;
+        self.rl.actor = nets.actor;
+        self.rl.actor_target = nets.actor_target;
+        self.rl.critic = nets.critic;
+        self.rl.critic_target = nets.critic_target;
+        self.rl.temperature = nets.temperature;
     }
 }
 

@@ -2,7 +2,8 @@
 //! training loop that both modes of a run share.
 //!
 //! Read in this order: [`config`] (every hyper-parameter of the learner), [`features`]
-//! (OFENet's auxiliary step), [`agent`] (networks, optimisers, the shared critic step),
+//! (OFENet's auxiliary step), [`rl`] (what one RL update changes, the shared critic step),
+//! [`agent`] (every network and optimiser, one update end to end),
 //! [`adam`], [`sac`] and [`td3`] (one update each, top to bottom), [`srank`], [`checkpoint`]
 //! (on-disk format), [`learner`] (the loop, fed by an [`Experience`] and feeding a
 //! [`WeightSink`]), [`remote`] (the replay server and the weight broadcast of the distributed
@@ -18,6 +19,7 @@ pub mod features;
 pub mod learner;
 pub mod metrics;
 pub mod remote;
+pub mod rl;
 pub mod sac;
 pub mod srank;
 pub mod td3;

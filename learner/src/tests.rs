@@ -41,18 +41,22 @@ fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
     for algo in [Algo::Sac, Algo::Td3] {
         let (mut agent, batch) = agent_and_batch(algo);
         let ofenet = params(agent.features.ofenet().unwrap());
-        let (actor, critic) = (params(&agent.actor), params(&agent.critic));
+        let (actor, critic) = (params(&agent.rl.actor), params(&agent.rl.critic));
         let t = agent.tensors(&batch, None);
         let view = agent.features.view();
         let stats = match algo {
-            Algo::Sac => sac::update(&mut agent, &t, &view),
-            Algo::Td3 => td3::update(&mut agent, &t, &view),
+            Algo::Sac => sac::update(&mut agent.rl, &agent.cfg, &t, &view),
+            Algo::Td3 => td3::update(&mut agent.rl, &agent.cfg, &t, &view, 0),
         };
         assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_some());
         assert_eq!(params(agent.features.ofenet().unwrap()), ofenet, "{algo:?}");
-        assert_ne!(params(&agent.actor), actor, "{algo:?}: actor did not move");
         assert_ne!(
-            params(&agent.critic),
+            params(&agent.rl.actor),
+            actor,
+            "{algo:?}: actor did not move"
+        );
+        assert_ne!(
+            params(&agent.rl.critic),
             critic,
             "{algo:?}: critics did not move"
         );
@@ -63,11 +67,11 @@ fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
 fn the_aux_step_moves_ofenet_only() {
     let (mut agent, batch) = agent_and_batch(Algo::Sac);
     let ofenet = params(agent.features.ofenet().unwrap());
-    let (actor, critic) = (params(&agent.actor), params(&agent.critic));
+    let (actor, critic) = (params(&agent.rl.actor), params(&agent.rl.critic));
     agent.aux_update(&batch).unwrap();
     assert_ne!(params(agent.features.ofenet().unwrap()), ofenet);
     assert_eq!(
-        (params(&agent.actor), params(&agent.critic)),
+        (params(&agent.rl.actor), params(&agent.rl.critic)),
         (actor, critic)
     );
 }
@@ -78,8 +82,8 @@ fn targets_trail_the_online_critics() {
     for _ in 0..5 {
         agent.update(&batch);
     }
-    let online = params(&agent.critic);
-    let target = params(&agent.critic_target);
+    let online = params(&agent.rl.critic);
+    let target = params(&agent.rl.critic_target);
     assert_ne!(online, target, "targets must lag");
     let gap: f32 = online.iter().zip(&target).map(|(a, b)| (a - b).abs()).sum();
     assert!(gap.is_finite() && gap > 0.0);
@@ -90,12 +94,12 @@ fn importance_weights_scale_the_critic_loss_and_td_errors_come_back() {
     let (mut plain, batch) = agent_and_batch(Algo::Sac);
     let (mut ones, _) = agent_and_batch(Algo::Sac);
     let (mut zeros, _) = agent_and_batch(Algo::Sac);
-    let critic = params(&zeros.critic);
+    let critic = params(&zeros.rl.critic);
     let a = plain.update(&batch);
     let b = ones.update_weighted(&batch, Some(&vec![1.0; batch.n]));
     assert_eq!(
-        params(&plain.critic),
-        params(&ones.critic),
+        params(&plain.rl.critic),
+        params(&ones.rl.critic),
         "w = 1 is the plain loss"
     );
     assert_eq!(a.td_abs, b.td_abs);
@@ -103,7 +107,7 @@ fn importance_weights_scale_the_critic_loss_and_td_errors_come_back() {
     assert!(b.td_abs.iter().all(|d| d.is_finite() && *d >= 0.0));
     zeros.update_weighted(&batch, Some(&vec![0.0; batch.n]));
     assert_eq!(
-        params(&zeros.critic),
+        params(&zeros.rl.critic),
         critic,
         "w = 0 gives the critics no gradient"
     );
@@ -135,9 +139,12 @@ fn the_update_after_a_checkpoint_reload_is_the_update_without_one() {
     back.update(&batch);
     let bits = |v: Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (a, b) in [
-        (params(&agent.actor), params(&back.actor)),
-        (params(&agent.critic), params(&back.critic)),
-        (params(&agent.critic_target), params(&back.critic_target)),
+        (params(&agent.rl.actor), params(&back.rl.actor)),
+        (params(&agent.rl.critic), params(&back.rl.critic)),
+        (
+            params(&agent.rl.critic_target),
+            params(&back.rl.critic_target),
+        ),
         (
             params(agent.features.ofenet().unwrap()),
             params(back.features.ofenet().unwrap()),

@@ -76,16 +76,6 @@ pub struct PrioritizedBatch {
     pub beta: f64,
 }
 
-/// What a snapshot holds beside the rows (the format is in `snapshot.rs`).
-pub(crate) struct SnapshotState<'a> {
-    pub(crate) storage: &'a Storage,
-    /// `p^α` per slot.
-    pub(crate) priorities: Vec<f32>,
-    pub(crate) inserted: u64,
-    pub(crate) max_priority: f64,
-    pub(crate) sampled_batches: u64,
-}
-
 /// What a priority update did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct UpdateOutcome {
@@ -94,14 +84,17 @@ pub struct UpdateOutcome {
     pub stale: usize,
 }
 
+/// The fields a snapshot saves and restores are the crate's (`snapshot.rs`).
 pub struct PrioritizedReplay {
-    cfg: PrioritizedConfig,
-    storage: Storage,
-    tree: PriorityTree,
+    pub(crate) cfg: PrioritizedConfig,
+    pub(crate) storage: Storage,
+    /// `p^α` per slot.
+    pub(crate) tree: PriorityTree,
     /// Largest raw priority seen (1 before any): new transitions without one get it.
-    max_priority: f64,
-    inserted: u64,
-    sampled_batches: u64,
+    pub(crate) max_priority: f64,
+    pub(crate) inserted: u64,
+    /// β's annealing clock.
+    pub(crate) sampled_batches: u64,
     // Scratch for the batched descent.
     targets: Vec<f64>,
     slots: Vec<usize>,
@@ -124,36 +117,6 @@ impl PrioritizedReplay {
             slots: Vec::new(),
             cfg,
         })
-    }
-
-    pub(crate) fn snapshot_state(&self) -> SnapshotState<'_> {
-        SnapshotState {
-            storage: &self.storage,
-            priorities: (0..self.storage.len)
-                .map(|i| self.tree.get(i) as f32)
-                .collect(),
-            inserted: self.inserted,
-            max_priority: self.max_priority,
-            sampled_batches: self.sampled_batches,
-        }
-    }
-
-    /// A replay from a snapshot's parts; `priorities` are the slots' `p^α`.
-    pub(crate) fn restore(
-        cfg: PrioritizedConfig,
-        storage: Storage,
-        priorities: &[f32],
-        inserted: u64,
-        max_priority: f64,
-        sampled_batches: u64,
-    ) -> Result<Self, ReplayError> {
-        let mut r = Self::new(cfg, storage.obs_dim, storage.act_dim)?;
-        r.tree.set_range(0, priorities.iter().map(|&p| p as f64));
-        r.storage = storage;
-        r.inserted = inserted;
-        r.max_priority = max_priority;
-        r.sampled_batches = sampled_batches;
-        Ok(r)
     }
 
     pub fn config(&self) -> &PrioritizedConfig {

@@ -111,17 +111,20 @@ impl ReplayBuffer {
 
 impl PrioritizedReplay {
     pub fn save(&self, path: &Path) -> Result<(), FileError> {
-        let s = self.snapshot_state();
         let meta = [
-            ("inserted".to_string(), s.inserted.to_string()),
-            ("max_priority".to_string(), s.max_priority.to_string()),
-            ("sampled_batches".to_string(), s.sampled_batches.to_string()),
-            ("alpha".to_string(), self.config().alpha.to_string()),
-            ("eps".to_string(), self.config().eps.to_string()),
+            ("inserted".to_string(), self.inserted.to_string()),
+            ("max_priority".to_string(), self.max_priority.to_string()),
+            (
+                "sampled_batches".to_string(),
+                self.sampled_batches.to_string(),
+            ),
+            ("alpha".to_string(), self.cfg.alpha.to_string()),
+            ("eps".to_string(), self.cfg.eps.to_string()),
         ];
-        let n = s.priorities.len();
-        let extra = [("priority".to_string(), vec![n], &s.priorities[..])];
-        save_storage(path, PRIORITIZED, s.storage, &meta, &extra)
+        let n = self.storage.len;
+        let priorities: Vec<f32> = (0..n).map(|i| self.tree.get(i) as f32).collect();
+        let extra = [("priority".to_string(), vec![n], &priorities[..])];
+        save_storage(path, PRIORITIZED, &self.storage, &meta, &extra)
     }
 
     /// Loads a snapshot written by [`PrioritizedReplay::save`] into a replay made from `cfg`
@@ -156,15 +159,14 @@ impl PrioritizedReplay {
                 storage.head, storage.capacity
             )));
         }
-        PrioritizedReplay::restore(
-            cfg,
-            storage,
-            &priorities,
-            inserted,
-            max_priority,
-            sampled_batches,
-        )
-        .map_err(|e| f.invalid(e.to_string()))
+        let mut r = PrioritizedReplay::new(cfg, storage.obs_dim, storage.act_dim)
+            .map_err(|e| f.invalid(e.to_string()))?;
+        r.tree.set_range(0, priorities.iter().map(|&p| p as f64));
+        r.storage = storage;
+        r.inserted = inserted;
+        r.max_priority = max_priority;
+        r.sampled_batches = sampled_batches;
+        Ok(r)
     }
 }
 
