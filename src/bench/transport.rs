@@ -2,16 +2,19 @@
 //!
 //! - `ingest`: K actor processes send batches of `--rows` transitions (the peers' layout:
 //!   obs 17, act 6) to a real `apex-replay` process, which decodes, validates and inserts them
-//!   into its 1M prioritized replay; the rate is what the replay took per second, read from
-//!   its metrics. Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
-//! - `broadcast`: a `--bytes` weight snapshot to K subscriber processes; the time from send
-//!   until the last of them holds its own decoded copy. Peer: `qblob 20000000 20` (one
-//!   receiver).
+//!   into its 1M prioritized replay; the rate is what the replay took per second, from the
+//!   first transition in to the last (its metrics are read at those two ends only). Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
+//! - `broadcast`: a policy's weights of about `--bytes` to K subscriber processes; the time from
+//!   send until the last of them holds a decoded policy it can act with (each looks for new
+//!   weights every 100 µs, as an actor does between steps). Peer: `qblob 20000000 20` (one
+//!   receiver, which holds a copy of the bytes).
 //!
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
 use super::BenchArgs;
 use anyhow::{Context, Result, bail};
+use apex_nets::burn::tensor::Device;
+use apex_nets::{Activation, Actor, ActorKind, Arch, Policy, PolicySpec, TorsoConfig};
 use apex_process::endpoint;
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
@@ -116,24 +119,30 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
             );
         }
         let total = (args.actors * args.rows * args.batches) as f64;
-        // Timed from the first transition in to the last, so start-up does not count.
-        let (mut t0, mut first) = (None, 0.0);
+        // Timed from the first transition in to the last, so start-up does not count. The
+        // replay's page is read only at the two ends: during the bulk nothing competes with
+        // the replay for the cores but the producers.
         let deadline = Instant::now() + Duration::from_secs(600);
-        loop {
-            let n = received();
-            if t0.is_none() && n > 0.0 {
-                t0 = Some(Instant::now());
-                first = n;
+        let until = |done: &dyn Fn(f64) -> bool| -> Result<f64> {
+            loop {
+                let n = received();
+                if done(n) {
+                    return Ok(n);
+                }
+                if Instant::now() > deadline {
+                    bail!("the replay took only {n} of {total} transitions");
+                }
+                std::thread::sleep(Duration::from_millis(2));
             }
-            if n >= total {
-                break;
-            }
-            if Instant::now() > deadline {
-                bail!("the replay took only {n} of {total} transitions");
-            }
-            std::thread::sleep(Duration::from_millis(2));
+        };
+        let first = until(&|n| n > 0.0)?;
+        let t0 = Instant::now();
+        // A producer exits once its last batch is queued; the replay then drains the queues.
+        for producer in kids.0.iter_mut().skip(1) {
+            producer.wait()?;
         }
-        let secs = t0.map_or(f64::NAN, |t| t.elapsed().as_secs_f64());
+        until(&|n| n >= total)?;
+        let secs = t0.elapsed().as_secs_f64();
         let rate = (total - first) / secs;
         println!(
             "RESULT apex ingest {} {:.3} actors={} Mtransitions/s",
@@ -170,9 +179,32 @@ fn produce(run: &RunId, rows: usize, batches: usize) -> Result<()> {
     Ok(())
 }
 
+/// A policy whose weights file is about `bytes` long (an MLP actor, two layers of U units,
+/// U² ≈ bytes / 4), its bytes and its spec's hash: what the learner broadcasts.
+fn policy(bytes: usize) -> Result<(Vec<u8>, u64)> {
+    let units = ((bytes / 4) as f64).sqrt().max(1.0) as usize;
+    let actor = TorsoConfig {
+        arch: Arch::Mlp,
+        units,
+        layers: 2,
+        activation: Activation::Relu,
+        batch_norm: false,
+    };
+    let device = Device::flex();
+    let net = Actor::new(ActorKind::Gaussian, OBS, ACT, &actor, &device);
+    let spec = PolicySpec {
+        kind: ActorKind::Gaussian,
+        obs_dim: OBS,
+        act_dim: ACT,
+        ofenet: None,
+        actor,
+    };
+    Ok((Policy::new(None, &net).to_bytes(&spec)?, spec.hash()))
+}
+
 pub fn broadcast(args: &BenchArgs) -> Result<()> {
     if let (Some("subscriber"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        return subscribe(&RunId::new(id)?, args.reps * args.steps);
+        return subscribe(&RunId::new(id)?, args.reps * args.steps, args.bytes);
     }
     let run = run_id("broadcast")?;
     let link = Link::new(&run, &TransportConfig::default(), "bench-learner")?;
@@ -194,6 +226,8 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
                 &args.reps.to_string(),
                 "--steps",
                 &args.steps.to_string(),
+                "--bytes",
+                &args.bytes.to_string(),
             ])
             .stdout(Stdio::piped())
             .spawn()?;
@@ -219,7 +253,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             .context("a subscriber did not come up")?;
     }
     tx.wait_for_receivers(args.actors, Duration::from_secs(30))?;
-    let payload: Vec<u8> = (0..args.bytes).map(|i| (i % 251) as u8).collect();
+    let (payload, config_hash) = policy(args.bytes)?;
     let mut buf = Vec::new();
     let mut version = 0;
     for _ in 0..args.reps {
@@ -228,7 +262,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             version += 1;
             WeightSnapshot {
                 version,
-                config_hash: 0,
+                config_hash,
                 safetensors: payload.clone(),
             }
             .encode(run.hash(), &mut buf);
@@ -256,7 +290,11 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
-fn subscribe(run: &RunId, versions: usize) -> Result<()> {
+/// An actor's side: it looks for new weights between steps (here, every 100 µs) and loads
+/// the newest into a policy it can act with, as `apex-actor` does.
+fn subscribe(run: &RunId, versions: usize, bytes: usize) -> Result<()> {
+    let (_, config_hash) = policy(bytes)?;
+    let device = Device::flex();
     let link = Link::new(run, &TransportConfig::default(), "bench-actor")?;
     let rx = link.receiver(Service::Weights)?;
     rx.drain(|_| {})?;
@@ -266,14 +304,22 @@ fn subscribe(run: &RunId, versions: usize) -> Result<()> {
     let mut held = 0;
     while held < versions as u64 {
         let mut newest = None;
-        rx.drain(|b| newest = Some(WeightSnapshot::decode(b, run.hash(), None)))?;
-        if let Some(w) = newest {
-            let w = w?;
-            held = w.version;
-            writeln!(out, "GOT {} {}", w.version, now_ns())?;
-            out.flush()?;
-        } else {
-            std::hint::spin_loop();
+        rx.drain(|b| {
+            newest = Some(
+                WeightSnapshot::view(b, run.hash(), Some(config_hash))
+                    .map(|w| (w.version, w.safetensors.to_vec())),
+            )
+        })?;
+        match newest {
+            Some(w) => {
+                let (version, weights) = w?;
+                let (policy, _) = Policy::from_bytes(weights, &device)?;
+                std::hint::black_box(policy);
+                held = version;
+                writeln!(out, "GOT {version} {}", now_ns())?;
+                out.flush()?;
+            }
+            None => std::thread::sleep(Duration::from_micros(100)),
         }
     }
     Ok(())
