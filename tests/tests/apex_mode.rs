@@ -140,18 +140,7 @@ fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
     // And the run continues where it stopped: distributed again, its counters and its replay.
     let first_stats = read_json(&run, "replay-stats.json");
     let steps = summary["env_steps"].as_u64().unwrap() + 2000;
-    let out = apex(
-        &[
-            "train",
-            "--resume",
-            &run_s,
-            "--steps",
-            &steps.to_string(),
-            "--quiet",
-        ],
-        Duration::from_secs(600),
-    );
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    resume(&run_s, steps);
     let resumed = read_json(&run, "summary.json");
     assert!(resumed["env_steps"].as_u64().unwrap() >= steps, "{resumed}");
     assert!(
@@ -174,6 +163,14 @@ fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
         !run.join("checkpoint/replay.safetensors").exists(),
         "a distributed checkpoint holds no replay of its own"
     );
+}
+
+/// `apex train --resume run --steps steps`, which must succeed.
+fn resume(run: &str, steps: u64) {
+    let steps = steps.to_string();
+    let args = ["train", "--resume", run, "--steps", &steps, "--quiet"];
+    let out = apex(&args, Duration::from_secs(600));
+    assert!(out.status.success(), "{}", text(&out.stderr));
 }
 
 /// The pid of the run's process whose binary is `bin` (`apex-replay`, …).
@@ -216,18 +213,7 @@ fn a_run_whose_replay_was_killed_resumes_distributed() {
     assert!(!run.join("replay.safetensors").exists());
     let at = read_json(&run, "checkpoint/state.json");
     let steps = at["env_steps"].as_u64().unwrap() + 1500;
-    let out = apex(
-        &[
-            "train",
-            "--resume",
-            &run_s,
-            "--steps",
-            &steps.to_string(),
-            "--quiet",
-        ],
-        Duration::from_secs(600),
-    );
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    resume(&run_s, steps);
     // Resumed as the run it was: the learner process continued the grad-step counter, the
     // replay started empty (and said so), and no single-process replay appeared.
     let summary = read_json(&run, "summary.json");
