@@ -55,6 +55,7 @@ pub fn connect(
         prefetch,
         outstanding: 0,
         seq: 0,
+        updates: 0,
         buf: Vec::new(),
         batch: Batch::default(),
         weights: Vec::new(),
@@ -81,7 +82,9 @@ pub struct ReplayClient {
     batch_size: usize,
     prefetch: usize,
     outstanding: usize,
+    /// Sequence numbers of this client's sample requests and priority updates.
     seq: u64,
+    updates: u64,
     buf: Vec<u8>,
     batch: Batch,
     /// Importance weights and replay keys of `batch`.
@@ -149,12 +152,14 @@ impl Experience for ReplayClient {
 
     fn priorities(&mut self, grad_step: u64, td_abs: Vec<f32>) -> Result<(), TrainError> {
         PriorityUpdate {
-            seq: grad_step,
+            seq: self.updates,
+            grad_step,
             keys: std::mem::take(&mut self.keys),
             priorities: td_abs,
         }
         .encode(self.expect.run, &mut self.buf)?;
         self.priorities.send(&self.buf)?;
+        self.updates += 1;
         Ok(())
     }
 

@@ -142,7 +142,7 @@ struct State {
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
     buf: Vec<u8>,
-    /// The learner's newest grad step, from its priority updates.
+    /// The learner's newest grad step, as its priority updates say.
     learner_step: u64,
     lags: HashMap<u32, Gauge>,
     rejected: u64,
@@ -293,7 +293,7 @@ impl State {
             Ok(u) => u,
             Err(e) => return self.reject(Service::Priorities, &e),
         };
-        self.learner_step = self.learner_step.max(u.seq);
+        self.learner_step = self.learner_step.max(u.grad_step);
         match self.replay.update_priorities(&u.keys, &u.priorities) {
             Ok(o) => {
                 self.m.priority_updates.inc(o.applied as u64);

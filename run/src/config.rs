@@ -84,34 +84,26 @@ const APEX_ONLY: &[&str] = &[
     "sample_prefetch",
 ];
 
-macro_rules! mujoco_preset {
-    ($id:literal, $extra:literal) => {
-        (
-            $id,
-            concat!(
-                "env_id = \"",
-                $id,
-                "\"\n",
-                $extra,
-                include_str!("../presets/mujoco-v5.toml")
-            ),
-        )
-    };
-}
+/// The MuJoCo tasks' setting, shared by their presets.
+const MUJOCO: &str = include_str!("../presets/mujoco-v5.toml");
 
-/// Presets shipped in the binary, picked by env id: sizes that learn the classic-control tasks
-/// in minutes on two cores, and the MuJoCo tasks' setting.
-const PRESETS: &[(&str, &str)] = &[
-    ("Pendulum-v1", include_str!("../presets/Pendulum-v1.toml")),
+/// Presets shipped in the binary, picked by env id: layers of TOML merged in order, then the
+/// env id. Sizes that learn the classic-control tasks in minutes on two cores, and the
+/// MuJoCo tasks' setting (6 OFENet layers for Hopper, Walker2d and Ant, as the paper).
+const PRESETS: &[(&str, &[&str])] = &[
+    (
+        "Pendulum-v1",
+        &[include_str!("../presets/Pendulum-v1.toml")],
+    ),
     (
         "MountainCarContinuous-v0",
-        include_str!("../presets/MountainCarContinuous-v0.toml"),
+        &[include_str!("../presets/MountainCarContinuous-v0.toml")],
     ),
-    mujoco_preset!("HalfCheetah-v5", ""),
-    mujoco_preset!("Hopper-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Walker2d-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Ant-v5", "ofenet.layers = 6\n"),
-    mujoco_preset!("Humanoid-v5", ""),
+    ("HalfCheetah-v5", &[MUJOCO]),
+    ("Hopper-v5", &[MUJOCO, "ofenet.layers = 6"]),
+    ("Walker2d-v5", &[MUJOCO, "ofenet.layers = 6"]),
+    ("Ant-v5", &[MUJOCO, "ofenet.layers = 6"]),
+    ("Humanoid-v5", &[MUJOCO]),
 ];
 
 fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
@@ -277,13 +269,14 @@ impl TrainConfig {
 }
 
 fn preset_table(env_id: &str) -> Result<toml::Table, ConfigError> {
-    match PRESETS.iter().find(|(id, _)| *id == env_id) {
-        Some((id, text)) => parse_table(text, &format!("the {id} preset")),
-        None => Ok(toml::Table::from_iter([(
-            "env_id".to_string(),
-            toml::Value::String(env_id.to_string()),
-        )])),
+    let mut table = toml::Table::new();
+    if let Some((id, layers)) = PRESETS.iter().find(|(id, _)| *id == env_id) {
+        for layer in *layers {
+            merge(&mut table, parse_table(layer, &format!("the {id} preset"))?);
+        }
     }
+    table.insert("env_id".into(), toml::Value::String(env_id.to_string()));
+    Ok(table)
 }
 
 /// Builds a run's config: the preset of the env (`env`, else the file's `env_id`, else

@@ -235,6 +235,7 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
     let keys = got[0].keys.clone();
     PriorityUpdate {
         seq: 1,
+        grad_step: 1,
         priorities: vec![2.0; keys.len()],
         keys,
     }

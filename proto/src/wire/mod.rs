@@ -34,7 +34,7 @@ pub use weights::{WeightSnapshot, WeightView};
 use codec::{Reader, Writer};
 
 pub const MAGIC: [u8; 4] = *b"APXW";
-/// 2: [`Hello`] carries the network spec hash.
+/// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step.
 pub const VERSION: u16 = 2;
 pub const HEADER_LEN: usize = 32;
 

@@ -1,10 +1,12 @@
 use super::{Header, Kind, WireError, count, open, start};
 
-/// New priorities for sampled keys, learner → replay. Body: count u32, reserved u32, keys
-/// u64 × n, priorities f32 × n (finite, ≥ 0).
+/// New priorities for sampled keys, learner → replay. Body: count u32, reserved u32,
+/// grad_step u64 (the learner's updates so far: the replay reports each actor's weight lag
+/// against it), keys u64 × n, priorities f32 × n (finite, ≥ 0).
 #[derive(Clone, Debug, PartialEq)]
 pub struct PriorityUpdate {
     pub seq: u64,
+    pub grad_step: u64,
     pub keys: Vec<u64>,
     pub priorities: Vec<f32>,
 }
@@ -27,6 +29,7 @@ impl PriorityUpdate {
         let mut w = start(buf, &header);
         w.u32(self.keys.len() as u32);
         w.u32(0);
+        w.u64(self.grad_step);
         w.u64s(&self.keys);
         w.f32s(&self.priorities);
         Ok(())
@@ -36,7 +39,8 @@ impl PriorityUpdate {
         let (h, mut r) = open(bytes, Kind::Priorities, run)?;
         let n = count(r.u32("count")?, "count")?;
         r.u32("reserved")?;
-        let need = super::HEADER_LEN + 8 + 12 * n;
+        let grad_step = r.u64("grad_step")?;
+        let need = super::HEADER_LEN + 16 + 12 * n;
         if bytes.len() != need {
             return Err(WireError::TrailingBytes {
                 expected: need,
@@ -54,6 +58,7 @@ impl PriorityUpdate {
         r.finish()?;
         Ok(Self {
             seq: h.seq,
+            grad_step,
             keys,
             priorities,
         })

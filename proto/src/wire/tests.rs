@@ -64,6 +64,7 @@ fn every_message_round_trips() {
     );
     let u = PriorityUpdate {
         seq: 3,
+        grad_step: 30,
         keys: vec![1, u64::MAX],
         priorities: vec![0.5, 0.0],
     };
