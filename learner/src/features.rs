@@ -107,7 +107,8 @@ pub(crate) mod tests {
     use crate::{Agent, LearnerConfig};
     use apex_envs::{VecEnv, make};
     use apex_nets::burn::tensor::Device;
-    use apex_replay::{Batch, ReplayBuffer};
+    use apex_proto::Batch;
+    use apex_replay::ReplayBuffer;
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
 

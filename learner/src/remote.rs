@@ -6,8 +6,9 @@
 use crate::agent::Agent;
 use crate::learner::{Draw, Experience, TrainError, WeightSink};
 use apex_proto::wire::{Expect, PriorityUpdate, Role, SampleReply, SampleRequest, WeightSnapshot};
+use apex_proto::{Batch, PrioritizedBatch};
 use apex_proto::{RunId, Service};
-use apex_replay::{Batch, ReplayBuffer};
+use apex_replay::ReplayBuffer;
 use apex_telemetry::{Counter, Metrics, Seconds};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, Wake};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -57,9 +58,7 @@ pub fn connect(
         seq: 0,
         updates: 0,
         buf: Vec::new(),
-        batch: Batch::default(),
-        weights: Vec::new(),
-        keys: Vec::new(),
+        sample: PrioritizedBatch::default(),
         inserted: 0,
         resumed_at: 0,
         offset: None,
@@ -86,10 +85,8 @@ pub struct ReplayClient {
     seq: u64,
     updates: u64,
     buf: Vec<u8>,
-    batch: Batch,
-    /// Importance weights and replay keys of `batch`.
-    weights: Vec<f32>,
-    keys: Vec<u64>,
+    /// The newest reply's minibatch, keys and importance weights.
+    sample: PrioritizedBatch,
     /// Transitions the replay has taken, from its newest reply.
     inserted: u64,
     /// Env steps of the run before this learner, and what the replay's count lacks of them
@@ -143,18 +140,18 @@ impl Experience for ReplayClient {
     }
 
     fn batch(&self) -> &Batch {
-        &self.batch
+        &self.sample.batch
     }
 
     fn weights(&self) -> Option<&[f32]> {
-        Some(&self.weights)
+        Some(&self.sample.weights)
     }
 
     fn priorities(&mut self, grad_step: u64, td_abs: Vec<f32>) -> Result<(), TrainError> {
         PriorityUpdate {
             seq: self.updates,
             grad_step,
-            keys: std::mem::take(&mut self.keys),
+            keys: std::mem::take(&mut self.sample.keys),
             priorities: td_abs,
         }
         .encode(self.expect.run, &mut self.buf)?;
@@ -182,22 +179,13 @@ impl ReplayClient {
         self.resumed_at = env_steps;
     }
 
-    /// Moves a reply's columns into the batch: no copy.
+    /// Takes a reply's sample as it was decoded: no copy, no conversion.
     fn take(&mut self, r: SampleReply) {
         let resumed_at = self.resumed_at;
         self.offset
             .get_or_insert_with(|| resumed_at.saturating_sub(r.inserted));
         self.inserted = self.inserted.max(r.inserted);
-        self.batch = Batch {
-            n: r.reward.len(),
-            obs: r.obs,
-            action: r.action,
-            reward: r.reward,
-            next_obs: r.next_obs,
-            done: r.done,
-        };
-        self.weights = r.weights;
-        self.keys = r.keys;
+        self.sample = r.sample;
     }
 }
 

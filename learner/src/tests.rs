@@ -6,7 +6,7 @@ use apex_nets::burn::module::{Module, ModuleVisitor, Param};
 use apex_nets::burn::tensor::{Device, Tensor};
 use apex_nets::to_vec;
 use apex_proto::Algo;
-use apex_replay::Batch;
+use apex_proto::Batch;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

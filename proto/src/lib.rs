@@ -5,6 +5,7 @@
 //! state is written in. No transport code lives here.
 
 mod atomic;
+mod batch;
 pub mod run_dir;
 pub mod services;
 mod space;
@@ -14,6 +15,7 @@ mod vocab;
 pub mod wire;
 
 pub use atomic::{write_atomic, write_atomic_with};
+pub use batch::{Batch, PrioritizedBatch};
 pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};

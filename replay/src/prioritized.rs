@@ -7,9 +7,9 @@
 //! (FIFO eviction) no longer matches and its update is ignored, so a slow learner can never
 //! re-prioritise a transition it did not see.
 
+use crate::ReplayError;
 use crate::storage::{Rows, Storage, Transition, check};
 use crate::tree::PriorityTree;
-use crate::{Batch, ReplayError};
 use apex_proto::wire::TransitionView;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -66,15 +66,7 @@ impl PrioritizedConfig {
     }
 }
 
-/// A prioritized minibatch: the transitions, their keys and importance weights.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct PrioritizedBatch {
-    pub batch: Batch,
-    pub keys: Vec<u64>,
-    pub weights: Vec<f32>,
-    /// The β the weights were computed with.
-    pub beta: f64,
-}
+pub use apex_proto::PrioritizedBatch;
 
 /// What a priority update did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

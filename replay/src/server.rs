@@ -377,18 +377,10 @@ impl State {
         }
         self.replay.sample(n, &mut self.rng, &mut self.sample)?;
         self.limiter.sampled(n as u64);
-        let s = &self.sample;
         let reply = SampleReplyRef {
             seq,
-            beta: s.beta,
             inserted: self.replay.inserted(),
-            keys: &s.keys,
-            weights: &s.weights,
-            obs: &s.batch.obs,
-            action: &s.batch.action,
-            reward: &s.batch.reward,
-            next_obs: &s.batch.next_obs,
-            done: &s.batch.done,
+            sample: &self.sample,
         };
         let (d, a) = (self.expect.obs_dim, self.expect.act_dim);
         if let Err(e) = reply.encode(self.expect.run, d, a, &mut self.buf) {

@@ -6,17 +6,7 @@
 
 use crate::ReplayError;
 
-/// A sampled minibatch, columnar and row-major: `obs` is `n × obs_dim`, and so on.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Batch {
-    pub n: usize,
-    pub obs: Vec<f32>,
-    pub action: Vec<f32>,
-    pub reward: Vec<f32>,
-    pub next_obs: Vec<f32>,
-    /// 1.0 where the episode terminated (no bootstrap), else 0.0. Truncation is not stored.
-    pub done: Vec<f32>,
-}
+pub use apex_proto::Batch;
 
 /// One transition, borrowed.
 pub struct Transition<'a> {

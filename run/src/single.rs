@@ -13,7 +13,8 @@ use apex_learner::{
     Agent, Draw, Experience, Learner, Status, TrainError, TrainSummary, WeightSink,
 };
 use apex_nets::Policy;
-use apex_replay::{Batch, ReplayBuffer};
+use apex_proto::Batch;
+use apex_replay::ReplayBuffer;
 use apex_telemetry::Metrics;
 use rand::SeedableRng;
 use rand::rngs::StdRng;

@@ -5,7 +5,7 @@ use super::BenchArgs;
 use anyhow::Result;
 use apex_learner::{Agent, LearnerConfig};
 use apex_nets::{Activation, Arch, OfenetConfig, TorsoConfig};
-use apex_replay::Batch;
+use apex_proto::Batch;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};

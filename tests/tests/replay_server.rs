@@ -221,18 +221,22 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
     for r in &got {
         assert_eq!((r.seq, r.len()), (7, 8));
         assert!(
-            r.reward.iter().all(|&x| (0.0..10.0).contains(&x)),
+            r.sample
+                .batch
+                .reward
+                .iter()
+                .all(|&x| (0.0..10.0).contains(&x)),
             "{:?}",
-            r.reward
+            r.sample.batch.reward
         );
-        assert!(r.weights.iter().all(|w| w.is_finite() && *w > 0.0));
+        assert!(r.sample.weights.iter().all(|w| w.is_finite() && *w > 0.0));
     }
     // Priorities for the sampled keys are applied.
     let priorities = link.sender(Service::Priorities).unwrap();
     priorities
         .wait_for_receivers(1, Duration::from_secs(10))
         .unwrap();
-    let keys = got[0].keys.clone();
+    let keys = got[0].sample.keys.clone();
     PriorityUpdate {
         seq: 1,
         grad_step: 1,

@@ -1,4 +1,5 @@
 use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
+use crate::{Batch, PrioritizedBatch};
 
 /// Learner → replay: "send me `batches` minibatches of `batch_size`". Body: batch_size u32,
 /// batches u32.
@@ -45,29 +46,23 @@ impl SampleRequest {
 }
 
 /// Replay → learner: one prioritized minibatch. Body: count u32, obs_dim u16, act_dim u16,
-/// beta f64, inserted u64 (transitions the replay has taken so far: the run's env steps), keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
+/// beta f64, inserted u64 (transitions the replay has taken so far: the run's env steps),
+/// keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
 /// next_obs f32 × n·d, done u8 × n (0 or 1; 1.0/0.0 once decoded). `seq` is the request's.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SampleReply {
     pub seq: u64,
-    pub beta: f64,
     pub inserted: u64,
-    pub keys: Vec<u64>,
-    pub weights: Vec<f32>,
-    pub obs: Vec<f32>,
-    pub action: Vec<f32>,
-    pub reward: Vec<f32>,
-    pub next_obs: Vec<f32>,
-    pub done: Vec<f32>,
+    pub sample: PrioritizedBatch,
 }
 
 impl SampleReply {
     pub fn len(&self) -> usize {
-        self.keys.len()
+        self.sample.keys.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.keys.is_empty()
+        self.sample.keys.is_empty()
     }
 
     pub fn encode(
@@ -77,23 +72,12 @@ impl SampleReply {
         act_dim: usize,
         buf: &mut Vec<u8>,
     ) -> Result<(), WireError> {
-        self.columns().encode(run, obs_dim, act_dim, buf)
-    }
-
-    /// The reply borrowed, as [`SampleReplyRef`].
-    pub fn columns(&self) -> SampleReplyRef<'_> {
         SampleReplyRef {
             seq: self.seq,
-            beta: self.beta,
             inserted: self.inserted,
-            keys: &self.keys,
-            weights: &self.weights,
-            obs: &self.obs,
-            action: &self.action,
-            reward: &self.reward,
-            next_obs: &self.next_obs,
-            done: &self.done,
+            sample: &self.sample,
         }
+        .encode(run, obs_dim, act_dim, buf)
     }
 
     pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Self, WireError> {
@@ -111,12 +95,9 @@ impl SampleReply {
             });
         }
         let keys = r.u64s(n, "keys")?;
-        let reply = Self {
-            seq: h.seq,
-            beta,
-            inserted,
-            keys,
-            weights: r.finite_f32s(n, "weights")?.into_owned(),
+        let weights = r.finite_f32s(n, "weights")?.into_owned();
+        let batch = Batch {
+            n,
             obs: r.finite_f32s(n * d, "obs")?.into_owned(),
             action: r.finite_f32s(n * a, "action")?.into_owned(),
             reward: r.finite_f32s(n, "reward")?.into_owned(),
@@ -124,24 +105,26 @@ impl SampleReply {
             done: r.flags(n, "done")?.iter().map(|&x| f32::from(x)).collect(),
         };
         r.finish()?;
-        Ok(reply)
+        Ok(Self {
+            seq: h.seq,
+            inserted,
+            sample: PrioritizedBatch {
+                batch,
+                keys,
+                weights,
+                beta,
+            },
+        })
     }
 }
 
-/// A [`SampleReply`] over borrowed columns: the replay encodes its sample straight from its own
-/// buffers, without first copying them into an owned reply.
+/// A [`SampleReply`] over a borrowed sample: the replay encodes its sample straight from its
+/// own buffers, without first copying them into an owned reply.
 #[derive(Clone, Copy, Debug)]
 pub struct SampleReplyRef<'a> {
     pub seq: u64,
-    pub beta: f64,
     pub inserted: u64,
-    pub keys: &'a [u64],
-    pub weights: &'a [f32],
-    pub obs: &'a [f32],
-    pub action: &'a [f32],
-    pub reward: &'a [f32],
-    pub next_obs: &'a [f32],
-    pub done: &'a [f32],
+    pub sample: &'a PrioritizedBatch,
 }
 
 impl SampleReplyRef<'_> {
@@ -152,14 +135,17 @@ impl SampleReplyRef<'_> {
         act_dim: usize,
         buf: &mut Vec<u8>,
     ) -> Result<(), WireError> {
-        let n = self.keys.len();
+        let s = self.sample;
+        let b = &s.batch;
+        let n = s.keys.len();
         let checks = [
-            ("weights", n, self.weights.len()),
-            ("obs", n * obs_dim, self.obs.len()),
-            ("action", n * act_dim, self.action.len()),
-            ("reward", n, self.reward.len()),
-            ("next_obs", n * obs_dim, self.next_obs.len()),
-            ("done", n, self.done.len()),
+            ("weights", n, s.weights.len()),
+            ("n", n, b.n),
+            ("obs", n * obs_dim, b.obs.len()),
+            ("action", n * act_dim, b.action.len()),
+            ("reward", n, b.reward.len()),
+            ("next_obs", n * obs_dim, b.next_obs.len()),
+            ("done", n, b.done.len()),
         ];
         check_columns(&checks)?;
         let header = Header {
@@ -172,15 +158,15 @@ impl SampleReplyRef<'_> {
         w.u32(n as u32);
         w.u16(obs_dim as u16);
         w.u16(act_dim as u16);
-        w.f64(self.beta);
+        w.f64(s.beta);
         w.u64(self.inserted);
-        w.u64s(self.keys);
-        w.f32s(self.weights);
-        w.f32s(self.obs);
-        w.f32s(self.action);
-        w.f32s(self.reward);
-        w.f32s(self.next_obs);
-        for &d in self.done {
+        w.u64s(&s.keys);
+        w.f32s(&s.weights);
+        w.f32s(&b.obs);
+        w.f32s(&b.action);
+        w.f32s(&b.reward);
+        w.f32s(&b.next_obs);
+        for &d in &b.done {
             w.u8((d != 0.0) as u8);
         }
         Ok(())

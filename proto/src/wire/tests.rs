@@ -79,15 +79,20 @@ fn every_message_round_trips() {
     assert_eq!(SampleRequest::decode(&buf, RUN).unwrap(), q);
     let s = SampleReply {
         seq: 4,
-        beta: 0.4,
         inserted: 1234,
-        keys: vec![10, 11],
-        weights: vec![1.0, 0.5],
-        obs: vec![0.0; 6],
-        action: vec![0.1, 0.2],
-        reward: vec![-1.0, 2.0],
-        next_obs: vec![1.0; 6],
-        done: vec![0.0, 1.0],
+        sample: crate::PrioritizedBatch {
+            batch: crate::Batch {
+                n: 2,
+                obs: vec![0.0; 6],
+                action: vec![0.1, 0.2],
+                reward: vec![-1.0, 2.0],
+                next_obs: vec![1.0; 6],
+                done: vec![0.0, 1.0],
+            },
+            keys: vec![10, 11],
+            weights: vec![1.0, 0.5],
+            beta: 0.4,
+        },
     };
     s.encode(RUN, 3, 1, &mut buf).unwrap();
     assert_eq!(SampleReply::decode(&buf, &EXPECT).unwrap(), s);
