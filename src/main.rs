@@ -1,9 +1,10 @@
 //! `apex`: train and evaluate OFENet + MLP-DenseNet SAC/TD3 agents.
 
 use anyhow::{Context, Result, bail};
+use apex_learner::TrainSummary;
 use apex_learner::checkpoint;
-use apex_learner::{Status, TrainSummary};
 use apex_nets::{Arch, DeviceChoice};
+use apex_proto::wire::Progress;
 use apex_proto::{Algo, Mode};
 use apex_run::{SingleRun, TrainConfig, launch, run_dir};
 use clap::{Args, Parser, Subcommand};
@@ -170,7 +171,7 @@ impl Write for AroundBar {
 }
 
 /// Draws the bar for a run of `total` env steps; the returned closure moves it.
-fn progress(total: u64, quiet: bool) -> impl FnMut(&Status) + 'static {
+fn progress(total: u64, quiet: bool) -> impl FnMut(&Progress) + 'static {
     let bar = if quiet {
         ProgressBar::hidden()
     } else {
@@ -182,7 +183,7 @@ fn progress(total: u64, quiet: bool) -> impl FnMut(&Status) + 'static {
     .unwrap_or_else(|_| ProgressStyle::default_bar());
     bar.set_style(style);
     let bar = BAR.get_or_init(|| bar).clone();
-    move |s: &Status| {
+    move |s: &Progress| {
         bar.set_position(s.env_steps);
         let ret = s.last_eval_return.map_or("-".into(), |r| format!("{r:.1}"));
         bar.set_message(format!("{} grad steps, return {ret}", s.grad_steps));

@@ -22,6 +22,7 @@ use crate::config::{ConfigError, LearnerConfig};
 use crate::evaluator::{Evaluator, Job};
 use crate::metrics::{MetricsWriter, Record};
 use apex_proto::Batch;
+use apex_proto::wire::Progress;
 use apex_replay::{ReplayBuffer, ReplayError};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use serde::{Deserialize, Serialize};
@@ -111,14 +112,6 @@ pub struct TrainSummary {
     pub wall_s: f64,
 }
 
-/// A view of the run for a progress display.
-pub struct Status {
-    pub env_steps: u64,
-    pub grad_steps: u64,
-    pub last_eval_return: Option<f64>,
-    pub best_eval_return: Option<f64>,
-}
-
 struct LearnerMetrics {
     grad_steps: Counter,
     env_steps: Gauge,
@@ -187,7 +180,7 @@ impl LearnerMetrics {
 }
 
 /// A progress display's callback.
-type StatusFn = Box<dyn FnMut(&Status)>;
+type StatusFn = Box<dyn FnMut(&Progress)>;
 
 /// Rows of the last batch kept in a checkpoint's probe.
 const PROBE_ROWS: usize = 8;
@@ -238,7 +231,7 @@ impl Learner {
     }
 
     /// Calls `f` after every update and evaluation (a progress bar).
-    pub fn on_status(mut self, f: impl FnMut(&Status) + 'static) -> Self {
+    pub fn on_status(mut self, f: impl FnMut(&Progress) + 'static) -> Self {
         self.on_status = Some(Box::new(f));
         self
     }
@@ -363,7 +356,7 @@ impl Learner {
 
     fn report(&mut self) {
         if let Some(f) = &mut self.on_status {
-            f(&Status {
+            f(&Progress {
                 env_steps: self.state.env_steps,
                 grad_steps: self.agent.grad_steps,
                 last_eval_return: self.last_eval,

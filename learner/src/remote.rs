@@ -5,7 +5,9 @@
 
 use crate::agent::Agent;
 use crate::learner::{Draw, Experience, TrainError, WeightSink};
-use apex_proto::wire::{Expect, PriorityUpdate, Role, SampleReply, SampleRequest, WeightSnapshot};
+use apex_proto::wire::{
+    Expect, PriorityUpdate, Progress, Role, SampleReply, SampleRequest, WeightSnapshot,
+};
 use apex_proto::{Batch, PrioritizedBatch};
 use apex_proto::{RunId, Service};
 use apex_replay::ReplayBuffer;
@@ -187,6 +189,29 @@ impl ReplayClient {
         self.inserted = self.inserted.max(r.inserted);
         self.sample = r.sample;
     }
+}
+
+/// Publishes the learner's [`Progress`] for whoever watches the run (the launcher), at most
+/// every 100 ms: the callback for [`crate::Learner::on_status`].
+pub fn progress(
+    run: &RunId,
+    transport: &TransportConfig,
+) -> Result<impl FnMut(&Progress) + 'static, TrainError> {
+    let link = Link::new(run, transport, "apex-learner-progress")?;
+    let tx = link.sender(Service::Progress)?;
+    let run = run.hash();
+    let (mut buf, mut last) = (Vec::new(), None::<Instant>);
+    Ok(move |p: &Progress| {
+        let _link = &link;
+        if last.is_some_and(|t| t.elapsed() < Duration::from_millis(100)) {
+            return;
+        }
+        last = Some(Instant::now());
+        p.encode(run, &mut buf);
+        if let Err(e) = tx.refresh().and_then(|_| tx.send(&buf)) {
+            tracing::debug!(error = %e, "progress not sent");
+        }
+    })
 }
 
 /// The newest policy to every actor: the weights service keeps one snapshot and overwrites

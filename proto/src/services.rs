@@ -79,6 +79,8 @@ pub enum Service {
     SampleReply,
     /// anyone → anyone: [`crate::wire::Hello`], [`crate::wire::Heartbeat`]
     Control,
+    /// learner → watchers (the launcher): [`crate::wire::Progress`]
+    Progress,
 }
 
 impl Service {
@@ -90,6 +92,7 @@ impl Service {
             Self::SampleRequest => "sample-request",
             Self::SampleReply => "sample-reply",
             Self::Control => "control",
+            Self::Progress => "progress",
         }
     }
 }

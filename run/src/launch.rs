@@ -10,10 +10,11 @@
 
 use crate::TrainConfig;
 use crate::run_dir::{self, RunError, io};
-use apex_learner::{Status, TrainSummary};
+use apex_learner::TrainSummary;
 use apex_process as process;
-use apex_proto::RunId;
-use apex_telemetry::{fetch, scrape_value};
+use apex_proto::wire::Progress;
+use apex_proto::{RunId, Service};
+use apex_transport::Link;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::Ordering;
@@ -59,6 +60,13 @@ fn log_tail(run_dir: &Path, role: &str) -> String {
         .unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(15)..].join("\n")
+}
+
+fn io_other(e: apex_transport::TransportError) -> RunError {
+    RunError::Process {
+        what: e.to_string(),
+        log: String::new(),
+    }
 }
 
 /// The error of a process that failed, with the end of its log.
@@ -161,7 +169,7 @@ fn exited(p: &mut Proc) -> Option<ExitStatus> {
 pub fn run(
     cfg: &TrainConfig,
     run_dir: &Path,
-    on_status: impl FnMut(&Status),
+    on_status: impl FnMut(&Progress),
 ) -> Result<TrainSummary> {
     let mut cfg = cfg.clone();
     run_dir::create(&mut cfg, run_dir)?;
@@ -174,7 +182,7 @@ pub fn run(
 pub fn resume(
     cfg: &TrainConfig,
     run_dir: &Path,
-    on_status: impl FnMut(&Status),
+    on_status: impl FnMut(&Progress),
 ) -> Result<TrainSummary> {
     let run_dir = run_dir.canonicalize().map_err(io(run_dir))?;
     let state = apex_learner::checkpoint::find(&run_dir)
@@ -191,7 +199,7 @@ fn supervise(
     cfg: &TrainConfig,
     run_dir: &Path,
     resumed_at: Option<u64>,
-    mut on_status: impl FnMut(&Status),
+    mut on_status: impl FnMut(&Progress),
 ) -> Result<TrainSummary> {
     let run_dir = run_dir.to_path_buf();
     let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
@@ -250,7 +258,9 @@ fn supervise(
     );
 
     let mut restarts = vec![0u64; cfg.actors.count];
-    let mut last_poll = Instant::now();
+    // The learner's progress messages, for the display.
+    let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher").map_err(io_other)?;
+    let progress = link.receiver(Service::Progress).map_err(io_other)?;
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
             tracing::info!("stopping: learner first, for its final checkpoint");
@@ -277,19 +287,12 @@ fn supervise(
             l.procs.retain(|p| p.role != role);
             l.spawn("apex-actor", &role, &actor_args(i, *count))?;
         }
-        if last_poll.elapsed() > Duration::from_secs(1) {
-            last_poll = Instant::now();
-            if let Some(page) =
-                process::endpoint(&run_dir, "learner").and_then(|a| fetch(a, "/metrics").ok())
-            {
-                let v = |s: &str| scrape_value(&page, s).filter(|x| x.is_finite());
-                on_status(&Status {
-                    env_steps: v("apex_learner_env_steps").unwrap_or(0.0) as u64,
-                    grad_steps: v("apex_learner_grad_steps_total").unwrap_or(0.0) as u64,
-                    last_eval_return: v("apex_learner_eval_return"),
-                    best_eval_return: None,
-                });
-            }
+        let mut newest = None;
+        if let Err(e) = progress.drain(|b| newest = Progress::decode(b, l.run_id.hash()).ok()) {
+            tracing::debug!(error = %e, "progress receive failed");
+        }
+        if let Some(p) = newest {
+            on_status(&p);
         }
         std::thread::sleep(Duration::from_millis(50));
     };

@@ -9,11 +9,10 @@ use crate::run_dir::{self, RunError};
 use apex_actor::Collector;
 use apex_envs::{VecEnv, make};
 use apex_learner::checkpoint::{self, TrainState};
-use apex_learner::{
-    Agent, Draw, Experience, Learner, Status, TrainError, TrainSummary, WeightSink,
-};
+use apex_learner::{Agent, Draw, Experience, Learner, TrainError, TrainSummary, WeightSink};
 use apex_nets::Policy;
 use apex_proto::Batch;
+use apex_proto::wire::Progress;
 use apex_replay::ReplayBuffer;
 use apex_telemetry::Metrics;
 use rand::SeedableRng;
@@ -225,7 +224,7 @@ impl SingleRun {
     }
 
     /// Calls `f` after every update and evaluation (a progress bar).
-    pub fn on_status(mut self, f: impl FnMut(&Status) + 'static) -> Self {
+    pub fn on_status(mut self, f: impl FnMut(&Progress) + 'static) -> Self {
         self.learner = self.learner.on_status(f);
         self
     }

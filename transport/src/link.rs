@@ -55,6 +55,8 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
         Service::SampleReply => q(2, 2, c.sample_queue, 0, false, Some(Role::Learner)),
         // Hellos and heartbeats must never block an actor; a lost heartbeat is harmless.
         Service::Control => q(c.max_actors + 4, 2, 64, 0, true, Some(Role::Replay)),
+        // Newest only, like weights: a watcher reads where the run stands, not its history.
+        Service::Progress => q(2, 4, 1, 1, true, None),
     }
 }
 

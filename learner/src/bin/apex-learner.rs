@@ -52,7 +52,8 @@ fn main() -> Result<()> {
     )
     .context("connecting to the replay server")?;
     replay.resume_at(state.env_steps);
-    let mut learner = Learner::new(cfg, &args.run_dir, agent, state, &metrics)?;
+    let progress = apex_learner::remote::progress(&run_id, &dir.section("transport")?)?;
+    let mut learner = Learner::new(cfg, &args.run_dir, agent, state, &metrics)?.on_status(progress);
     let summary = learner.run(&mut replay, &mut broadcast, &stop)?;
     tracing::info!(
         env_steps = summary.env_steps,

@@ -21,12 +21,14 @@
 mod codec;
 mod control;
 mod priorities;
+mod progress;
 mod sample;
 mod transitions;
 mod weights;
 
 pub use control::{Heartbeat, Hello, Role};
 pub use priorities::PriorityUpdate;
+pub use progress::Progress;
 pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
 pub use transitions::{TransitionBatch, TransitionView};
 pub use weights::{WeightSnapshot, WeightView};
@@ -34,7 +36,8 @@ pub use weights::{WeightSnapshot, WeightView};
 use codec::{Reader, Writer};
 
 pub const MAGIC: [u8; 4] = *b"APXW";
-/// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step.
+/// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step;
+/// [`Progress`] is new.
 pub const VERSION: u16 = 2;
 pub const HEADER_LEN: usize = 32;
 
@@ -53,6 +56,7 @@ pub enum Kind {
     SampleReply = 5,
     Hello = 6,
     Heartbeat = 7,
+    Progress = 8,
 }
 
 impl Kind {
@@ -65,6 +69,7 @@ impl Kind {
             5 => Self::SampleReply,
             6 => Self::Hello,
             7 => Self::Heartbeat,
+            8 => Self::Progress,
             _ => return None,
         })
     }

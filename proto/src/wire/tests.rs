@@ -119,6 +119,18 @@ fn every_message_round_trips() {
     };
     hb.encode(RUN, &mut buf);
     assert_eq!(Heartbeat::decode(&buf, RUN).unwrap(), hb);
+    for p in [
+        Progress::default(),
+        Progress {
+            env_steps: 9,
+            grad_steps: 4,
+            last_eval_return: Some(-150.5),
+            best_eval_return: Some(-140.0),
+        },
+    ] {
+        p.encode(RUN, &mut buf);
+        assert_eq!(Progress::decode(&buf, RUN).unwrap(), p);
+    }
 }
 
 #[test]
