@@ -207,22 +207,25 @@ fn print_summary(s: &TrainSummary) {
 
 fn train(args: TrainArgs) -> Result<()> {
     let (cfg, dir, resumed) = match &args.resume {
-        Some(dir) => (run_dir::resumable(dir, args.steps)?, dir.clone(), true),
+        Some(dir) => {
+            let (cfg, at) = run_dir::resumable(dir, args.steps)?;
+            (cfg, dir.clone(), Some(at))
+        }
         None => {
             let cfg = resolve(&args)?;
             let dir = args
                 .run_dir
                 .clone()
                 .unwrap_or_else(|| run_dir::default_dir(&cfg));
-            (cfg, dir, false)
+            (cfg, dir, None)
         }
     };
     let status = progress(cfg.learner.total_steps as u64, args.quiet);
     let summary = match (cfg.mode, resumed) {
-        (Mode::Apex, false) => launch::run(&cfg, &dir, status)?,
-        (Mode::Apex, true) => launch::resume(&cfg, &dir, status)?,
+        (Mode::Apex, None) => launch::run(&cfg, &dir, status)?,
+        (Mode::Apex, Some(at)) => launch::resume(&cfg, &dir, at, status)?,
         (Mode::Single, resumed) => {
-            let run = if resumed {
+            let run = if resumed.is_some() {
                 SingleRun::resume(cfg, &dir)?
             } else {
                 SingleRun::new(cfg, &dir)?

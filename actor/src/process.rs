@@ -84,15 +84,15 @@ pub enum ActorError {
     Mismatch(String),
 }
 
-/// The keys of the run config an actor reads besides its sections: the env, the algorithm
-/// (its exploration) and the networks it loads weights into.
-#[derive(Debug, Default, Deserialize)]
-#[serde(default)]
+/// The keys of the run config an actor reads besides its sections: the algorithm (its
+/// exploration), the seed and the networks it loads weights into. Required: the run's
+/// resolved `config.toml` always has them, and their defaults live with the learner. The env
+/// is `spec.json`'s.
+#[derive(Debug, Deserialize)]
 struct ActorRun {
-    env_id: String,
     algo: Algo,
     seed: u64,
-    use_ofenet: Option<bool>,
+    use_ofenet: bool,
     ofenet: OfenetConfig,
     actor: TorsoConfig,
 }
@@ -187,11 +187,7 @@ impl ActorProcess {
         let transport: TransportConfig = run_dir.section("transport")?;
         let run_cfg: ActorRun = run_dir.top_level()?;
         let spec = &run_dir.spec;
-        let env_id = if run_cfg.env_id.is_empty() {
-            spec.env_id.clone()
-        } else {
-            run_cfg.env_id.clone()
-        };
+        let env_id = spec.env_id.clone();
         let seed = ActorsConfig::seed(run_cfg.seed, id, incarnation);
         let exploration = match run_cfg.algo {
             Algo::Sac => Exploration::Sample,
@@ -211,7 +207,7 @@ impl ActorProcess {
             kind: run_cfg.algo.into(),
             obs_dim: spec.obs_dim(),
             act_dim: spec.act_dim(),
-            ofenet: run_cfg.use_ofenet.unwrap_or(true).then_some(run_cfg.ofenet),
+            ofenet: run_cfg.use_ofenet.then_some(run_cfg.ofenet),
             actor: run_cfg.actor,
         };
         let link = Link::new(run, &transport, &format!("apex-actor-{id}"))?;

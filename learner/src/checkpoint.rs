@@ -157,6 +157,13 @@ pub fn find(run_dir: &Path) -> Option<PathBuf> {
     })
 }
 
+/// The counters of a checkpoint (`state.json`), without loading its networks.
+pub fn read_state(dir: &Path) -> Result<TrainState, CheckpointError> {
+    let path = dir.join("state.json");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    serde_json::from_str(&text).map_err(|e| invalid(&path, e))
+}
+
 /// Restores a checkpoint with the config, env spec and device it records.
 pub fn restore(dir: &Path) -> Result<Restored, CheckpointError> {
     let cfg = config(dir)?;
@@ -178,11 +185,7 @@ pub fn load(
     act_dim: usize,
     data: Device,
 ) -> Result<Restored, CheckpointError> {
-    let state: TrainState = {
-        let path = dir.join("state.json");
-        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-        serde_json::from_str(&text).map_err(|e| invalid(&path, e))?
-    };
+    let state = read_state(dir)?;
     let mut agent = Agent::new(cfg, obs_dim, act_dim, data);
     let model = dir.join("model.safetensors");
     if !model.exists() {

@@ -236,10 +236,6 @@ impl Learner {
         self
     }
 
-    pub fn agent(&self) -> &Agent {
-        &self.agent
-    }
-
     /// Trains to `total_steps` env steps or until `stop`; see the module doc.
     pub fn run(
         &mut self,

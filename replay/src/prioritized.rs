@@ -111,10 +111,6 @@ impl PrioritizedReplay {
         })
     }
 
-    pub fn config(&self) -> &PrioritizedConfig {
-        &self.cfg
-    }
-
     pub fn len(&self) -> usize {
         self.storage.len
     }

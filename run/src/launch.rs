@@ -62,13 +62,6 @@ fn log_tail(run_dir: &Path, role: &str) -> String {
     lines[lines.len().saturating_sub(15)..].join("\n")
 }
 
-fn io_other(e: apex_transport::TransportError) -> RunError {
-    RunError::Process {
-        what: e.to_string(),
-        log: String::new(),
-    }
-}
-
 /// The error of a process that failed, with the end of its log.
 fn failed(run_dir: &Path, role: &str, what: String) -> RunError {
     RunError::Process {
@@ -177,20 +170,16 @@ pub fn run(
     supervise(&cfg, &run_dir, None, on_status)
 }
 
-/// Continues the distributed run in `run_dir` (whose config [`run_dir::resumable`] read): the
-/// learner from its checkpoint, the replay from its snapshot.
+/// Continues the distributed run in `run_dir` at `env_steps` (the config and count
+/// [`run_dir::resumable`] read): the learner from its checkpoint, the replay from its snapshot.
 pub fn resume(
     cfg: &TrainConfig,
     run_dir: &Path,
+    env_steps: u64,
     on_status: impl FnMut(&Progress),
 ) -> Result<TrainSummary> {
     let run_dir = run_dir.canonicalize().map_err(io(run_dir))?;
-    let state = apex_learner::checkpoint::find(&run_dir)
-        .map(|d| d.join("state.json"))
-        .and_then(|p| std::fs::read_to_string(p).ok())
-        .and_then(|t| serde_json::from_str::<apex_learner::checkpoint::TrainState>(&t).ok())
-        .ok_or_else(|| apex_learner::TrainError::NoCheckpoint(run_dir.display().to_string()))?;
-    supervise(cfg, &run_dir, Some(state.env_steps), on_status)
+    supervise(cfg, &run_dir, Some(env_steps), on_status)
 }
 
 /// Starts and watches the processes of a run whose directory is ready. `resumed_at`: the env
@@ -259,8 +248,8 @@ fn supervise(
 
     let mut restarts = vec![0u64; cfg.actors.count];
     // The learner's progress messages, for the display.
-    let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher").map_err(io_other)?;
-    let progress = link.receiver(Service::Progress).map_err(io_other)?;
+    let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher")?;
+    let progress = link.receiver(Service::Progress)?;
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
             tracing::info!("stopping: learner first, for its final checkpoint");

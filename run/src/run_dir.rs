@@ -14,6 +14,8 @@ pub enum RunError {
     Train(#[from] TrainError),
     #[error(transparent)]
     Env(#[from] apex_envs::EnvError),
+    #[error(transparent)]
+    Transport(#[from] apex_transport::TransportError),
     #[error("{path}: {source}")]
     Io {
         path: String,
@@ -73,18 +75,15 @@ pub fn default_dir(cfg: &TrainConfig) -> PathBuf {
 }
 
 /// The config of the run in `run_dir` for `--resume`, with `total_steps` extended and written
-/// back; refused when the run is already that long.
-pub fn resumable(run_dir: &Path, total_steps: Option<usize>) -> Result<TrainConfig, RunError> {
-    let dir = apex_learner::checkpoint::find(run_dir)
+/// back, and the env steps its checkpoint has; refused when the run is already that long.
+pub fn resumable(
+    run_dir: &Path,
+    total_steps: Option<usize>,
+) -> Result<(TrainConfig, u64), RunError> {
+    let checkpoint = apex_learner::checkpoint::find(run_dir)
         .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
     let mut cfg = TrainConfig::from_run_dir(run_dir)?;
-    let path = dir.join("state.json");
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let state: apex_learner::checkpoint::TrainState =
-        serde_json::from_str(&text).map_err(|e| RunError::Io {
-            path: path.display().to_string(),
-            source: std::io::Error::other(e),
-        })?;
+    let state = apex_learner::checkpoint::read_state(&checkpoint).map_err(TrainError::from)?;
     if let Some(steps) = total_steps {
         cfg.learner.total_steps = steps;
     }
@@ -93,5 +92,5 @@ pub fn resumable(run_dir: &Path, total_steps: Option<usize>) -> Result<TrainConf
         return Err(RunError::Done(state.env_steps));
     }
     write_config(&cfg, run_dir)?;
-    Ok(cfg)
+    Ok((cfg, state.env_steps))
 }

@@ -229,10 +229,6 @@ impl SingleRun {
         self
     }
 
-    pub fn agent(&self) -> &Agent {
-        self.learner.agent()
-    }
-
     /// Trains to `total_steps` or until `stop` (then evaluated and checkpointed, as a finished
     /// run; `--resume` continues it).
     pub fn run(&mut self, stop: &AtomicBool) -> Result<TrainSummary, TrainError> {

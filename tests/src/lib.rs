@@ -29,6 +29,13 @@ pub fn bin(name: &str) -> PathBuf {
 /// Panics when a source file `bin` was built from changed after it was built (by the list
 /// of sources cargo wrote beside it, `bin.d`): the tests would run another tree's binary.
 fn assert_fresh(bin: &Path) {
+    // Once per binary and test process: every `apex(…)` call asks again.
+    static CHECKED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+    let mut checked = CHECKED.lock().unwrap_or_else(|p| p.into_inner());
+    if checked.iter().any(|b| b == bin) {
+        return;
+    }
+    checked.push(bin.to_path_buf());
     let built = std::fs::metadata(bin).and_then(|m| m.modified());
     let deps = std::fs::read_to_string(bin.with_extension("d"));
     let (Ok(built), Ok(deps)) = (built, deps) else {
