@@ -1,5 +1,6 @@
-use apex_envs::{EnvError, VecEnv, VecStep};
+use apex_envs::{EnvError, VecEnv};
 use apex_nets::Policy;
+use apex_proto::Transitions;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -13,16 +14,6 @@ pub enum Exploration {
     Sample,
     /// TD3: `clip(tanh(μ) + N(0, σ²), -1, 1)`.
     Gaussian { sigma: f32 },
-}
-
-/// The transitions of one step of every env: row `i` of each slice belongs to env `i`.
-pub struct Transitions<'a> {
-    /// Observations acted on.
-    pub obs: &'a [f32],
-    /// Actions taken, in `[-1, 1]`.
-    pub actions: &'a [f32],
-    /// Rewards, final next observations, terminated/truncated flags and finished episodes.
-    pub step: &'a VecStep,
 }
 
 /// Steps a [`VecEnv`] with a policy. Actions are produced in `[-1, 1]` (the networks' space,
@@ -62,8 +53,14 @@ impl Collector {
         self.envs.obs()
     }
 
+    /// Return, length and env index of the episodes that ended on the last step.
+    pub fn finished(&self) -> &[(usize, f64, usize)] {
+        &self.envs.last().finished
+    }
+
     /// One step of every env: uniform random actions without a policy (warm-up), else the
-    /// policy with this collector's exploration.
+    /// policy with this collector's exploration. Row `i` is env `i`'s transition, read in
+    /// place from the envs' buffers; actions are in `[-1, 1]`.
     pub fn step(&mut self, policy: Option<&Policy>) -> Result<Transitions<'_>, EnvError> {
         match policy {
             None => {
@@ -98,10 +95,14 @@ impl Collector {
             space.from_unit(u, x);
         }
         self.obs.copy_from_slice(self.envs.obs());
+        let step = self.envs.step(&self.env_actions)?;
         Ok(Transitions {
-            step: self.envs.step(&self.env_actions)?,
             obs: &self.obs,
-            actions: &self.actions,
+            action: &self.actions,
+            reward: &step.reward,
+            next_obs: &step.next_obs,
+            terminated: &step.terminated,
+            truncated: &step.truncated,
         })
     }
 }

@@ -6,5 +6,5 @@
 mod collector;
 pub mod process;
 
-pub use collector::{Collector, Exploration, Transitions};
+pub use collector::{Collector, Exploration};
 pub use process::{ActorProcess, ActorsConfig};

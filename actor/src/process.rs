@@ -10,6 +10,7 @@
 use crate::{Collector, Exploration};
 use apex_envs::{EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
+use apex_proto::TransitionBuf;
 use apex_proto::wire::{Heartbeat, Hello, Role, TransitionBatch, WeightSnapshot, WireError};
 use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -163,7 +164,9 @@ pub struct ActorProcess {
     /// Of the networks this actor's config describes: weights for others are refused.
     net_hash: u64,
     cfg: ActorsConfig,
-    batch: TransitionBatch,
+    /// Transitions not sent yet, and the number of the batch they will go out as.
+    batch: TransitionBuf,
+    seq: u64,
     buf: Vec<u8>,
     obs_dim: usize,
     act_dim: usize,
@@ -241,7 +244,8 @@ impl ActorProcess {
             control,
             policy: None,
             version: None,
-            batch: empty_batch(id),
+            batch: TransitionBuf::default(),
+            seq: 0,
             net_hash: net.hash(),
             buf,
             obs_dim,
@@ -318,22 +322,14 @@ impl ActorProcess {
     }
 
     fn step(&mut self) -> Result<(), ActorError> {
-        let (d, a) = (self.obs_dim, self.act_dim);
         let t = self.collector.step(self.policy.as_ref())?;
-        let n = t.step.reward.len();
-        let b = &mut self.batch;
-        b.obs.extend_from_slice(&t.obs[..n * d]);
-        b.action.extend_from_slice(&t.actions[..n * a]);
-        b.reward.extend_from_slice(&t.step.reward);
-        b.next_obs.extend_from_slice(&t.step.next_obs);
-        b.terminated
-            .extend(t.step.terminated.iter().map(|&x| x as u8));
-        b.truncated
-            .extend(t.step.truncated.iter().map(|&x| x as u8));
-        for &(_, ret, _) in &t.step.finished {
+        let n = t.len();
+        self.batch.extend(&t);
+        let finished = self.collector.finished();
+        for &(_, ret, _) in finished {
             self.m.episode_return.set(ret);
         }
-        self.m.episodes.inc(t.step.finished.len() as u64);
+        self.m.episodes.inc(finished.len() as u64);
         self.m.env_steps.inc(n as u64);
         self.steps += 1;
         if self.batch.len() >= self.cfg.flush_rows {
@@ -360,29 +356,19 @@ impl ActorProcess {
         if self.batch.is_empty() {
             return Ok(());
         }
-        self.batch
-            .encode(self.run, self.obs_dim, self.act_dim, &mut self.buf)?;
+        TransitionBatch {
+            actor: self.id,
+            seq: self.seq,
+            rows: self.batch.rows(),
+            priority: None,
+        }
+        .encode(self.run, self.obs_dim, self.act_dim, &mut self.buf)?;
         self.transitions.send(&self.buf)?;
         self.m.sent.inc(self.batch.len() as u64);
         self.m.batches.inc(1);
-        let seq = self.batch.seq + 1;
-        self.batch = empty_batch(self.id);
-        self.batch.seq = seq;
+        self.seq += 1;
+        self.batch.clear();
         Ok(())
-    }
-}
-
-fn empty_batch(actor: u32) -> TransitionBatch {
-    TransitionBatch {
-        actor,
-        seq: 0,
-        obs: Vec::new(),
-        action: Vec::new(),
-        reward: Vec::new(),
-        next_obs: Vec::new(),
-        terminated: Vec::new(),
-        truncated: Vec::new(),
-        priority: None,
     }
 }
 

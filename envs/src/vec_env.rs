@@ -8,8 +8,10 @@ pub struct VecStep {
     /// ended, which is what the replay must store.
     pub next_obs: Vec<f32>,
     pub reward: Vec<f32>,
-    pub terminated: Vec<bool>,
-    pub truncated: Vec<bool>,
+    /// 1 where the episode terminated, else 0 (bytes, as [`apex_proto::Transitions`] has them).
+    pub terminated: Vec<u8>,
+    /// 1 where a time limit ended the episode, else 0.
+    pub truncated: Vec<u8>,
     /// Return and length of the episodes that ended on this step, with the env index.
     pub finished: Vec<(usize, f64, usize)>,
 }
@@ -44,8 +46,8 @@ impl VecEnv {
             step: VecStep {
                 next_obs: vec![0.0; n * d],
                 reward: vec![0.0; n],
-                terminated: vec![false; n],
-                truncated: vec![false; n],
+                terminated: vec![0; n],
+                truncated: vec![0; n],
                 finished: Vec::new(),
             },
             returns: vec![0.0; n],
@@ -71,6 +73,11 @@ impl VecEnv {
 
     pub fn spec(&self) -> &RunSpec {
         &self.spec
+    }
+
+    /// What the last [`VecEnv::step`] returned (zeros before the first).
+    pub fn last(&self) -> &VecStep {
+        &self.step
     }
 
     /// The observations to act on, `len() × obs_dim`.
@@ -106,8 +113,8 @@ impl VecEnv {
             let next = &mut self.step.next_obs[i * d..(i + 1) * d];
             let out = env.step(&actions[i * a..(i + 1) * a], next)?;
             self.step.reward[i] = out.reward as f32;
-            self.step.terminated[i] = out.terminated;
-            self.step.truncated[i] = out.truncated;
+            self.step.terminated[i] = out.terminated as u8;
+            self.step.truncated[i] = out.truncated as u8;
             self.returns[i] += out.reward;
             self.lengths[i] += 1;
             let obs = &mut self.obs[i * d..(i + 1) * d];
@@ -138,7 +145,7 @@ mod tests {
         let mut finished = 0;
         for t in 1..=200 {
             let step = v.step(&[0.5, -0.5, 0.0]).unwrap().clone();
-            assert!(step.truncated.iter().all(|&x| x == (t == 200)));
+            assert!(step.truncated.iter().all(|&x| x == (t == 200) as u8));
             finished += step.finished.len();
             if t == 200 {
                 // The stored final observation differs from the fresh reset one.

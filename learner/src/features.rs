@@ -127,18 +127,17 @@ pub(crate) mod tests {
             let unit: Vec<f32> = (0..4).map(|_| rng.random_range(-1.0..1.0)).collect();
             let torque: Vec<f32> = unit.iter().map(|u| 2.0 * u).collect();
             let s = envs.step(&torque).unwrap();
-            for i in 0..4 {
-                let next = &s.next_obs[i * 3..(i + 1) * 3];
-                replay
-                    .push(
-                        &obs[i * 3..(i + 1) * 3],
-                        &unit[i..=i],
-                        s.reward[i],
-                        next,
-                        false,
-                    )
-                    .unwrap();
-            }
+            replay
+                .insert_batch(&apex_proto::Transitions {
+                    obs: &obs,
+                    action: &unit,
+                    reward: &s.reward,
+                    next_obs: &s.next_obs,
+                    // Pendulum never terminates; a time limit is not a terminal state.
+                    terminated: &[0; 4],
+                    truncated: &s.truncated,
+                })
+                .unwrap();
         }
         replay
     }

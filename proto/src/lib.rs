@@ -15,7 +15,7 @@ mod vocab;
 pub mod wire;
 
 pub use atomic::{write_atomic, write_atomic_with};
-pub use batch::{Batch, PrioritizedBatch};
+pub use batch::{Batch, PrioritizedBatch, TransitionBuf, Transitions};
 pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};

@@ -16,7 +16,7 @@ mod uniform;
 pub use error::ReplayError;
 pub use prioritized::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, UpdateOutcome};
 pub use rate_limiter::{RateLimiter, RateLimiterConfig};
-pub use storage::{Batch, Rows, Transition};
+pub use storage::{Batch, Transitions};
 pub use uniform::ReplayBuffer;
 
 /// Starts loading the cache line at the start of `x`; only a hint. Sampling reads scattered

@@ -8,7 +8,7 @@
 //! re-prioritise a transition it did not see.
 
 use crate::ReplayError;
-use crate::storage::{Rows, Storage, Transition, check};
+use crate::storage::{Storage, Transitions};
 use crate::tree::PriorityTree;
 use apex_proto::wire::TransitionView;
 use rand::Rng;
@@ -150,36 +150,16 @@ impl PrioritizedReplay {
         (p as f32).powf(self.cfg.alpha as f32) as f64
     }
 
-    /// Stores one transition at `priority` (a raw |TD error|), or at the largest priority seen
-    /// so far when `None`; returns its key. Nothing is stored unless it is all finite.
-    pub fn insert(&mut self, t: &Transition, priority: Option<f32>) -> Result<u64, ReplayError> {
-        let rows = Rows {
-            obs: t.obs,
-            action: t.action,
-            reward: &[t.reward],
-            next_obs: t.next_obs,
-            terminated: &[t.terminated as u8],
-        };
-        let p = priority.map(|p| [p]);
-        self.insert_batch(&rows, p.as_ref().map(|p| &p[..]))
-    }
-
-    /// Stores `n` rows given as columns; all are validated before any is stored, so a batch
-    /// is taken whole or not at all. Returns the key of the first row.
+    /// Stores `rows` at `priorities` (raw |TD errors|), or at the largest priority seen so far
+    /// when `None`; all are validated before any is stored, so a batch is taken whole or not at
+    /// all. Returns the key of the first row.
     pub fn insert_batch(
         &mut self,
-        rows: &Rows,
+        rows: &Transitions,
         priorities: Option<&[f32]>,
     ) -> Result<u64, ReplayError> {
-        self.check_shape(rows, priorities)?;
-        for (field, col) in [
-            ("obs", rows.obs),
-            ("action", rows.action),
-            ("reward", rows.reward),
-            ("next_obs", rows.next_obs),
-        ] {
-            check(field, col, col.len())?;
-        }
+        self.storage.check_rows(rows)?;
+        self.check_priorities(rows, priorities)?;
         for (i, &v) in priorities.unwrap_or(&[]).iter().enumerate() {
             Self::check_priority(i, v)?;
         }
@@ -189,49 +169,31 @@ impl PrioritizedReplay {
     /// Stores a transition batch as the wire decoder validated it (finite values, 0/1 flags,
     /// non-negative priorities): only its shape is checked against this replay, so the
     /// server's ingest path reads each value once.
-    pub fn insert_view(&mut self, b: &TransitionView) -> Result<u64, ReplayError> {
-        let rows = Rows {
-            obs: &b.obs,
-            action: &b.action,
-            reward: &b.reward,
-            next_obs: &b.next_obs,
-            terminated: b.terminated,
-        };
-        let priorities = b.priority.as_deref();
-        self.check_shape(&rows, priorities)?;
-        Ok(self.store(&rows, priorities))
+    pub fn insert_view(&mut self, view: &TransitionView) -> Result<u64, ReplayError> {
+        let b = view.batch();
+        self.storage.check_shape(&b.rows)?;
+        self.check_priorities(&b.rows, b.priority)?;
+        Ok(self.store(&b.rows, b.priority))
     }
 
-    fn check_shape(&self, rows: &Rows, priorities: Option<&[f32]>) -> Result<(), ReplayError> {
-        let (n, d, a) = (
-            rows.reward.len(),
-            self.storage.obs_dim,
-            self.storage.act_dim,
-        );
-        let shape = [
-            ("obs", n * d, rows.obs.len()),
-            ("action", n * a, rows.action.len()),
-            ("next_obs", n * d, rows.next_obs.len()),
-            ("terminated", n, rows.terminated.len()),
-            ("priority", n, priorities.map_or(n, <[f32]>::len)),
-        ];
-        match shape.into_iter().find(|(_, expected, got)| expected != got) {
-            Some((field, expected, got)) => Err(ReplayError::WrongLength {
-                field,
-                expected,
-                got,
+    fn check_priorities(
+        &self,
+        rows: &Transitions,
+        priorities: Option<&[f32]>,
+    ) -> Result<(), ReplayError> {
+        match priorities {
+            Some(p) if p.len() != rows.len() => Err(ReplayError::WrongLength {
+                field: "priority",
+                expected: rows.len(),
+                got: p.len(),
             }),
-            None => Ok(()),
+            _ => Ok(()),
         }
     }
 
     /// Stores rows of a checked shape and value; returns the key of the first.
-    fn store(&mut self, rows: &Rows, priorities: Option<&[f32]>) -> u64 {
-        let (n, d, a) = (
-            rows.reward.len(),
-            self.storage.obs_dim,
-            self.storage.act_dim,
-        );
+    fn store(&mut self, rows: &Transitions, priorities: Option<&[f32]>) -> u64 {
+        let (n, d, a) = (rows.len(), self.storage.obs_dim, self.storage.act_dim);
         let first = self.inserted;
         // The ring wraps at most once per `capacity` rows: copy in chunks that do not wrap.
         let mut done = 0;
@@ -358,14 +320,16 @@ mod tests {
     fn insert_n(r: &mut PrioritizedReplay, n: usize, priority: impl Fn(usize) -> Option<f32>) {
         for i in 0..n {
             let x = r.inserted() as f32;
-            let t = Transition {
+            let t = Transitions {
                 obs: &[x, x],
                 action: &[x],
-                reward: x,
+                reward: &[x],
                 next_obs: &[x + 1.0, x + 1.0],
-                terminated: false,
+                terminated: &[0],
+                truncated: &[0],
             };
-            r.insert(&t, priority(i)).unwrap();
+            let p = priority(i).map(|p| [p]);
+            r.insert_batch(&t, p.as_ref().map(|p| &p[..])).unwrap();
         }
     }
 
@@ -524,12 +488,13 @@ mod tests {
             );
         }
         assert_eq!(r.tree.total(), before);
-        let rows = Rows {
+        let rows = Transitions {
             obs: &[0.0, 0.0, 1.0, f32::NAN],
             action: &[0.0, 1.0],
             reward: &[0.0, 1.0],
             next_obs: &[0.0; 4],
             terminated: &[0, 1],
+            truncated: &[0, 0],
         };
         let err = r.insert_batch(&rows, None).unwrap_err();
         assert_eq!(
@@ -539,7 +504,7 @@ mod tests {
                 index: 3
             }
         );
-        let short = Rows {
+        let short = Transitions {
             terminated: &[0],
             ..rows
         };
@@ -551,12 +516,13 @@ mod tests {
     #[test]
     fn batches_insert_whole_with_their_priorities() {
         let mut r = PrioritizedReplay::new(cfg(8, 1.0, 0.4), 1, 1).unwrap();
-        let rows = Rows {
+        let rows = Transitions {
             obs: &[0.0, 1.0, 2.0],
             action: &[0.0, 1.0, 2.0],
             reward: &[0.0, 1.0, 2.0],
             next_obs: &[1.0, 2.0, 3.0],
             terminated: &[0, 0, 1],
+            truncated: &[0; 3],
         };
         assert_eq!(r.insert_batch(&rows, Some(&[0.0, 3.0, 1.0])).unwrap(), 0);
         assert_eq!(r.insert_batch(&rows, None).unwrap(), 3);

@@ -266,7 +266,7 @@ impl State {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
-        if !self.refused.is_empty() && self.refused.contains(&batch.actor) {
+        if !self.refused.is_empty() && self.refused.contains(&batch.batch().actor) {
             let e = WireError::OtherSpec {
                 what: "env spec",
                 expected: self.spec_hash,

@@ -172,9 +172,8 @@ impl PrioritizedReplay {
 
 #[cfg(test)]
 mod tests {
-    use crate::{
-        Batch, PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, ReplayBuffer, Transition,
-    };
+    use crate::storage::row;
+    use crate::{Batch, PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, ReplayBuffer};
     use rand::SeedableRng;
     use rand::rngs::StdRng;
 
@@ -185,14 +184,15 @@ mod tests {
         let mut r = ReplayBuffer::new(5, 2, 1).unwrap();
         for i in 0..7 {
             let x = i as f32;
-            r.push(&[x, -x], &[x], x, &[x, x], i == 3).unwrap();
+            r.insert_batch(&row(&[x, -x], &[x], &[x], &[x, x], i == 3))
+                .unwrap();
         }
         r.save(&path).unwrap();
         let mut back = ReplayBuffer::load(&path, 2, 1).unwrap();
         assert_eq!((back.len(), back.capacity(), back.storage.head), (5, 5, 2));
         assert_eq!(back.storage.columns(), r.storage.columns());
         // The next push must evict the oldest (2.0), as the original would.
-        back.push(&[9.0, 9.0], &[9.0], 9.0, &[9.0, 9.0], false)
+        back.insert_batch(&row(&[9.0, 9.0], &[9.0], &[9.0], &[9.0, 9.0], false))
             .unwrap();
         let mut b = Batch::default();
         back.sample(500, &mut StdRng::seed_from_u64(0), &mut b)
@@ -205,7 +205,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.safetensors");
         let mut r = ReplayBuffer::new(3, 2, 1).unwrap();
-        r.push(&[0.0, 0.0], &[0.0], 0.0, &[0.0, 0.0], false)
+        r.insert_batch(&row(&[0.0, 0.0], &[0.0], &[0.0], &[0.0, 0.0], false))
             .unwrap();
         r.save(&path).unwrap();
         let err = ReplayBuffer::load(&path, 3, 1).err().unwrap();
@@ -227,14 +227,11 @@ mod tests {
         let mut r = PrioritizedReplay::new(cfg.clone(), 2, 1).unwrap();
         for i in 0..9 {
             let x = i as f32;
-            let t = Transition {
-                obs: &[x, -x],
-                action: &[x],
-                reward: x,
-                next_obs: &[x, x],
-                terminated: i == 4,
-            };
-            r.insert(&t, Some(1.0 + i as f32)).unwrap();
+            r.insert_batch(
+                &row(&[x, -x], &[x], &[x], &[x, x], i == 4),
+                Some(&[1.0 + i as f32]),
+            )
+            .unwrap();
         }
         let mut out = PrioritizedBatch::default();
         r.sample(4, &mut StdRng::seed_from_u64(1), &mut out)

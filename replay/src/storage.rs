@@ -6,39 +6,7 @@
 
 use crate::ReplayError;
 
-pub use apex_proto::Batch;
-
-/// One transition, borrowed.
-pub struct Transition<'a> {
-    pub obs: &'a [f32],
-    pub action: &'a [f32],
-    pub reward: f32,
-    pub next_obs: &'a [f32],
-    pub terminated: bool,
-}
-
-/// `n` transitions as borrowed columns, e.g. straight from a decoded message.
-#[derive(Clone, Copy)]
-pub struct Rows<'a> {
-    pub obs: &'a [f32],
-    pub action: &'a [f32],
-    pub reward: &'a [f32],
-    pub next_obs: &'a [f32],
-    /// Non-zero where the episode terminated.
-    pub terminated: &'a [u8],
-}
-
-impl<'a> Rows<'a> {
-    pub(crate) fn slice(&self, from: usize, to: usize, obs_dim: usize, act_dim: usize) -> Rows<'a> {
-        Rows {
-            obs: &self.obs[from * obs_dim..to * obs_dim],
-            action: &self.action[from * act_dim..to * act_dim],
-            reward: &self.reward[from..to],
-            next_obs: &self.next_obs[from * obs_dim..to * obs_dim],
-            terminated: &self.terminated[from..to],
-        }
-    }
-}
+pub use apex_proto::{Batch, Transitions};
 
 /// A ring of `capacity` records, grown on demand (a 1M-capacity buffer for a short run costs
 /// only what it holds).
@@ -89,46 +57,54 @@ impl Storage {
         2 * self.obs_dim + self.act_dim + 2
     }
 
-    pub(crate) fn validate(&self, t: &Transition) -> Result<(), ReplayError> {
-        check("obs", t.obs, self.obs_dim)?;
-        check("action", t.action, self.act_dim)?;
-        check("reward", &[t.reward], 1)?;
-        check("next_obs", t.next_obs, self.obs_dim)
-    }
-
-    /// Stores a validated transition, evicting the oldest at capacity; returns its slot.
-    pub(crate) fn push_unchecked(&mut self, t: &Transition) -> usize {
-        let (d, a, w, slot) = (self.obs_dim, self.act_dim, self.stride(), self.head);
-        if slot == self.len {
-            // Still filling: head == len.
-            self.data.resize((slot + 1) * w, 0.0);
-            self.len += 1;
+    /// The first column of `rows` with the wrong length for this storage's dims.
+    pub(crate) fn check_shape(&self, rows: &Transitions) -> Result<(), ReplayError> {
+        match rows.mismatch(self.obs_dim, self.act_dim) {
+            Some((field, expected, got)) => Err(ReplayError::WrongLength {
+                field,
+                expected,
+                got,
+            }),
+            None => Ok(()),
         }
-        let r = &mut self.data[slot * w..(slot + 1) * w];
-        r[..d].copy_from_slice(t.obs);
-        r[d..d + a].copy_from_slice(t.action);
-        r[d + a] = t.reward;
-        r[d + a + 1..2 * d + a + 1].copy_from_slice(t.next_obs);
-        r[2 * d + a + 1] = if t.terminated { 1.0 } else { 0.0 };
-        self.head = (slot + 1) % self.capacity;
-        slot
     }
 
-    /// Stores validated rows from `head` on, evicting the oldest at capacity.
-    pub(crate) fn push_rows(&mut self, rows: &Rows) {
-        let (d, a, n) = (self.obs_dim, self.act_dim, rows.reward.len());
+    /// Shape and values: every float finite. All of a batch is checked before any row is
+    /// stored, so a batch is taken whole or not at all.
+    pub(crate) fn check_rows(&self, rows: &Transitions) -> Result<(), ReplayError> {
+        self.check_shape(rows)?;
+        for (field, col) in [
+            ("obs", rows.obs),
+            ("action", rows.action),
+            ("reward", rows.reward),
+            ("next_obs", rows.next_obs),
+        ] {
+            check(field, col, col.len())?;
+        }
+        Ok(())
+    }
+
+    /// Stores checked rows from `head` on, evicting the oldest at capacity.
+    pub(crate) fn push_rows(&mut self, rows: &Transitions) {
+        let (d, a, w, n) = (self.obs_dim, self.act_dim, self.stride(), rows.len());
         if self.len < self.capacity {
             self.data
                 .reserve(n.min(self.capacity - self.len) * self.stride());
         }
         for i in 0..n {
-            self.push_unchecked(&Transition {
-                obs: &rows.obs[i * d..(i + 1) * d],
-                action: &rows.action[i * a..(i + 1) * a],
-                reward: rows.reward[i],
-                next_obs: &rows.next_obs[i * d..(i + 1) * d],
-                terminated: rows.terminated[i] != 0,
-            });
+            let slot = self.head;
+            if slot == self.len {
+                // Still filling: head == len.
+                self.data.resize((slot + 1) * w, 0.0);
+                self.len += 1;
+            }
+            let r = &mut self.data[slot * w..(slot + 1) * w];
+            r[..d].copy_from_slice(&rows.obs[i * d..(i + 1) * d]);
+            r[d..d + a].copy_from_slice(&rows.action[i * a..(i + 1) * a]);
+            r[d + a] = rows.reward[i];
+            r[d + a + 1..2 * d + a + 1].copy_from_slice(&rows.next_obs[i * d..(i + 1) * d]);
+            r[2 * d + a + 1] = if rows.terminated[i] != 0 { 1.0 } else { 0.0 };
+            self.head = (slot + 1) % self.capacity;
         }
     }
 
@@ -184,14 +160,35 @@ impl Storage {
     ) -> Result<Self, ReplayError> {
         let mut s = Self::new(capacity, obs_dim, act_dim)?;
         let terminated: Vec<u8> = cols.done.iter().map(|&x| (x != 0.0) as u8).collect();
-        s.push_rows(&Rows {
+        s.push_rows(&Transitions {
             obs: &cols.obs,
             action: &cols.action,
             reward: &cols.reward,
             next_obs: &cols.next_obs,
             terminated: &terminated,
+            // Not stored: a snapshot has none to give back.
+            truncated: &vec![0; cols.n],
         });
         s.head = head;
         Ok(s)
+    }
+}
+
+/// One transition as a one-row batch (tests write rows one at a time).
+#[cfg(test)]
+pub(crate) fn row<'a>(
+    obs: &'a [f32],
+    action: &'a [f32],
+    reward: &'a [f32],
+    next_obs: &'a [f32],
+    terminated: bool,
+) -> Transitions<'a> {
+    Transitions {
+        obs,
+        action,
+        reward,
+        next_obs,
+        terminated: if terminated { &[1] } else { &[0] },
+        truncated: &[0],
     }
 }

@@ -1,4 +1,4 @@
-use crate::storage::{Storage, Transition};
+use crate::storage::{Storage, Transitions};
 use crate::{Batch, ReplayError};
 use rand::Rng;
 
@@ -33,25 +33,11 @@ impl ReplayBuffer {
         self.storage.capacity
     }
 
-    /// Stores one transition, evicting the oldest at capacity. Nothing is stored unless every
-    /// field has the right length and only finite numbers.
-    pub fn push(
-        &mut self,
-        obs: &[f32],
-        action: &[f32],
-        reward: f32,
-        next_obs: &[f32],
-        terminated: bool,
-    ) -> Result<(), ReplayError> {
-        let t = Transition {
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-        };
-        self.storage.validate(&t)?;
-        self.storage.push_unchecked(&t);
+    /// Stores `rows`, evicting the oldest at capacity. Nothing is stored unless every column
+    /// has the right length and only finite numbers.
+    pub fn insert_batch(&mut self, rows: &Transitions) -> Result<(), ReplayError> {
+        self.storage.check_rows(rows)?;
+        self.storage.push_rows(rows);
         Ok(())
     }
 
@@ -70,6 +56,7 @@ impl ReplayBuffer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::storage::row;
     use rand::SeedableRng;
     use rand::rngs::StdRng;
 
@@ -77,8 +64,14 @@ mod tests {
         let mut r = ReplayBuffer::new(cap, 2, 1).unwrap();
         for i in 0..n {
             let x = i as f32;
-            r.push(&[x, x], &[x], x, &[x + 1.0, x + 1.0], i.is_multiple_of(7))
-                .unwrap();
+            r.insert_batch(&row(
+                &[x, x],
+                &[x],
+                &[x],
+                &[x + 1.0, x + 1.0],
+                i.is_multiple_of(7),
+            ))
+            .unwrap();
         }
         r
     }
@@ -135,18 +128,24 @@ mod tests {
     fn rejects_bad_transitions_without_storing_them() {
         let mut r = ReplayBuffer::new(4, 2, 1).unwrap();
         assert!(matches!(
-            r.push(&[0.0], &[0.0], 0.0, &[0.0, 0.0], false),
+            r.insert_batch(&row(&[0.0], &[0.0], &[0.0], &[0.0, 0.0], false)),
             Err(ReplayError::WrongLength { field: "obs", .. })
         ));
         assert!(matches!(
-            r.push(&[0.0, 0.0], &[f32::NAN], 0.0, &[0.0, 0.0], false),
+            r.insert_batch(&row(&[0.0, 0.0], &[f32::NAN], &[0.0], &[0.0, 0.0], false)),
             Err(ReplayError::NotFinite {
                 field: "action",
                 ..
             })
         ));
         assert!(matches!(
-            r.push(&[0.0, 0.0], &[0.0], f32::INFINITY, &[0.0, 0.0], false),
+            r.insert_batch(&row(
+                &[0.0, 0.0],
+                &[0.0],
+                &[f32::INFINITY],
+                &[0.0, 0.0],
+                false
+            )),
             Err(ReplayError::NotFinite {
                 field: "reward",
                 ..

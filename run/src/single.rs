@@ -67,19 +67,10 @@ impl LocalExperience {
         let warm_up = self.env_steps < self.random_steps;
         let policy = if warm_up { None } else { self.acting.as_ref() };
         let t = self.collector.step(policy)?;
-        let n = t.step.reward.len();
-        let (d, a) = (t.obs.len() / n, t.actions.len() / n);
-        for i in 0..n {
-            self.replay.push(
-                &t.obs[i * d..(i + 1) * d],
-                &t.actions[i * a..(i + 1) * a],
-                t.step.reward[i],
-                &t.step.next_obs[i * d..(i + 1) * d],
-                t.step.terminated[i],
-            )?;
-        }
+        let n = t.len();
+        self.replay.insert_batch(&t)?;
         self.returns
-            .extend(t.step.finished.iter().map(|&(_, ret, _)| ret));
+            .extend(self.collector.finished().iter().map(|&(_, ret, _)| ret));
         self.env_steps += n as u64;
         if self.env_steps >= self.random_steps {
             self.owed += self.updates_per_step * n;

@@ -5,7 +5,7 @@
 
 use super::BenchArgs;
 use anyhow::Result;
-use apex_replay::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, Rows};
+use apex_replay::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, Transitions};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
@@ -24,12 +24,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let next_obs: Vec<f32> = i.iter().flat_map(|&x| [x + 1.0; OBS]).collect();
     let action = vec![0.5f32; ADD_BATCH * ACT];
     let terminated: Vec<u8> = (0..ADD_BATCH).map(|k| (k % 1000 == 0) as u8).collect();
-    let rows = Rows {
+    let rows = Transitions {
         obs: &obs,
         action: &action,
         reward: &i,
         next_obs: &next_obs,
         terminated: &terminated,
+        truncated: &vec![0; ADD_BATCH],
     };
     let mut rng = StdRng::seed_from_u64(0);
     for _ in 0..args.reps {

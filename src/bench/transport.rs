@@ -16,6 +16,7 @@ use anyhow::{Context, Result, bail};
 use apex_nets::burn::tensor::Device;
 use apex_nets::{Activation, Actor, ActorKind, Arch, Policy, PolicySpec, TorsoConfig};
 use apex_process::endpoint;
+use apex_proto::Transitions;
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
 use apex_run::launch::{sibling, signal};
@@ -160,15 +161,20 @@ fn produce(run: &RunId, rows: usize, batches: usize) -> Result<()> {
     let tx = link.sender(Service::Transitions)?;
     tx.wait_for_receivers(1, Duration::from_secs(30))?;
     let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
+    let obs: Vec<f32> = i.iter().flat_map(|&x| [x; OBS]).collect();
+    let next_obs: Vec<f32> = i.iter().flat_map(|&x| [x + 1.0; OBS]).collect();
+    let terminated: Vec<u8> = (0..rows).map(|k| (k % 1000 == 0) as u8).collect();
     let batch = TransitionBatch {
         actor: std::process::id(),
         seq: 0,
-        obs: i.iter().flat_map(|&x| [x; OBS]).collect(),
-        action: vec![0.5; rows * ACT],
-        reward: i.clone(),
-        next_obs: i.iter().flat_map(|&x| [x + 1.0; OBS]).collect(),
-        terminated: (0..rows).map(|k| (k % 1000 == 0) as u8).collect(),
-        truncated: vec![0; rows],
+        rows: Transitions {
+            obs: &obs,
+            action: &vec![0.5; rows * ACT],
+            reward: &i,
+            next_obs: &next_obs,
+            terminated: &terminated,
+            truncated: &vec![0; rows],
+        },
         priority: None,
     };
     let mut buf = Vec::new();

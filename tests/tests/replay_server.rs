@@ -6,25 +6,37 @@ use apex_process::endpoint;
 use apex_proto::wire::{
     Expect, Hello, PriorityUpdate, Role, SampleReply, SampleRequest, TransitionBatch,
 };
-use apex_proto::{RunId, Service};
+use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{Child, bin, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
 use std::process::Command;
 use std::time::Duration;
 
-fn batch(n: usize, obs_dim: usize, first: f32) -> TransitionBatch {
+/// `n` transitions with rewards `first, first + 1, …`, encoded for `run`.
+fn encoded(n: usize, obs_dim: usize, first: f32, run: u64) -> Vec<u8> {
+    let reward: Vec<f32> = (0..n).map(|i| first + i as f32).collect();
+    encoded_with(n, obs_dim, &reward, run)
+}
+
+fn encoded_with(n: usize, obs_dim: usize, reward: &[f32], run: u64) -> Vec<u8> {
+    let mut bytes = Vec::new();
     TransitionBatch {
         actor: 1,
         seq: 0,
-        obs: vec![0.5; n * obs_dim],
-        action: vec![0.1; n],
-        reward: (0..n).map(|i| first + i as f32).collect(),
-        next_obs: vec![0.25; n * obs_dim],
-        terminated: vec![0; n],
-        truncated: vec![0; n],
+        rows: Transitions {
+            obs: &vec![0.5; n * obs_dim],
+            action: &vec![0.1; n],
+            reward,
+            next_obs: &vec![0.25; n * obs_dim],
+            terminated: &vec![0; n],
+            truncated: &vec![0; n],
+        },
         priority: None,
     }
+    .encode(run, obs_dim, 1, &mut bytes)
+    .unwrap();
+    bytes
 }
 
 /// A replay server for Pendulum-v1 in `dir`, and its metrics address.
@@ -78,10 +90,7 @@ fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
         .encode(run.hash(), &mut buf);
         buf
     };
-    let mut good = Vec::new();
-    batch(10, 3, 0.0)
-        .encode(run.hash(), 3, 1, &mut good)
-        .unwrap();
+    let good = encoded(10, 3, 0.0, run.hash());
     let scrape = || fetch(addr, "/metrics").ok();
     let value = |page: &str, s: &str| scrape_value(page, s).unwrap_or(0.0);
     let refused = "apex_replay_rejected_total{service=\"control\",reason=\"other_spec\"}";
@@ -121,22 +130,10 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
     let tx = link.sender(Service::Transitions).unwrap();
     tx.wait_for_receivers(1, Duration::from_secs(10)).unwrap();
-    let mut good = Vec::new();
-    batch(10, 3, 0.0)
-        .encode(run.hash(), 3, 1, &mut good)
-        .unwrap();
-    let mut wide = Vec::new();
-    batch(4, 4, 100.0)
-        .encode(run.hash(), 4, 1, &mut wide)
-        .unwrap();
-    let mut nan = batch(4, 3, 200.0);
-    nan.reward[2] = f32::NAN;
-    let mut nan_bytes = Vec::new();
-    nan.encode(run.hash(), 3, 1, &mut nan_bytes).unwrap();
-    let mut foreign = Vec::new();
-    batch(4, 3, 300.0)
-        .encode(run.hash() ^ 1, 3, 1, &mut foreign)
-        .unwrap();
+    let good = encoded(10, 3, 0.0, run.hash());
+    let wide = encoded(4, 4, 100.0, run.hash());
+    let nan_bytes = encoded_with(4, 3, &[200.0, 201.0, f32::NAN, 203.0], run.hash());
+    let foreign = encoded(4, 3, 300.0, run.hash() ^ 1);
     for bytes in [
         &b"garbage, not a message"[..],
         &good[..good.len() - 3],

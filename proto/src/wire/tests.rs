@@ -7,11 +7,39 @@ const EXPECT: Expect = Expect {
     act_dim: 1,
 };
 
-pub(crate) fn batch(n: usize, with_priority: bool) -> TransitionBatch {
+/// A batch's columns, owned so that a test can spoil one.
+#[derive(Clone)]
+struct Columns {
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    next_obs: Vec<f32>,
+    terminated: Vec<u8>,
+    truncated: Vec<u8>,
+    priority: Option<Vec<f32>>,
+}
+
+impl Columns {
+    fn batch(&self) -> TransitionBatch<'_> {
+        TransitionBatch {
+            actor: 7,
+            seq: 42,
+            rows: crate::Transitions {
+                obs: &self.obs,
+                action: &self.action,
+                reward: &self.reward,
+                next_obs: &self.next_obs,
+                terminated: &self.terminated,
+                truncated: &self.truncated,
+            },
+            priority: self.priority.as_deref(),
+        }
+    }
+}
+
+fn batch(n: usize, with_priority: bool) -> Columns {
     let f = |k: usize, w: usize| (0..k * w).map(|i| i as f32 * 0.5 - 1.0).collect::<Vec<_>>();
-    TransitionBatch {
-        actor: 7,
-        seq: 42,
+    Columns {
         obs: f(n, 3),
         action: f(n, 1),
         reward: f(n, 1),
@@ -22,9 +50,9 @@ pub(crate) fn batch(n: usize, with_priority: bool) -> TransitionBatch {
     }
 }
 
-fn encoded(b: &TransitionBatch) -> Vec<u8> {
+fn encoded(b: &Columns) -> Vec<u8> {
     let mut buf = Vec::new();
-    b.encode(RUN, 3, 1, &mut buf).unwrap();
+    b.batch().encode(RUN, 3, 1, &mut buf).unwrap();
     buf
 }
 
@@ -43,7 +71,11 @@ fn noise(seed: u64) -> impl FnMut() -> u64 {
 fn every_message_round_trips() {
     for p in [false, true] {
         let b = batch(5, p);
-        assert_eq!(TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap(), b);
+        let bytes = encoded(&b);
+        assert_eq!(
+            TransitionBatch::view(&bytes, &EXPECT).unwrap().batch(),
+            b.batch()
+        );
     }
     let mut buf = Vec::new();
     let w = WeightSnapshot {
@@ -138,7 +170,7 @@ fn wrong_run_dims_and_kinds_are_named() {
     let bytes = encoded(&batch(4, false));
     let other_run = Expect { run: 1, ..EXPECT };
     assert!(matches!(
-        TransitionBatch::decode(&bytes, &other_run),
+        TransitionBatch::view(&bytes, &other_run),
         Err(WireError::WrongRun { .. })
     ));
     let wide = Expect {
@@ -146,7 +178,7 @@ fn wrong_run_dims_and_kinds_are_named() {
         ..EXPECT
     };
     assert_eq!(
-        TransitionBatch::decode(&bytes, &wide).unwrap_err(),
+        TransitionBatch::view(&bytes, &wide).unwrap_err(),
         WireError::WrongDim {
             field: "obs_dim",
             expected: 4,
@@ -163,7 +195,7 @@ fn wrong_run_dims_and_kinds_are_named() {
     // A sender cannot build a batch whose columns disagree.
     let mut bad = batch(4, false);
     bad.action.pop();
-    let err = bad.encode(RUN, 3, 1, &mut Vec::new()).unwrap_err();
+    let err = bad.batch().encode(RUN, 3, 1, &mut Vec::new()).unwrap_err();
     assert!(err.to_string().contains("action"), "{err}");
 }
 
@@ -172,7 +204,7 @@ fn nan_and_bad_flags_are_refused() {
     let mut b = batch(4, true);
     b.next_obs[5] = f32::NAN;
     assert_eq!(
-        TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap_err(),
+        TransitionBatch::view(&encoded(&b), &EXPECT).unwrap_err(),
         WireError::NotFinite {
             field: "next_obs",
             index: 5
@@ -181,7 +213,7 @@ fn nan_and_bad_flags_are_refused() {
     let mut b = batch(4, true);
     b.priority.as_mut().unwrap()[2] = -1.0;
     assert_eq!(
-        TransitionBatch::decode(&encoded(&b), &EXPECT).unwrap_err(),
+        TransitionBatch::view(&encoded(&b), &EXPECT).unwrap_err(),
         WireError::Negative {
             field: "priority",
             index: 2
@@ -191,7 +223,7 @@ fn nan_and_bad_flags_are_refused() {
     let last = bytes.len() - 1;
     bytes[last] = 2;
     assert!(matches!(
-        TransitionBatch::decode(&bytes, &EXPECT),
+        TransitionBatch::view(&bytes, &EXPECT),
         Err(WireError::BadFlag {
             field: "truncated",
             index: 3,
@@ -205,7 +237,7 @@ fn a_huge_count_is_refused_before_allocating() {
     let mut bytes = encoded(&batch(2, false));
     bytes[HEADER_LEN..HEADER_LEN + 4].copy_from_slice(&u32::MAX.to_le_bytes());
     assert_eq!(
-        TransitionBatch::decode(&bytes, &EXPECT).unwrap_err(),
+        TransitionBatch::view(&bytes, &EXPECT).unwrap_err(),
         WireError::Insane {
             field: "count",
             value: u32::MAX as u64
@@ -213,7 +245,7 @@ fn a_huge_count_is_refused_before_allocating() {
     );
     bytes[HEADER_LEN..HEADER_LEN + 4].copy_from_slice(&1000u32.to_le_bytes());
     assert!(matches!(
-        TransitionBatch::decode(&bytes, &EXPECT),
+        TransitionBatch::view(&bytes, &EXPECT),
         Err(WireError::TrailingBytes { .. })
     ));
 }
@@ -223,20 +255,20 @@ fn truncations_flips_and_noise_never_panic() {
     let good = encoded(&batch(6, true));
     for cut in 0..good.len() {
         assert!(
-            TransitionBatch::decode(&good[..cut], &EXPECT).is_err(),
+            TransitionBatch::view(&good[..cut], &EXPECT).is_err(),
             "prefix {cut}"
         );
     }
     let mut longer = good.clone();
     longer.push(0);
-    assert!(TransitionBatch::decode(&longer, &EXPECT).is_err());
+    assert!(TransitionBatch::view(&longer, &EXPECT).is_err());
     let mut rnd = noise(1);
     for _ in 0..20_000 {
         let mut m = good.clone();
         let i = rnd() as usize % m.len();
         m[i] ^= 1 << (rnd() % 8);
         // Either refused, or a valid batch of the same shape (a flipped value bit).
-        if let Ok(b) = TransitionBatch::decode(&m, &EXPECT) {
+        if let Ok(b) = TransitionBatch::view(&m, &EXPECT) {
             assert_eq!(b.len(), 6);
         }
     }
@@ -249,7 +281,7 @@ fn truncations_flips_and_noise_never_panic() {
                 m[4..6].copy_from_slice(&VERSION.to_le_bytes());
                 m[6] = 1 + (rnd() % 7) as u8;
             }
-            let _ = TransitionBatch::decode(&m, &EXPECT);
+            let _ = TransitionBatch::view(&m, &EXPECT);
             let _ = SampleReply::decode(&m, &EXPECT);
             let _ = PriorityUpdate::decode(&m, RUN);
             let _ = WeightSnapshot::decode(&m, RUN, None);
@@ -268,7 +300,6 @@ fn run_hash_is_stable() {
 
 #[test]
 fn a_view_borrows_aligned_columns_and_copies_unaligned_ones() {
-    use std::borrow::Cow;
     let b = batch(5, true);
     let bytes = encoded(&b);
     // A buffer of u32s is 4-byte aligned (like a shared-memory sample): obs starts at byte 44.
@@ -276,11 +307,11 @@ fn a_view_borrows_aligned_columns_and_copies_unaligned_ones() {
     let aligned: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
     aligned[..bytes.len()].copy_from_slice(&bytes);
     let view = TransitionBatch::view(&aligned[..bytes.len()], &EXPECT).unwrap();
-    assert!(matches!(view.obs, Cow::Borrowed(_)));
-    assert_eq!(view.clone().into_owned(), b);
+    assert!(view.borrowed());
+    assert_eq!(view.batch(), b.batch());
     // One byte off: every f32 column is misaligned and read by copying, to the same values.
     aligned[1..=bytes.len()].copy_from_slice(&bytes);
     let view = TransitionBatch::view(&aligned[1..=bytes.len()], &EXPECT).unwrap();
-    assert!(matches!(view.obs, Cow::Owned(_)));
-    assert_eq!(view.into_owned(), b);
+    assert!(!view.borrowed());
+    assert_eq!(view.batch(), b.batch());
 }

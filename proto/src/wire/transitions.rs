@@ -1,7 +1,8 @@
 use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
+use crate::Transitions;
 use std::borrow::Cow;
 
-/// A batch of transitions from one actor, columnar. Body after the header:
+/// A batch of transitions from one actor, columnar, as it is sent. Body after the header:
 ///
 /// | field | type |
 /// |---|---|
@@ -11,30 +12,19 @@ use std::borrow::Cow;
 /// | obs, action, reward, next_obs | f32 × `n·d`, `n·a`, `n`, `n·d` |
 /// | priority | f32 × `n`, only when flagged; finite, ≥ 0 |
 /// | terminated, truncated | u8 × `n` each, 0 or 1 |
-#[derive(Clone, Debug, PartialEq)]
-pub struct TransitionBatch {
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TransitionBatch<'a> {
     pub actor: u32,
+    /// The actor's batch counter: the replay sees gaps and repeats in it.
     pub seq: u64,
-    pub obs: Vec<f32>,
-    pub action: Vec<f32>,
-    pub reward: Vec<f32>,
-    pub next_obs: Vec<f32>,
-    pub terminated: Vec<u8>,
-    pub truncated: Vec<u8>,
-    pub priority: Option<Vec<f32>>,
+    pub rows: Transitions<'a>,
+    /// Initial priorities (raw |TD error|); without them the replay uses its largest.
+    pub priority: Option<&'a [f32]>,
 }
 
-impl TransitionBatch {
-    pub fn len(&self) -> usize {
-        self.reward.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.reward.is_empty()
-    }
-
-    /// Encodes into `buf` (cleared first). The column lengths must agree with `len()` and the
-    /// dims; a mismatch is an error, so a sender cannot emit what a receiver would refuse.
+impl TransitionBatch<'_> {
+    /// Encodes into `buf` (cleared first). The column lengths must agree with the row count and
+    /// the dims; a mismatch is an error, so a sender cannot emit what a receiver would refuse.
     pub fn encode(
         &self,
         run: u64,
@@ -42,16 +32,11 @@ impl TransitionBatch {
         act_dim: usize,
         buf: &mut Vec<u8>,
     ) -> Result<(), WireError> {
-        let n = self.len();
-        let checks = [
-            ("obs", n * obs_dim, self.obs.len()),
-            ("action", n * act_dim, self.action.len()),
-            ("next_obs", n * obs_dim, self.next_obs.len()),
-            ("terminated", n, self.terminated.len()),
-            ("truncated", n, self.truncated.len()),
-            ("priority", n, self.priority.as_ref().map_or(n, Vec::len)),
-        ];
-        check_columns(&checks)?;
+        let rows = &self.rows;
+        let n = rows.len();
+        let priority = ("priority", n, self.priority.map_or(n, <[f32]>::len));
+        let shape = rows.mismatch(obs_dim, act_dim).unwrap_or(priority);
+        check_columns(&[shape])?;
         let header = Header {
             kind: Kind::Transitions,
             run,
@@ -63,26 +48,22 @@ impl TransitionBatch {
         w.u16(obs_dim as u16);
         w.u16(act_dim as u16);
         w.u32(self.priority.is_some() as u32);
-        w.f32s(&self.obs);
-        w.f32s(&self.action);
-        w.f32s(&self.reward);
-        w.f32s(&self.next_obs);
-        if let Some(p) = &self.priority {
+        w.f32s(rows.obs);
+        w.f32s(rows.action);
+        w.f32s(rows.reward);
+        w.f32s(rows.next_obs);
+        if let Some(p) = self.priority {
             w.f32s(p);
         }
-        w.bytes(&self.terminated);
-        w.bytes(&self.truncated);
+        w.bytes(rows.terminated);
+        w.bytes(rows.truncated);
         Ok(())
     }
 
-    /// Decodes a batch into owned columns.
-    pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Self, WireError> {
-        Self::view(bytes, expect).map(TransitionView::into_owned)
-    }
-
     /// Validates a batch and reads it in place: columns borrow `bytes` where they are aligned
-    /// for f32 (as messages in shared memory are), and are copied only where not. Validation is
-    /// the same as [`TransitionBatch::decode`]'s.
+    /// for f32 (as messages in shared memory are), and are copied only where not. Every value
+    /// is checked (finite floats, 0/1 flags, non-negative priorities), so a [`TransitionView`]
+    /// is known good.
     pub fn view<'a>(bytes: &'a [u8], expect: &Expect) -> Result<TransitionView<'a>, WireError> {
         let (h, mut r) = open(bytes, Kind::Transitions, expect.run)?;
         let n = count(r.u32("count")?, "count")?;
@@ -137,21 +118,39 @@ impl TransitionBatch {
     }
 }
 
-/// A validated [`TransitionBatch`] read in place; see [`TransitionBatch::view`].
+/// A [`TransitionBatch`] that [`TransitionBatch::view`] validated, read in place. Only the
+/// decoder makes one, so a consumer may skip the value checks.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TransitionView<'a> {
-    pub actor: u32,
-    pub seq: u64,
-    pub obs: Cow<'a, [f32]>,
-    pub action: Cow<'a, [f32]>,
-    pub reward: Cow<'a, [f32]>,
-    pub next_obs: Cow<'a, [f32]>,
-    pub terminated: &'a [u8],
-    pub truncated: &'a [u8],
-    pub priority: Option<Cow<'a, [f32]>>,
+    actor: u32,
+    seq: u64,
+    obs: Cow<'a, [f32]>,
+    action: Cow<'a, [f32]>,
+    reward: Cow<'a, [f32]>,
+    next_obs: Cow<'a, [f32]>,
+    terminated: &'a [u8],
+    truncated: &'a [u8],
+    priority: Option<Cow<'a, [f32]>>,
 }
 
 impl TransitionView<'_> {
+    /// The batch as it was sent.
+    pub fn batch(&self) -> TransitionBatch<'_> {
+        TransitionBatch {
+            actor: self.actor,
+            seq: self.seq,
+            rows: Transitions {
+                obs: &self.obs,
+                action: &self.action,
+                reward: &self.reward,
+                next_obs: &self.next_obs,
+                terminated: self.terminated,
+                truncated: self.truncated,
+            },
+            priority: self.priority.as_deref(),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.reward.len()
     }
@@ -160,17 +159,8 @@ impl TransitionView<'_> {
         self.reward.is_empty()
     }
 
-    pub fn into_owned(self) -> TransitionBatch {
-        TransitionBatch {
-            actor: self.actor,
-            seq: self.seq,
-            obs: self.obs.into_owned(),
-            action: self.action.into_owned(),
-            reward: self.reward.into_owned(),
-            next_obs: self.next_obs.into_owned(),
-            terminated: self.terminated.to_vec(),
-            truncated: self.truncated.to_vec(),
-            priority: self.priority.map(Cow::into_owned),
-        }
+    /// Whether the f32 columns were read in place (the message was aligned) rather than copied.
+    pub fn borrowed(&self) -> bool {
+        matches!(self.obs, Cow::Borrowed(_))
     }
 }
