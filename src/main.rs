@@ -87,6 +87,16 @@ struct TrainArgs {
     /// Environments per actor process (default: the config's actors.envs_per_actor).
     #[arg(long, conflicts_with = "no_apex")]
     envs_per_actor: Option<usize>,
+    /// zenoh endpoint for actors on other hosts, e.g. tcp/0.0.0.0:7447 (repeatable; the
+    /// config's transport.listen). Remote actors join with `apex-actor --connect`.
+    #[arg(long, conflicts_with = "no_apex")]
+    listen: Vec<String>,
+    /// The run's id, for actors started before it (transport.run_id; default: new each start).
+    #[arg(long, conflicts_with = "no_apex")]
+    run_id: Option<String>,
+    /// Allow a plaintext endpoint beyond loopback (transport.insecure).
+    #[arg(long, conflicts_with = "no_apex")]
+    insecure: bool,
     /// Train in this one process (the thesis' "w/o Ape-X" mode) instead of distributed.
     #[arg(long)]
     no_apex: bool,
@@ -146,6 +156,15 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
         }
         if let Some(n) = args.envs_per_actor {
             cfg.actors.envs_per_actor = n;
+        }
+        if !args.listen.is_empty() {
+            cfg.transport.listen = args.listen.clone();
+        }
+        if args.insecure {
+            cfg.transport.insecure = true;
+        }
+        if let Some(id) = &args.run_id {
+            cfg.transport.run_id = Some(id.clone());
         }
     })?;
     Ok(cfg)

@@ -1,10 +1,13 @@
 //! The acting side of a run: N environments stepped together with one batched policy forward per
 //! step ([`Collector`]) and the exploration of each algorithm ([`Exploration`]). The
 //! single-process mode (`apex-run`) drives a `Collector` from the learner's loop; the
-//! `apex-actor` process of the distributed mode ([`process`]) drives the same one.
+//! `apex-actor` process of the distributed mode ([`process`]) drives the same one, and keeps
+//! its batches until the replay acknowledges them ([`outbox`]).
 
 mod collector;
+pub mod outbox;
 pub mod process;
 
 pub use collector::{Collector, Exploration};
+pub use outbox::SpoolFull;
 pub use process::{ActorProcess, ActorsConfig};

@@ -7,17 +7,20 @@
 //! keeps one message per actor and overwrites it, so a slow actor skips versions rather than
 //! queueing stale ones.
 
+use crate::outbox::{Outbox, SpoolFull};
 use crate::{Collector, Exploration};
 use apex_envs::{EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::TransitionBuf;
-use apex_proto::wire::{Heartbeat, Hello, Role, TransitionBatch, WeightSnapshot, WireError};
+use apex_proto::wire::{
+    HEADER_LEN, Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot, WireError,
+};
 use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// The actors' part of the run config (`[actors]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,6 +38,13 @@ pub struct ActorsConfig {
     /// (Horgan et al. 2018, with their ε = 0.4, α = 7); SAC samples its own policy instead.
     pub noise_base: f64,
     pub noise_alpha: f64,
+    /// Batches an actor holds while the replay does not take them (its window of
+    /// `transport.transition_queue` unacknowledged batches is full: a slow replay or a lost
+    /// link), before `when_spool_full` applies.
+    pub spool_batches: usize,
+    /// `pause` (default: the envs wait, nothing is lost) or `drop_oldest` (the envs keep
+    /// stepping; the oldest spooled batch is dropped and counted).
+    pub when_spool_full: SpoolFull,
 }
 
 impl Default for ActorsConfig {
@@ -46,6 +56,8 @@ impl Default for ActorsConfig {
             heartbeat_every: 100,
             noise_base: 0.4,
             noise_alpha: 7.0,
+            spool_batches: 1024,
+            when_spool_full: SpoolFull::Pause,
         }
     }
 }
@@ -57,7 +69,8 @@ impl ActorsConfig {
         let frac = if n == 1 {
             0.0
         } else {
-            actor as f64 / (n - 1) as f64
+            // Remote actors have ids past the local count: they take the ladder again.
+            (actor % n) as f64 / (n - 1) as f64
         };
         self.noise_base.powf(1.0 + self.noise_alpha * frac)
     }
@@ -83,6 +96,66 @@ pub enum ActorError {
     Wire(#[from] WireError),
     #[error("{0}")]
     Mismatch(String),
+    #[error("the run refused this actor: {0}")]
+    Refused(String),
+}
+
+/// How long a stopping actor waits for the replay to acknowledge its last batches.
+const SETTLE: Duration = Duration::from_secs(1);
+
+/// The row count of an encoded transition batch (the body's first field).
+fn rows_of(encoded: &[u8]) -> usize {
+    encoded
+        .get(HEADER_LEN..HEADER_LEN + 4)
+        .map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+}
+
+/// How long one join question waits for the replay's answer.
+const JOIN_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Connects to `connect` and asks to join until the replay answers, with backoff; returns
+/// the link and the answer, or `Ok(None)` if `stop` is raised first.
+fn join(
+    connect: &[String],
+    transport: &TransportConfig,
+    run: &RunId,
+    hello: &Hello,
+    what: &str,
+    stop: &AtomicBool,
+) -> Result<Option<(Link, Vec<u8>)>, ActorError> {
+    let mut buf = Vec::new();
+    hello.encode(run.hash(), &mut buf);
+    let mut pause = Duration::from_millis(250);
+    let mut said: Option<Instant> = None;
+    let mut link = None;
+    while !stop.load(Ordering::Relaxed) {
+        // zenoh refuses to open a client session while its router is unreachable.
+        let why = match &link {
+            None => match Link::remote(run, transport, connect) {
+                Ok(l) => {
+                    link = Some(l);
+                    continue;
+                }
+                Err(e) => e.to_string(),
+            },
+            Some(l) => match l.ask(Service::Join, &buf, JOIN_TIMEOUT) {
+                Ok(Some(reply)) => return Ok(link.map(|l| (l, reply))),
+                Ok(None) => "no answer to the join question".to_string(),
+                Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
+                Err(e) => return Err(e.into()),
+            },
+        };
+        if said.is_none_or(|t| t.elapsed() >= Duration::from_secs(10)) {
+            tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
+            said = Some(Instant::now());
+        }
+        let until = Instant::now() + pause;
+        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        pause = (pause * 2).min(Duration::from_secs(5));
+    }
+    Ok(None)
 }
 
 /// The keys of the run config an actor reads besides its sections: the algorithm (its
@@ -156,17 +229,24 @@ pub struct ActorProcess {
     id: u32,
     run: u64,
     collector: Collector,
-    transitions: Sender,
     weights: Receiver,
     control: Sender,
+    /// The replay's word that the run is over.
+    stop: Receiver,
+    /// Batches on their way to the replay, until it acknowledges them.
+    outbox: Outbox,
+    /// This actor's hello, encoded: said again with each heartbeat until the replay
+    /// acknowledges a batch (a control message to a replay that has not yet connected to this
+    /// new sender is lost; the replay counts each process's hello once).
+    hello: Vec<u8>,
+    stream: u32,
     policy: Option<Policy>,
     version: Option<u64>,
     /// Of the networks this actor's config describes: weights for others are refused.
     net_hash: u64,
     cfg: ActorsConfig,
-    /// Transitions not sent yet, and the number of the batch they will go out as.
+    /// Transitions not yet made into a batch.
     batch: TransitionBuf,
-    seq: u64,
     buf: Vec<u8>,
     obs_dim: usize,
     act_dim: usize,
@@ -176,8 +256,8 @@ pub struct ActorProcess {
 }
 
 impl ActorProcess {
-    /// Connects actor `id` to the run and waits (up to `connect_timeout`) for the replay, so
-    /// its first batch is not lost. `incarnation` counts restarts of this actor.
+    /// Connects actor `id` to the run on this host and waits (up to `connect_timeout`) for the
+    /// replay, so its first batch is not lost. `incarnation` counts restarts of this actor.
     pub fn new(
         run_dir: &RunDir,
         run: &RunId,
@@ -186,8 +266,64 @@ impl ActorProcess {
         metrics: &Metrics,
         connect_timeout: Duration,
     ) -> Result<Self, ActorError> {
-        let cfg: ActorsConfig = run_dir.section("actors")?;
         let transport: TransportConfig = run_dir.section("transport")?;
+        let link = Link::new(run, &transport, &format!("apex-actor-{id}"))?;
+        Self::open(
+            run_dir,
+            link,
+            run,
+            id,
+            incarnation,
+            metrics,
+            connect_timeout,
+        )
+    }
+
+    /// Joins the run `run` of another host through its zenoh endpoints `connect`: asks the
+    /// replay for the run's spec and config (so this host needs no copy of them), waiting with
+    /// backoff while nobody answers and saying what it waits for, then connects as actor `id`.
+    /// `Ok(None)`: `stop` was raised while waiting. A refusal (another protocol version, an
+    /// env that differs in this build) is [`ActorError::Refused`] with the replay's reason.
+    pub fn remote(
+        connect: &[String],
+        transport: &TransportConfig,
+        run: &RunId,
+        id: u32,
+        metrics: &Metrics,
+        stop: &AtomicBool,
+    ) -> Result<Option<Self>, ActorError> {
+        let ask = Hello {
+            role: Role::Actor,
+            id,
+            pid: std::process::id(),
+            spec_hash: 0,
+            net_hash: 0,
+        };
+        let what = format!(
+            "the replay of run {} at {}",
+            run.as_str(),
+            connect.join(", ")
+        );
+        let Some((link, reply)) = join(connect, transport, run, &ask, &what, stop)? else {
+            return Ok(None);
+        };
+        let info = RunInfo::decode(&reply, run.hash())?;
+        let origin = format!("run {} at {}", run.as_str(), connect.join(", "));
+        let run_dir = RunDir::from_texts(origin.as_ref(), &info.config_toml, &info.spec_json)?;
+        tracing::info!(env = %run_dir.spec.env_id, run = run.as_str(), "joined the run");
+        Self::open(&run_dir, link, run, id, 0, metrics, JOIN_TIMEOUT).map(Some)
+    }
+
+    fn open(
+        run_dir: &RunDir,
+        link: Link,
+        run: &RunId,
+        id: u32,
+        incarnation: u64,
+        metrics: &Metrics,
+        connect_timeout: Duration,
+    ) -> Result<Self, ActorError> {
+        let cfg: ActorsConfig = run_dir.section("actors")?;
         let run_cfg: ActorRun = run_dir.top_level()?;
         let spec = &run_dir.spec;
         let env_id = spec.env_id.clone();
@@ -213,22 +349,44 @@ impl ActorProcess {
             ofenet: run_cfg.use_ofenet.then_some(run_cfg.ofenet),
             actor: run_cfg.actor,
         };
-        let link = Link::new(run, &transport, &format!("apex-actor-{id}"))?;
         let transitions = link.sender(Service::Transitions)?;
         let control = link.sender(Service::Control)?;
         let weights = link.receiver(Service::Weights)?;
+        let stop = link.receiver(Service::Stop)?;
+        let acks = link.receiver(Service::Acks)?;
         transitions.wait_for_receivers(1, connect_timeout)?;
-        let mut buf = Vec::new();
-        Hello {
+        let transport: TransportConfig = run_dir.section("transport")?;
+        // A new stream at every start: the replay then counts this process's batches from 0.
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let stream = apex_proto::fnv1a(format!("{}/{nanos}", std::process::id()).as_bytes()) as u32;
+        let outbox = Outbox::new(
+            (transitions, acks),
+            (id, run.hash(), stream),
+            transport.transition_queue,
+            cfg.spool_batches,
+            metrics,
+        );
+        let hello = Hello {
             role: Role::Actor,
             id,
             pid: std::process::id(),
-            spec_hash: spec.hash(),
+            spec_hash: envs.spec().hash(),
             net_hash: net.hash(),
+        };
+        let mut buf = Vec::new();
+        hello.encode(run.hash(), &mut buf);
+        // Across hosts the replay answers: a refusal reaches this actor with its reason.
+        match link.ask(Service::Join, &buf, JOIN_TIMEOUT) {
+            Err(TransportError::NotCarried { .. }) | Ok(Some(_)) => {}
+            Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
+            Err(e) => return Err(e.into()),
+            Ok(None) => return Err(ActorError::Refused("the replay did not answer".into())),
         }
-        .encode(run.hash(), &mut buf);
         control.send(&buf)?;
-        let (obs_dim, act_dim) = (run_dir.spec.obs_dim(), run_dir.spec.act_dim());
+        let hello_bytes = buf.clone();
+        let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
         tracing::info!(
             actor = id,
             envs = cfg.envs_per_actor,
@@ -239,13 +397,15 @@ impl ActorProcess {
             id,
             run: run.hash(),
             collector: Collector::new(envs, exploration, seed ^ 0xac70),
-            transitions,
             weights,
             control,
+            stop,
+            outbox,
+            hello: hello_bytes,
+            stream,
             policy: None,
             version: None,
             batch: TransitionBuf::default(),
-            seq: 0,
             net_hash: net.hash(),
             buf,
             obs_dim,
@@ -262,19 +422,74 @@ impl ActorProcess {
     pub fn run(&mut self, stop: &AtomicBool) -> Result<(), ActorError> {
         let stopping = || stop.load(Ordering::Relaxed);
         while !stopping() {
+            if self.run_over()? {
+                break;
+            }
             self.refresh_weights();
             match self.step() {
                 Err(ActorError::Transport(_)) if stopping() => return Ok(()),
                 r => r?,
             }
+            if !self.make_room(stop)? {
+                break;
+            }
         }
-        match self.flush() {
+        match self.flush().and_then(|_| self.settle()) {
             Err(ActorError::Transport(e)) => {
                 tracing::info!(error = %e, "last batch not delivered: the replay is stopping too");
                 Ok(())
             }
             r => r,
         }
+    }
+
+    /// Gives the replay a moment to take what is still on its way (it may be stopping too).
+    fn settle(&mut self) -> Result<(), ActorError> {
+        let until = Instant::now() + SETTLE;
+        while !self.outbox.is_empty() && Instant::now() < until {
+            self.pump()?;
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if !self.outbox.is_empty() {
+            tracing::info!(
+                actor = self.id,
+                "stopped with batches the replay did not acknowledge"
+            );
+        }
+        Ok(())
+    }
+
+    fn pump(&mut self) -> Result<(), ActorError> {
+        Ok(self.outbox.pump()?)
+    }
+
+    /// Holds the envs while the spool is full (or drops its oldest batch, as configured);
+    /// returns `false` if `stop` was raised meanwhile.
+    fn make_room(&mut self, stop: &AtomicBool) -> Result<bool, ActorError> {
+        while self.outbox.full() {
+            match self.cfg.when_spool_full {
+                SpoolFull::DropOldest => self.outbox.drop_oldest(rows_of),
+                SpoolFull::Pause => {
+                    if stop.load(Ordering::Relaxed) || self.run_over()? {
+                        return Ok(false);
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                    self.pump()?;
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    /// Whether the replay said the run is over.
+    fn run_over(&mut self) -> Result<bool, ActorError> {
+        let mut over = false;
+        let run = self.run;
+        self.stop.drain(|b| over |= Stop::decode(b, run).is_ok())?;
+        if over {
+            tracing::info!(actor = self.id, "the run is over: stopping");
+        }
+        Ok(over)
     }
 
     /// Loads the newest weight snapshot, if one arrived; a bad one is counted and skipped.
@@ -292,6 +507,12 @@ impl ActorProcess {
             tracing::warn!(error = %e, "weights receive failed");
         }
         let Some(snapshot) = newest else { return };
+        // A late joiner's first snapshot can race a newer one (see apex_transport::net).
+        if let (Ok((v, _)), Some(held)) = (&snapshot, self.version)
+            && *v < held
+        {
+            return;
+        }
         let loaded = snapshot
             .map_err(|e| e.to_string())
             .and_then(|(version, bytes)| {
@@ -347,6 +568,9 @@ impl ActorProcess {
             };
             hb.encode(self.run, &mut self.buf);
             self.control.send(&self.buf)?;
+            if !self.outbox.acknowledged() {
+                self.control.send(&self.hello)?;
+            }
         }
         Ok(())
     }
@@ -356,19 +580,21 @@ impl ActorProcess {
         if self.batch.is_empty() {
             return Ok(());
         }
+        let mut encoded = Vec::new();
         TransitionBatch {
             actor: self.id,
-            seq: self.seq,
+            stream: self.stream,
+            // Numbered when it leaves the outbox.
+            seq: 0,
             rows: self.batch.rows(),
             priority: None,
         }
-        .encode(self.run, self.obs_dim, self.act_dim, &mut self.buf)?;
-        self.transitions.send(&self.buf)?;
+        .encode(self.run, self.obs_dim, self.act_dim, &mut encoded)?;
+        self.outbox.push(encoded);
         self.m.sent.inc(self.batch.len() as u64);
         self.m.batches.inc(1);
-        self.seq += 1;
         self.batch.clear();
-        Ok(())
+        self.pump()
     }
 }
 

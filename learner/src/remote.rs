@@ -13,13 +13,17 @@ use apex_proto::{RunId, Service};
 use apex_replay::ReplayBuffer;
 use apex_telemetry::{Counter, Metrics, Seconds};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, Wake};
+use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// How long the learner waits for the replay server to come up.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
 
-/// Opens the learner's services of a run: the client of the replay and the broadcast.
+/// Opens the learner's services of a run: the client of the replay, the broadcast (to this
+/// host's actors and, when the run listens for them, to other hosts'), and the publisher of
+/// the learner's [`Progress`] for whoever watches the run (the callback for
+/// [`crate::Learner::on_status`]), at most every 100 ms.
 pub fn connect(
     run: &RunId,
     transport: &TransportConfig,
@@ -28,8 +32,13 @@ pub fn connect(
     batch_size: usize,
     prefetch: usize,
     metrics: &Metrics,
-) -> Result<(ReplayClient, Broadcast), TrainError> {
-    let link = Link::new(run, transport, "apex-learner")?;
+) -> Result<(ReplayClient, Broadcast, impl FnMut(&Progress) + 'static), TrainError> {
+    let link = Rc::new(Link::for_role(
+        run,
+        transport,
+        Role::Learner,
+        "apex-learner",
+    )?);
     let requests = link.sender(Service::SampleRequest)?;
     let priorities = link.sender(Service::Priorities)?;
     requests.wait_for_receivers(1, CONNECT_TIMEOUT)?;
@@ -68,10 +77,23 @@ pub fn connect(
             "apex_learner_sample_wait_seconds_total",
             "Time spent waiting for minibatches.",
         ),
-        _link: link,
+        _link: link.clone(),
+    };
+    let progress = link.sender(Service::Progress)?;
+    let (hash, mut buf, mut last) = (run.hash(), Vec::new(), None::<Instant>);
+    let publish = move |p: &Progress| {
+        let _link = &link;
+        if last.is_some_and(|t| t.elapsed() < Duration::from_millis(100)) {
+            return;
+        }
+        last = Some(Instant::now());
+        p.encode(hash, &mut buf);
+        if let Err(e) = progress.refresh().and_then(|_| progress.send(&buf)) {
+            tracing::debug!(error = %e, "progress not sent");
+        }
     };
     tracing::info!("learner connected to the replay");
-    Ok((client, broadcast))
+    Ok((client, broadcast, publish))
 }
 
 pub struct ReplayClient {
@@ -96,7 +118,7 @@ pub struct ReplayClient {
     resumed_at: u64,
     offset: Option<u64>,
     waited: Seconds,
-    _link: Link,
+    _link: Rc<Link>,
 }
 
 impl Experience for ReplayClient {
@@ -189,29 +211,6 @@ impl ReplayClient {
         self.inserted = self.inserted.max(r.inserted);
         self.sample = r.sample;
     }
-}
-
-/// Publishes the learner's [`Progress`] for whoever watches the run (the launcher), at most
-/// every 100 ms: the callback for [`crate::Learner::on_status`].
-pub fn progress(
-    run: &RunId,
-    transport: &TransportConfig,
-) -> Result<impl FnMut(&Progress) + 'static, TrainError> {
-    let link = Link::new(run, transport, "apex-learner-progress")?;
-    let tx = link.sender(Service::Progress)?;
-    let run = run.hash();
-    let (mut buf, mut last) = (Vec::new(), None::<Instant>);
-    Ok(move |p: &Progress| {
-        let _link = &link;
-        if last.is_some_and(|t| t.elapsed() < Duration::from_millis(100)) {
-            return;
-        }
-        last = Some(Instant::now());
-        p.encode(run, &mut buf);
-        if let Err(e) = tx.refresh().and_then(|_| tx.send(&buf)) {
-            tracing::debug!(error = %e, "progress not sent");
-        }
-    })
 }
 
 /// The newest policy to every actor: the weights service keeps one snapshot and overwrites

@@ -82,13 +82,14 @@ pub fn init_logging() {
     init_logging_to(std::io::stderr);
 }
 
-/// Logs to `writer` (say, stderr around a progress bar); `RUST_LOG` filters (default `info`).
+/// Logs to `writer` (say, stderr around a progress bar); `RUST_LOG` filters (default `info`,
+/// with zenoh's session chatter at `warn`).
 pub fn init_logging_to<W>(writer: W)
 where
     W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
 {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(writer)

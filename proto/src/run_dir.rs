@@ -5,6 +5,7 @@
 //! learner and the launcher validate the whole file.
 
 use crate::RunSpec;
+use crate::wire::RunInfo;
 use serde::de::DeserializeOwned;
 use std::path::{Path, PathBuf};
 
@@ -37,23 +38,35 @@ impl RunDir {
                     source,
                 })
         };
-        let (cfg_path, text) = read("config.toml")?;
-        let config = text
-            .parse::<toml::Table>()
-            .map_err(|e| RunDirError::Invalid {
-                path: cfg_path,
-                reason: e.to_string(),
-            })?;
-        let (spec_path, text) = read("spec.json")?;
-        let spec: RunSpec = serde_json::from_str(&text).map_err(|e| RunDirError::Invalid {
-            path: spec_path,
+        let (_, config) = read("config.toml")?;
+        let (_, spec) = read("spec.json")?;
+        Self::from_texts(path, &config, &spec)
+    }
+
+    /// A run directory from its two files' texts (an actor on another host gets them from
+    /// the run's replay); `path` names where they came from in errors.
+    pub fn from_texts(path: &Path, config: &str, spec: &str) -> Result<Self, RunDirError> {
+        let invalid = |name: &str, e: &dyn std::fmt::Display| RunDirError::Invalid {
+            path: path.join(name).display().to_string(),
             reason: e.to_string(),
-        })?;
+        };
+        let config = config
+            .parse::<toml::Table>()
+            .map_err(|e| invalid("config.toml", &e))?;
+        let spec: RunSpec = serde_json::from_str(spec).map_err(|e| invalid("spec.json", &e))?;
         Ok(Self {
             path: path.to_path_buf(),
             config,
             spec,
         })
+    }
+
+    /// The run as a remote actor's join answer carries it.
+    pub fn info(&self) -> RunInfo {
+        RunInfo {
+            spec_json: serde_json::to_string(&self.spec).unwrap_or_default(),
+            config_toml: toml::to_string(&self.config).unwrap_or_default(),
+        }
     }
 
     /// The `[name]` section as `T` (its defaults where absent); unknown keys are errors.

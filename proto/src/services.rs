@@ -81,6 +81,13 @@ pub enum Service {
     Control,
     /// learner → watchers (the launcher): [`crate::wire::Progress`]
     Progress,
+    /// replay → actors: [`crate::wire::Stop`], the run is over.
+    Stop,
+    /// replay → actors: [`crate::wire::Ack`], how far each actor's stream is taken.
+    Acks,
+    /// remote actor → replay, a question with an answer: a [`crate::wire::Hello`] asks to
+    /// join, the answer is the run's [`crate::wire::RunInfo`] or a refusal naming what differs.
+    Join,
 }
 
 impl Service {
@@ -93,6 +100,9 @@ impl Service {
             Self::SampleReply => "sample-reply",
             Self::Control => "control",
             Self::Progress => "progress",
+            Self::Stop => "stop",
+            Self::Acks => "acks",
+            Self::Join => "join",
         }
     }
 }

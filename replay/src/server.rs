@@ -16,19 +16,22 @@ use crate::{
 };
 use apex_proto::FileError;
 use apex_proto::wire::{
-    Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, SampleReplyRef, SampleRequest,
-    TransitionBatch, WireError,
+    Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, RunInfo, SampleReplyRef,
+    SampleRequest, Stop, TransitionBatch, WireError,
 };
-use apex_proto::{RunId, RunSpec, Service};
+use apex_proto::{RunDir, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
-use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError, Wake};
+use apex_transport::{Link, Receiver, Sender, Served, TransportConfig, TransportError, Wake};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+/// How often a stream that did not move is acknowledged anyway.
+const ACK_EVERY: Duration = Duration::from_secs(1);
 
 /// The replay server's part of the run config (`[prioritized]`, `[rate_limiter]`,
 /// `[transport]` of `config.toml`).
@@ -79,7 +82,13 @@ struct Io {
     requests: Receiver,
     control: Receiver,
     replies: Sender,
+    /// Tells the actors the run is over (those of other hosts have no other way to know).
+    stop: Sender,
+    /// Tells each actor how far its stream is taken.
+    acks: Sender,
     wake: Wake,
+    /// Answers remote actors' join questions while the run listens for them.
+    _join: Option<Served>,
     // Keeps the node (and its services) alive as long as the ports.
     _link: Link,
 }
@@ -94,6 +103,7 @@ struct ServerMetrics {
     priority_updates: Counter,
     stale_priorities: Counter,
     actors: Counter,
+    overflowed: Counter,
     /// `rejected_total{service, reason}`, created on first use.
     rejected: HashMap<(&'static str, &'static str), Counter>,
     metrics: Metrics,
@@ -105,7 +115,8 @@ impl ServerMetrics {
         Self {
             batches: m.counter("apex_replay_batches_received_total", "Transition batches accepted.", &[]),
             transitions: m.counter("apex_replay_transitions_received_total", "Transitions accepted into the replay.", &[]),
-            evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are dropped in transport, a full queue makes actors wait.", &[]),
+            evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are lost in transport: actors wait for acknowledgements and re-send what was not taken.", &[]),
+            overflowed: m.counter("apex_replay_remote_batches_overflowed_total", "Batches from other hosts dropped on arrival because the queue was full (an actor past its window); their actors re-send them.", &[]),
             size: m.gauge("apex_replay_size", "Transitions held.", &[]),
             sampled: m.counter("apex_replay_sampled_batches_total", "Minibatches sent to the learner.", &[]),
             samples_per_insert: m.gauge("apex_replay_samples_per_insert", "Sampled transitions per inserted transition (after min_size).", &[]),
@@ -138,6 +149,12 @@ struct State {
     spec_hash: u64,
     /// Actors whose hello was refused: their transitions are dropped too.
     refused: HashSet<u32>,
+    /// The (actor, pid) of every accepted hello: a process is counted once.
+    hellos: HashSet<(u32, u32)>,
+    /// Each actor's stream of batches, as far as it is taken.
+    streams: HashMap<u32, Stream>,
+    /// Remote batches dropped on arrival so far (a full queue), as the transport counts them.
+    overflowed: u64,
     rng: StdRng,
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
@@ -161,11 +178,12 @@ impl Server {
     pub fn new(
         run: &RunId,
         cfg: &ServerConfig,
-        spec: &RunSpec,
+        run_dir: &RunDir,
         seed: u64,
         metrics: &Metrics,
         snapshot: Option<&Path>,
     ) -> Result<Self, ServerError> {
+        let spec = &run_dir.spec;
         let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
         let replay = match snapshot {
             Some(path) => PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
@@ -174,16 +192,33 @@ impl Server {
         let mut limiter = RateLimiter::new(cfg.rate_limiter.clone())?;
         // A resumed replay continues on its target ratio, not from an empty history.
         limiter.resume_at(replay.inserted());
-        let link = Link::new(run, &cfg.transport, "apex-replay")?;
+        let link = Link::for_role(run, &cfg.transport, Role::Replay, "apex-replay")?;
+        let refusals = metrics.counter(
+            "apex_replay_joins_refused_total",
+            "Actors of other hosts refused at their join question (another protocol version, env or networks).",
+            &[],
+        );
+        let answer = join_answer(run.hash(), spec.hash(), run_dir.info(), refusals);
         let io = Io {
             transitions: link.receiver(Service::Transitions)?,
             priorities: link.receiver(Service::Priorities)?,
             requests: link.receiver(Service::SampleRequest)?,
             control: link.receiver(Service::Control)?,
             replies: link.sender(Service::SampleReply)?,
+            stop: link.sender(Service::Stop)?,
+            acks: link.sender(Service::Acks)?,
             wake: link.wake(Role::Replay)?,
+            _join: link.serve(Service::Join, answer)?,
             _link: link,
         };
+        if !cfg.transport.listen.is_empty() {
+            tracing::info!(
+                listen = ?cfg.transport.listen,
+                run = run.as_str(),
+                "listening for actors on other hosts: apex-actor --connect ENDPOINT --run-id {}",
+                run.as_str()
+            );
+        }
         let state = State {
             replay,
             limiter,
@@ -194,6 +229,9 @@ impl Server {
             },
             spec_hash: spec.hash(),
             refused: HashSet::new(),
+            hellos: HashSet::new(),
+            streams: HashMap::new(),
+            overflowed: 0,
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
             pending: VecDeque::new(),
             sample: PrioritizedBatch::default(),
@@ -227,10 +265,16 @@ impl Server {
     }
 
     /// Serves until `stop` is set.
+    /// Serves until `stop` is set, then tells the actors the run is over.
     pub fn run(&mut self, stop: &AtomicBool) -> Result<(), ServerError> {
         while !stop.load(Ordering::Relaxed) {
             self.io.wake.wait(IDLE_WAIT)?;
             self.poll()?;
+        }
+        let mut buf = Vec::new();
+        Stop.encode(self.state.expect.run, &mut buf);
+        if let Err(e) = self.io.stop.send(&buf) {
+            tracing::warn!(error = %e, "could not tell the actors the run is over");
         }
         Ok(())
     }
@@ -239,6 +283,10 @@ impl Server {
     pub fn poll(&mut self) -> Result<(), ServerError> {
         let (io, st) = (&self.io, &mut self.state);
         while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
+        st.acknowledge(&io.acks);
+        let overflowed = io.transitions.overflowed();
+        st.m.overflowed.inc(overflowed - st.overflowed);
+        st.overflowed = overflowed;
         io.priorities.drain(|b| st.update_priorities(b))?;
         io.requests.drain(|b| st.request(b))?;
         io.control.drain(|b| st.control(b))?;
@@ -249,7 +297,113 @@ impl Server {
     }
 }
 
+/// The answer to a remote actor's join question (a [`Hello`]): the run's spec and config
+/// while it says nothing of its env (spec hash 0: it asks what the run is), the same once its
+/// env matches the run's, and a refusal naming what differs otherwise. Runs on zenoh's threads.
+fn join_answer(
+    run: u64,
+    spec_hash: u64,
+    info: RunInfo,
+    refusals: Counter,
+) -> impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static {
+    let mut answer = Vec::new();
+    info.encode(run, &mut answer);
+    move |asked| {
+        let checked = Hello::decode(asked, run).and_then(|h| match h.spec_hash {
+            0 => Ok(h),
+            _ => h.check(spec_hash, None).map(|()| h),
+        });
+        match checked {
+            Ok(_) => Ok(answer.clone()),
+            Err(e) => {
+                refusals.inc(1);
+                tracing::warn!(error = %e, "an actor of another host was refused");
+                Err(e.to_string())
+            }
+        }
+    }
+}
+
+/// One actor's batches, taken in order: a new stream id (the actor restarted) starts over at
+/// 0, a repeat (re-sent after a lost ack) or a batch past a gap (one before it was lost on a
+/// link) is counted and dropped; the actor re-sends from the acknowledged point.
+struct Stream {
+    id: u32,
+    next: u64,
+    /// One past the highest batch number that arrived.
+    seen: u64,
+    ack_due: bool,
+    last_ack: Instant,
+    gaps: Counter,
+    duplicates: Counter,
+}
+
+impl Stream {
+    fn new(m: &Metrics, actor: u32, id: u32) -> Self {
+        let actor = actor.to_string();
+        let labels = [("actor", actor.as_str())];
+        Self {
+            id,
+            next: 0,
+            seen: 0,
+            ack_due: false,
+            last_ack: Instant::now(),
+            gaps: m.counter(
+                "apex_replay_stream_gaps_total",
+                "Batches that arrived after a gap in their actor's sequence (dropped; the actor re-sends from the gap).",
+                &labels,
+            ),
+            duplicates: m.counter(
+                "apex_replay_stream_duplicates_total",
+                "Batches that arrived again after they were taken (dropped, never inserted twice).",
+                &labels,
+            ),
+        }
+    }
+
+    /// Whether batch `seq` of stream `id` is the next one (it is then taken).
+    fn takes(&mut self, id: u32, seq: u64) -> bool {
+        if id != self.id {
+            self.id = id;
+            self.next = 0;
+            self.seen = 0;
+        }
+        self.ack_due = true;
+        self.seen = self.seen.max(seq + 1);
+        if seq < self.next {
+            self.duplicates.inc(1);
+            return false;
+        }
+        if seq > self.next {
+            self.gaps.inc(1);
+            return false;
+        }
+        self.next += 1;
+        true
+    }
+}
+
 impl State {
+    /// Tells every actor whose stream moved how far it is taken, and every other one about
+    /// once a second (so an actor tells a throttled replay from a lost link).
+    fn acknowledge(&mut self, acks: &Sender) {
+        let due = |s: &Stream| s.ack_due || s.last_ack.elapsed() >= ACK_EVERY;
+        for (&actor, s) in self.streams.iter_mut().filter(|(_, s)| due(s)) {
+            s.ack_due = false;
+            s.last_ack = Instant::now();
+            Ack {
+                actor,
+                stream: s.id,
+                next: s.next,
+                seen: s.seen,
+            }
+            .encode(self.expect.run, &mut self.buf);
+            if let Err(e) = acks.send(&self.buf) {
+                tracing::debug!(error = %e, "ack not sent");
+            }
+        }
+    }
+
     fn reject(&mut self, service: Service, e: &WireError) {
         self.rejected += 1;
         let c = self.m.rejected(service, e.reason());
@@ -266,7 +420,16 @@ impl State {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
-        if !self.refused.is_empty() && self.refused.contains(&batch.batch().actor) {
+        let b = batch.batch();
+        let m = &self.m.metrics;
+        let stream = self
+            .streams
+            .entry(b.actor)
+            .or_insert_with(|| Stream::new(m, b.actor, b.stream));
+        if !stream.takes(b.stream, b.seq) {
+            return;
+        }
+        if !self.refused.is_empty() && self.refused.contains(&b.actor) {
             let e = WireError::OtherSpec {
                 what: "env spec",
                 expected: self.spec_hash,
@@ -325,8 +488,11 @@ impl State {
                 Ok(h) => match h.check(self.spec_hash, None) {
                     Ok(()) => {
                         self.refused.remove(&h.id);
-                        self.m.actors.inc(1);
-                        tracing::info!(actor = h.id, pid = h.pid, "actor connected");
+                        // Actors repeat their hello until they hear from the replay.
+                        if self.hellos.insert((h.id, h.pid)) {
+                            self.m.actors.inc(1);
+                            tracing::info!(actor = h.id, pid = h.pid, "actor connected");
+                        }
                     }
                     Err(e) => {
                         tracing::error!(actor = h.id, pid = h.pid, error = %e, "actor refused");

@@ -233,7 +233,13 @@ impl TrainConfig {
             ("num_envs", self.num_envs),
             ("replay_capacity", self.replay_capacity),
             ("updates_per_step", self.updates_per_step),
-            ("actors.count", self.actors.count),
+            // No local actors is a run whose actors are all on other hosts.
+            (
+                "actors.count",
+                self.actors
+                    .count
+                    .max(!self.transport.listen.is_empty() as usize),
+            ),
             ("actors.envs_per_actor", self.actors.envs_per_actor),
             ("actors.flush_rows", self.actors.flush_rows),
         ];
@@ -258,6 +264,9 @@ impl TrainConfig {
                 ),
             ));
         }
+        self.transport
+            .check_endpoints()
+            .map_err(|e| invalid("transport.listen", e))?;
         if self.transport.max_actors < self.actors.count {
             return Err(invalid(
                 "transport.max_actors",

@@ -197,13 +197,20 @@ fn supervise(
         Some(_) => &["--resume".to_string()][..],
         None => &[],
     };
-    // The directory name plus our pid: unique on this host, readable in iceoryx2's tools.
+    // The configured id, else the directory name plus our pid: unique on this host, readable
+    // in iceoryx2's tools.
     let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
-    let run_id =
-        RunId::new(&format!("{base}-{}", std::process::id())).map_err(|e| RunError::Process {
-            what: e.to_string(),
-            log: String::new(),
-        })?;
+    let id = match &cfg.transport.run_id {
+        Some(id) => id.clone(),
+        None => format!("{base}-{}", std::process::id()),
+    };
+    let run_id = RunId::new(&id).map_err(|e| RunError::Process {
+        what: e.to_string(),
+        log: String::new(),
+    })?;
+    // Remote actors need the run id: it is in the log and in this file.
+    let id_file = run_dir.join("run-id");
+    std::fs::write(&id_file, format!("{}\n", run_id.as_str())).map_err(io(&id_file))?;
     let stop = process::stop_flag().map_err(io(Path::new("signal handlers")))?;
     let mut l = Launcher {
         run_dir: run_dir.clone(),
@@ -245,6 +252,19 @@ fn supervise(
         envs_per_actor = cfg.actors.envs_per_actor,
         "distributed run started (logs in <run-dir>/logs)"
     );
+    if !cfg.transport.listen.is_empty() {
+        if cfg.transport.insecure {
+            tracing::warn!(
+                listen = ?cfg.transport.listen,
+                "plaintext endpoint beyond loopback (transport.insecure): anyone on that network can join this run"
+            );
+        }
+        tracing::info!(
+            "actors on other hosts: apex-actor --connect {} --run-id {}",
+            cfg.transport.listen.join(" --connect "),
+            l.run_id.as_str()
+        );
+    }
 
     let mut restarts = vec![0u64; cfg.actors.count];
     // The learner's progress messages, for the display.

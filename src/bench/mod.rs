@@ -56,11 +56,16 @@ pub struct BenchArgs {
     /// The env to step (envs).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
+    /// Ingest: the actors are remote, over zenoh (plain TCP on loopback), not shared memory.
+    #[arg(long)]
+    remote: bool,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,
     #[arg(long, hide = true)]
     run_id: Option<String>,
+    #[arg(long, hide = true)]
+    connect: Option<String>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {

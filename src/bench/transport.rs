@@ -3,7 +3,9 @@
 //! - `ingest`: K actor processes send batches of `--rows` transitions (the peers' layout:
 //!   obs 17, act 6) to a real `apex-replay` process, which decodes, validates and inserts them
 //!   into its 1M prioritized replay; the rate is what the replay took per second, from the
-//!   first transition in to the last (its metrics are read at those two ends only). Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
+//!   first transition in to the last (its metrics are read at those two ends only). Each
+//!   producer sends as an actor does, through an [`Outbox`] (its window of unacknowledged
+//!   batches). `--remote`: over zenoh (TCP on loopback) instead of shared memory. Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
 //! - `broadcast`: a policy's weights of about `--bytes` to K subscriber processes; the time from
 //!   send until the last of them holds a decoded policy it can act with (each looks for new
 //!   weights every 100 µs, as an actor does between steps). Peer: `qblob 20000000 20` (one
@@ -13,6 +15,7 @@
 
 use super::BenchArgs;
 use anyhow::{Context, Result, bail};
+use apex_actor::outbox::Outbox;
 use apex_nets::burn::tensor::Device;
 use apex_nets::{Activation, Actor, ActorKind, Arch, Policy, PolicySpec, TorsoConfig};
 use apex_process::endpoint;
@@ -20,7 +23,7 @@ use apex_proto::Transitions;
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
 use apex_run::launch::{sibling, signal};
-use apex_telemetry::{fetch, scrape_value};
+use apex_telemetry::{Metrics, fetch, scrape_value};
 use apex_transport::{Link, TransportConfig};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
@@ -55,7 +58,12 @@ impl Drop for Kids {
 
 pub fn ingest(args: &BenchArgs) -> Result<()> {
     if let (Some("producer"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        return produce(&RunId::new(id)?, args.rows, args.batches);
+        return produce(
+            &RunId::new(id)?,
+            args.rows,
+            args.batches,
+            args.connect.as_deref(),
+        );
     }
     let dir = tempfile::tempdir()?;
     let spec = RunSpec {
@@ -66,9 +74,19 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
     };
     std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
     // Nothing samples: this is the actors → replay path alone.
+    let zenoh = match args.remote {
+        true => Some(format!("tcp/127.0.0.1:{}", free_port()?)),
+        false => None,
+    };
+    let listen = match &zenoh {
+        Some(e) => format!("[transport]\nlisten = [\"{e}\"]\n"),
+        None => String::new(),
+    };
     std::fs::write(
         dir.path().join("config.toml"),
-        "[prioritized]\ncapacity = 1000000\n[rate_limiter]\nmin_size = 1000000000000\n",
+        format!(
+            "[prioritized]\ncapacity = 1000000\n[rate_limiter]\nmin_size = 1000000000000\n{listen}"
+        ),
     )?;
     let replay_bin = sibling("apex-replay")?;
     for rep in 0..args.reps {
@@ -116,6 +134,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                         "--batches",
                         &args.batches.to_string(),
                     ])
+                    .args(zenoh.iter().flat_map(|e| ["--connect", e.as_str()]))
                     .spawn()?,
             );
         }
@@ -146,7 +165,8 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         let secs = t0.elapsed().as_secs_f64();
         let rate = (total - first) / secs;
         println!(
-            "RESULT apex ingest {} {:.3} actors={} Mtransitions/s",
+            "RESULT apex ingest{} {} {:.3} actors={} Mtransitions/s",
+            if args.remote { "-zenoh-tcp" } else { "" },
             args.rows,
             rate / 1e6,
             args.actors
@@ -156,16 +176,28 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
-fn produce(run: &RunId, rows: usize, batches: usize) -> Result<()> {
-    let link = Link::new(run, &TransportConfig::default(), "bench-producer")?;
+fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+fn produce(run: &RunId, rows: usize, batches: usize, connect: Option<&str>) -> Result<()> {
+    let cfg = TransportConfig::default();
+    let link = match connect {
+        Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
+        None => Link::new(run, &cfg, "bench-producer")?,
+    };
     let tx = link.sender(Service::Transitions)?;
     tx.wait_for_receivers(1, Duration::from_secs(30))?;
     let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
     let obs: Vec<f32> = i.iter().flat_map(|&x| [x; OBS]).collect();
     let next_obs: Vec<f32> = i.iter().flat_map(|&x| [x + 1.0; OBS]).collect();
     let terminated: Vec<u8> = (0..rows).map(|k| (k % 1000 == 0) as u8).collect();
+    let actor = std::process::id();
     let batch = TransitionBatch {
-        actor: std::process::id(),
+        actor,
+        stream: actor,
         seq: 0,
         rows: Transitions {
             obs: &obs,
@@ -179,8 +211,25 @@ fn produce(run: &RunId, rows: usize, batches: usize) -> Result<()> {
     };
     let mut buf = Vec::new();
     batch.encode(run.hash(), OBS, ACT, &mut buf)?;
+    let acks = link.receiver(Service::Acks)?;
+    let mut outbox = Outbox::new(
+        (tx, acks),
+        (actor, run.hash(), actor),
+        cfg.transition_queue,
+        1,
+        &Metrics::new(),
+    );
     for _ in 0..batches {
-        tx.send(&buf)?;
+        while outbox.full() {
+            outbox.pump()?;
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        outbox.push(buf.clone());
+        outbox.pump()?;
+    }
+    while !outbox.is_empty() {
+        outbox.pump()?;
+        std::thread::sleep(Duration::from_micros(200));
     }
     Ok(())
 }

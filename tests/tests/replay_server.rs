@@ -4,7 +4,7 @@
 
 use apex_process::endpoint;
 use apex_proto::wire::{
-    Expect, Hello, PriorityUpdate, Role, SampleReply, SampleRequest, TransitionBatch,
+    Ack, Expect, Header, Hello, PriorityUpdate, Role, SampleReply, SampleRequest, TransitionBatch,
 };
 use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
@@ -23,6 +23,7 @@ fn encoded_with(n: usize, obs_dim: usize, reward: &[f32], run: u64) -> Vec<u8> {
     let mut bytes = Vec::new();
     TransitionBatch {
         actor: 1,
+        stream: 1,
         seq: 0,
         rows: Transitions {
             obs: &vec![0.5; n * obs_dim],
@@ -104,12 +105,14 @@ fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
     wait_for("its batch to be dropped", Duration::from_secs(20), || {
         (value(&scrape()?, dropped) >= 1.0).then_some(())
     });
-    // Restarted with the run's spec: accepted.
+    // Restarted with the run's spec: accepted. Its stream goes on at batch 1.
     control.send(&hello(spec.hash())).unwrap();
     wait_for("the actor to be accepted", Duration::from_secs(20), || {
         (value(&scrape()?, "apex_replay_actor_hellos_total") >= 1.0).then_some(())
     });
-    tx.send(&good).unwrap();
+    let mut next = good.clone();
+    Header::restamp(&mut next, 1);
+    tx.send(&next).unwrap();
     let page = wait_for("its batch to be taken", Duration::from_secs(20), || {
         let p = scrape()?;
         (value(&p, "apex_replay_transitions_received_total") >= 10.0).then_some(p)
@@ -252,4 +255,55 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
         .expect("replay stops on SIGTERM");
     let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap_or_default();
     assert!(status.success(), "{status:?}; replay log:\n{log}");
+}
+
+#[test]
+fn a_stream_is_taken_in_order_once_and_acknowledged() {
+    let dir = tempfile::tempdir().unwrap();
+    let id = test_run_id("stream");
+    let (mut server, addr) = start_replay(dir.path(), &id);
+    let run = RunId::new(&id).unwrap();
+    let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
+    let tx = link.sender(Service::Transitions).unwrap();
+    let acks = link.receiver(Service::Acks).unwrap();
+    tx.wait_for_receivers(1, Duration::from_secs(10)).unwrap();
+    let numbered = |seq: u64| {
+        let mut b = encoded(5, 3, seq as f32 * 10.0, run.hash());
+        Header::restamp(&mut b, seq);
+        b
+    };
+    // 0, 1, then 1 again (a re-send after a lost ack), then 3 (2 was lost), then 2 and 3.
+    for seq in [0, 1, 1, 3, 2, 3] {
+        tx.send(&numbered(seq)).unwrap();
+    }
+    let scrape = || fetch(addr, "/metrics").ok();
+    let value = |page: &str, s: &str| scrape_value(page, s).unwrap_or(0.0);
+    let page = wait_for("four batches taken", Duration::from_secs(20), || {
+        let p = scrape()?;
+        (value(&p, "apex_replay_transitions_received_total") >= 20.0).then_some(p)
+    });
+    assert_eq!(
+        value(&page, "apex_replay_batches_received_total"),
+        4.0,
+        "{page}"
+    );
+    assert_eq!(
+        value(&page, "apex_replay_stream_duplicates_total{actor=\"1\"}"),
+        1.0,
+        "{page}"
+    );
+    assert_eq!(
+        value(&page, "apex_replay_stream_gaps_total{actor=\"1\"}"),
+        1.0,
+        "{page}"
+    );
+    // The replay says how far it got, and keeps saying it while nothing moves.
+    let newest = wait_for("an ack of all four", Duration::from_secs(10), || {
+        let mut last = None;
+        acks.drain(|b| last = Ack::decode(b, run.hash()).ok())
+            .ok()?;
+        last.filter(|a| a.next == 4)
+    });
+    assert_eq!((newest.actor, newest.stream, newest.seen), (1, 1, 4));
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
 }

@@ -1,4 +1,5 @@
 use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 
 /// Limits of the shared-memory services of a run. Every process of the run must use the same
 /// values: iceoryx2 refuses to open a service with limits other than those it was created with.
@@ -14,6 +15,20 @@ pub struct TransportConfig {
     pub sample_queue: usize,
     /// Priority updates the replay's queue holds before the learner waits for it.
     pub priority_queue: usize,
+    /// zenoh endpoints (`tcp/HOST:PORT`) the replay listens on for actors on other hosts;
+    /// empty (the default): the run stays on this host.
+    pub listen: Vec<String>,
+    /// The run's id on every carrier, what remote actors pass as `--run-id` (1–64 of
+    /// `[A-Za-z0-9_-]`); default: the run directory's name and the launcher's pid, new at
+    /// every start. Set it for actors that are started before the run, or kept across resumes.
+    pub run_id: Option<String>,
+    /// A zenoh config file (JSON5) for this process's zenoh session, for what apex leaves at
+    /// zenoh's defaults (buffer sizes, lease); apex's own settings (mode, endpoints, scouting
+    /// off) are applied on top. See `deploy/zenoh/learner.json5`.
+    pub zenoh_config: Option<PathBuf>,
+    /// Allow plaintext `tcp/` endpoints on addresses other than loopback (logged as a warning
+    /// on every start): anyone on that network could join the run or read its weights.
+    pub insecure: bool,
 }
 
 impl Default for TransportConfig {
@@ -23,6 +38,78 @@ impl Default for TransportConfig {
             transition_queue: 64,
             sample_queue: 8,
             priority_queue: 64,
+            listen: Vec::new(),
+            run_id: None,
+            zenoh_config: None,
+            insecure: false,
         }
+    }
+}
+
+impl TransportConfig {
+    /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext beyond loopback
+    /// without `insecure`, and any protocol but `tcp/` (TLS is not wired up yet).
+    pub fn check_endpoints(&self) -> Result<(), String> {
+        if let Some(id) = &self.run_id {
+            apex_proto::RunId::new(id).map_err(|e| e.to_string())?;
+        }
+        for e in &self.listen {
+            let Some(addr) = e.strip_prefix("tcp/") else {
+                return Err(format!(
+                    "endpoint {e:?}: only tcp/HOST:PORT endpoints are supported in this build (TLS is not wired up yet)"
+                ));
+            };
+            let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+            let loopback =
+                matches!(host, "127.0.0.1" | "localhost" | "[::1]") || host.starts_with("127.");
+            if !loopback && !self.insecure {
+                return Err(format!(
+                    "endpoint {e:?} is plaintext beyond loopback: anyone on that network could join the run; set transport.insecure = true (--insecure) to allow it"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The endpoints a process of the replay's own host connects to: the listened ones, with
+    /// an any-address host (`0.0.0.0`, `[::]`) replaced by loopback.
+    pub fn local_endpoints(&self) -> Vec<String> {
+        self.listen
+            .iter()
+            .map(|e| {
+                e.replacen("/0.0.0.0:", "/127.0.0.1:", 1)
+                    .replacen("/[::]:", "/[::1]:", 1)
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plaintext_beyond_loopback_needs_insecure_and_tls_is_not_wired_yet() {
+        let cfg = |listen: &str, insecure| TransportConfig {
+            listen: vec![listen.into()],
+            insecure,
+            ..Default::default()
+        };
+        assert!(cfg("tcp/127.0.0.1:7447", false).check_endpoints().is_ok());
+        let err = cfg("tcp/0.0.0.0:7447", false)
+            .check_endpoints()
+            .unwrap_err();
+        assert!(err.contains("insecure"), "{err}");
+        assert!(cfg("tcp/0.0.0.0:7447", true).check_endpoints().is_ok());
+        assert!(cfg("tls/0.0.0.0:7447", true).check_endpoints().is_err());
+        assert_eq!(
+            cfg("tcp/0.0.0.0:7447", true).local_endpoints(),
+            vec!["tcp/127.0.0.1:7447".to_string()]
+        );
+        let bad_id = TransportConfig {
+            run_id: Some("a b".into()),
+            ..Default::default()
+        };
+        assert!(bad_id.check_endpoints().is_err());
     }
 }

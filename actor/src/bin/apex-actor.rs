@@ -1,28 +1,50 @@
-//! `apex-actor --run-dir DIR --actor-id I`: one actor process of a run. Reads `[actors]`,
-//! `[transport]`, `[metrics]`, `env_id`, `algo`, `seed` and the
-//! policy's networks (`use_ofenet`, `[ofenet]`, `[actor]`) from `DIR/config.toml`; acts until
-//! SIGINT/SIGTERM.
+//! One actor process of a run; acts until SIGINT/SIGTERM or until the run ends.
+//!
+//! - On the run's host (`apex train` starts these): `apex-actor --run-dir DIR --actor-id I`.
+//!   Reads `[actors]`, `[transport]`, `[metrics]`, `algo`, `seed` and the policy's networks
+//!   (`use_ofenet`, `[ofenet]`, `[actor]`) from `DIR/config.toml`, the env from `DIR/spec.json`.
+//! - On another host: `apex-actor --connect tcp/LEARNER:7447 --run-id ID`. Needs no copy of
+//!   the run: it asks the run's replay for both files, waits (with backoff, saying so) while
+//!   the run is not up yet, and exits non-zero with the reason if the run refuses it.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use apex_actor::ActorProcess;
 use apex_process::{self as process, RunArgs};
-use apex_proto::RunDir;
+use apex_proto::{RunDir, RunId};
 use apex_telemetry::Metrics;
+use apex_transport::TransportConfig;
 use clap::Parser;
+use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(version, about = "An actor process of an apex run")]
 struct Args {
-    #[command(flatten)]
-    run: RunArgs,
-    /// This actor's index, 0-based.
+    /// The run's directory (an actor on the run's host). With --connect: a local directory
+    /// for this actor's files (its metrics endpoint), created if missing.
     #[arg(long)]
-    actor_id: u32,
+    run_dir: Option<PathBuf>,
+    /// Run id: the run's own (printed by `apex train` and written to its run directory).
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Port of /metrics on 127.0.0.1 (default: from [metrics] of the config; 0 = a free one).
+    #[arg(long)]
+    metrics_port: Option<u16>,
+    /// zenoh endpoint(s) of a run on another host, e.g. tcp/192.168.1.10:7447 (repeatable):
+    /// act for that run instead of one in --run-dir.
+    #[arg(long, requires = "run_id")]
+    connect: Vec<String>,
+    /// With --connect: a zenoh config file (JSON5) for what apex leaves at zenoh's defaults.
+    #[arg(long, requires = "connect")]
+    zenoh_config: Option<PathBuf>,
+    /// This actor's id. On the run's host: its index, 0-based (required). With --connect:
+    /// distinct per remote actor of the run (default: from this host's name and the pid).
+    #[arg(long)]
+    actor_id: Option<u32>,
     /// Restarts of this actor so far (the launcher counts them; it changes the seed).
     #[arg(long, default_value_t = 0)]
     incarnation: u64,
-    /// Seconds to wait for the replay server.
+    /// Seconds to wait for the replay server (on the run's host).
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
 }
@@ -30,21 +52,61 @@ struct Args {
 fn main() -> Result<()> {
     process::init_logging();
     let args = Args::parse();
-    let run = RunDir::open(&args.run.run_dir)?;
-    let run_id = args.run.run_id()?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
-    let role = format!("actor-{}", args.actor_id);
-    args.run.serve(&metrics, &run.section("metrics")?, &role)?;
+    if !args.connect.is_empty() {
+        return remote(args, &metrics, &stop);
+    }
+    let (Some(dir), Some(id)) = (&args.run_dir, args.actor_id) else {
+        bail!(
+            "give --run-dir and --actor-id (an actor on the run's host) or --connect and --run-id"
+        );
+    };
+    let run_args = RunArgs {
+        run_dir: dir.clone(),
+        run_id: args.run_id.clone(),
+        metrics_port: args.metrics_port,
+    };
+    let run = RunDir::open(dir)?;
+    let run_id = run_args.run_id()?;
+    run_args.serve(&metrics, &run.section("metrics")?, &format!("actor-{id}"))?;
     let mut actor = ActorProcess::new(
         &run,
         &run_id,
-        args.actor_id,
+        id,
         args.incarnation,
         &metrics,
         Duration::from_secs(args.connect_timeout),
     )
     .context("starting the actor")?;
     actor.run(&stop)?;
+    Ok(())
+}
+
+fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+    let run_id = RunId::new(args.run_id.as_deref().unwrap_or_default())?;
+    let id = args.actor_id.unwrap_or_else(|| {
+        let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+        // The high bit keeps default ids clear of the run's own actors (0, 1, …).
+        (apex_proto::fnv1a(format!("{}/{}", host.trim(), std::process::id()).as_bytes()) as u32)
+            | 1 << 31
+    });
+    let dir = args.run_dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("apex-actor-{}-{id}", run_id.as_str()))
+    });
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    process::serve_metrics(metrics, &dir, "actor", args.metrics_port.unwrap_or(0))?;
+    let transport = TransportConfig {
+        zenoh_config: args.zenoh_config.clone(),
+        ..TransportConfig::default()
+    };
+    let joined = ActorProcess::remote(&args.connect, &transport, &run_id, id, metrics, stop)
+        .context("joining the run")?;
+    let Some(mut actor) = joined else {
+        tracing::info!("stopped before the run answered");
+        return Ok(());
+    };
+    actor.run(stop)?;
+    tracing::info!(actor = id, "done");
     Ok(())
 }

@@ -41,7 +41,7 @@ fn main() -> Result<()> {
         (Agent::new(&cfg, d, a, device), TrainState::default())
     };
     args.serve(&metrics, &dir.section("metrics")?, "learner")?;
-    let (mut replay, mut broadcast) = apex_learner::remote::connect(
+    let (mut replay, mut broadcast, progress) = apex_learner::remote::connect(
         &run_id,
         &dir.section("transport")?,
         d,
@@ -52,7 +52,6 @@ fn main() -> Result<()> {
     )
     .context("connecting to the replay server")?;
     replay.resume_at(state.env_steps);
-    let progress = apex_learner::remote::progress(&run_id, &dir.section("transport")?)?;
     let mut learner = Learner::new(cfg, &args.run_dir, agent, state, &metrics)?.on_status(progress);
     let summary = learner.run(&mut replay, &mut broadcast, &stop)?;
     tracing::info!(

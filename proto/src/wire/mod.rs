@@ -20,6 +20,7 @@
 
 mod codec;
 mod control;
+mod join;
 mod priorities;
 mod progress;
 mod sample;
@@ -27,18 +28,20 @@ mod transitions;
 mod weights;
 
 pub use control::{Heartbeat, Hello, Role};
+pub use join::{RunInfo, Stop};
 pub use priorities::PriorityUpdate;
 pub use progress::Progress;
 pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
-pub use transitions::{TransitionBatch, TransitionView};
+pub use transitions::{Ack, TransitionBatch, TransitionView};
 pub use weights::{WeightSnapshot, WeightView};
 
 use codec::{Reader, Writer};
 
 pub const MAGIC: [u8; 4] = *b"APXW";
 /// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step;
-/// [`Progress`] is new.
-pub const VERSION: u16 = 2;
+/// [`Progress`] is new. 3: [`RunInfo`], [`Stop`] and [`Ack`] are new (actors on other hosts),
+/// a [`TransitionBatch`] names its stream.
+pub const VERSION: u16 = 3;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.
@@ -57,6 +60,9 @@ pub enum Kind {
     Hello = 6,
     Heartbeat = 7,
     Progress = 8,
+    RunInfo = 9,
+    Stop = 10,
+    Ack = 11,
 }
 
 impl Kind {
@@ -70,6 +76,9 @@ impl Kind {
             6 => Self::Hello,
             7 => Self::Heartbeat,
             8 => Self::Progress,
+            9 => Self::RunInfo,
+            10 => Self::Stop,
+            11 => Self::Ack,
             _ => return None,
         })
     }
@@ -127,6 +136,8 @@ pub enum WireError {
     },
     #[error("message is {got} bytes, its header and counts say {expected}")]
     TrailingBytes { expected: usize, got: usize },
+    #[error("{field} is not UTF-8 text")]
+    NotText { field: &'static str },
 }
 
 impl WireError {
@@ -147,6 +158,7 @@ impl WireError {
             Self::BadFlag { .. } => "bad_flag",
             Self::Mismatch { .. } => "mismatch",
             Self::TrailingBytes { .. } => "length",
+            Self::NotText { .. } => "not_text",
         }
     }
 }
@@ -166,6 +178,14 @@ pub struct Header {
 }
 
 impl Header {
+    /// Writes `seq` into an encoded message's header (offset 24), for a sender that numbers a
+    /// message only when it sends it.
+    pub fn restamp(bytes: &mut [u8], seq: u64) {
+        if let Some(field) = bytes.get_mut(24..32) {
+            field.copy_from_slice(&seq.to_le_bytes());
+        }
+    }
+
     fn write(&self, w: &mut Writer) {
         w.bytes(&MAGIC);
         w.u16(VERSION);

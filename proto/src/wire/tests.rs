@@ -23,6 +23,7 @@ impl Columns {
     fn batch(&self) -> TransitionBatch<'_> {
         TransitionBatch {
             actor: 7,
+            stream: 5,
             seq: 42,
             rows: crate::Transitions {
                 obs: &self.obs,
@@ -163,6 +164,29 @@ fn every_message_round_trips() {
         p.encode(RUN, &mut buf);
         assert_eq!(Progress::decode(&buf, RUN).unwrap(), p);
     }
+    let info = RunInfo {
+        spec_json: "{\"env_id\": \"Pendulum-v1\"}".into(),
+        config_toml: "seed = 3\n".into(),
+    };
+    info.encode(RUN, &mut buf);
+    assert_eq!(RunInfo::decode(&buf, RUN).unwrap(), info);
+    // Not text: refused with the field's name.
+    let at = HEADER_LEN + 4;
+    buf[at] = 0xff;
+    assert_eq!(
+        RunInfo::decode(&buf, RUN).unwrap_err(),
+        WireError::NotText { field: "spec_json" }
+    );
+    Stop.encode(RUN, &mut buf);
+    assert_eq!(Stop::decode(&buf, RUN).unwrap(), Stop);
+    let ack = Ack {
+        actor: 3,
+        stream: 9,
+        next: 17,
+        seen: 19,
+    };
+    ack.encode(RUN, &mut buf);
+    assert_eq!(Ack::decode(&buf, RUN).unwrap(), ack);
 }
 
 #[test]
@@ -279,7 +303,7 @@ fn truncations_flips_and_noise_never_panic() {
                 // Past the magic and version, to reach the body checks.
                 m[..4].copy_from_slice(&MAGIC);
                 m[4..6].copy_from_slice(&VERSION.to_le_bytes());
-                m[6] = 1 + (rnd() % 7) as u8;
+                m[6] = 1 + (rnd() % 11) as u8;
             }
             let _ = TransitionBatch::view(&m, &EXPECT);
             let _ = SampleReply::decode(&m, &EXPECT);
@@ -288,6 +312,9 @@ fn truncations_flips_and_noise_never_panic() {
             let _ = SampleRequest::decode(&m, RUN);
             let _ = Hello::decode(&m, RUN);
             let _ = Heartbeat::decode(&m, RUN);
+            let _ = RunInfo::decode(&m, RUN);
+            let _ = Stop::decode(&m, RUN);
+            let _ = Ack::decode(&m, RUN);
         }
     }
 }
@@ -302,7 +329,7 @@ fn run_hash_is_stable() {
 fn a_view_borrows_aligned_columns_and_copies_unaligned_ones() {
     let b = batch(5, true);
     let bytes = encoded(&b);
-    // A buffer of u32s is 4-byte aligned (like a shared-memory sample): obs starts at byte 44.
+    // A buffer of u32s is 4-byte aligned (like a shared-memory sample): obs starts at byte 48.
     let mut words = vec![0u32; bytes.len() / 4 + 2];
     let aligned: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
     aligned[..bytes.len()].copy_from_slice(&bytes);

@@ -9,13 +9,20 @@ use std::borrow::Cow;
 /// | count `n` | u32, 1..=[`MAX_ROWS`](super::MAX_ROWS) |
 /// | obs_dim `d`, act_dim `a` | u16, u16 (must match the run) |
 /// | flags | u32: bit 0 = priorities present |
+/// | stream | u32: the sender's stream (new at every process start) |
 /// | obs, action, reward, next_obs | f32 × `n·d`, `n·a`, `n`, `n·d` |
 /// | priority | f32 × `n`, only when flagged; finite, ≥ 0 |
 /// | terminated, truncated | u8 × `n` each, 0 or 1 |
+///
+/// The header's `seq` numbers the batches of one stream from 0. The replay takes them in order
+/// only, acknowledges how far it got ([`Ack`]), and drops a repeat or a batch past a gap;
+/// the sender re-sends what was not acknowledged, so a batch lost on a link is sent again and
+/// none is inserted twice.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TransitionBatch<'a> {
     pub actor: u32,
-    /// The actor's batch counter: the replay sees gaps and repeats in it.
+    pub stream: u32,
+    /// The batch's number in its stream.
     pub seq: u64,
     pub rows: Transitions<'a>,
     /// Initial priorities (raw |TD error|); without them the replay uses its largest.
@@ -48,6 +55,7 @@ impl TransitionBatch<'_> {
         w.u16(obs_dim as u16);
         w.u16(act_dim as u16);
         w.u32(self.priority.is_some() as u32);
+        w.u32(self.stream);
         w.f32s(rows.obs);
         w.f32s(rows.action);
         w.f32s(rows.reward);
@@ -76,8 +84,9 @@ impl TransitionBatch<'_> {
                 value: flags as u64,
             });
         }
+        let stream = r.u32("stream")?;
         // The exact length is known now: refuse before reading (and allocating) anything.
-        let need = super::HEADER_LEN + 12 + n * (4 * (2 * d + a + 1 + flags as usize) + 2);
+        let need = super::HEADER_LEN + 16 + n * (4 * (2 * d + a + 1 + flags as usize) + 2);
         if bytes.len() != need {
             return Err(WireError::TrailingBytes {
                 expected: need,
@@ -106,6 +115,7 @@ impl TransitionBatch<'_> {
         r.finish()?;
         Ok(TransitionView {
             actor: h.sender,
+            stream,
             seq: h.seq,
             obs,
             action,
@@ -123,6 +133,7 @@ impl TransitionBatch<'_> {
 #[derive(Clone, Debug, PartialEq)]
 pub struct TransitionView<'a> {
     actor: u32,
+    stream: u32,
     seq: u64,
     obs: Cow<'a, [f32]>,
     action: Cow<'a, [f32]>,
@@ -138,6 +149,7 @@ impl TransitionView<'_> {
     pub fn batch(&self) -> TransitionBatch<'_> {
         TransitionBatch {
             actor: self.actor,
+            stream: self.stream,
             seq: self.seq,
             rows: Transitions {
                 obs: &self.obs,
@@ -162,5 +174,49 @@ impl TransitionView<'_> {
     /// Whether the f32 columns were read in place (the message was aligned) rather than copied.
     pub fn borrowed(&self) -> bool {
         matches!(self.obs, Cow::Borrowed(_))
+    }
+}
+
+/// Replay → one actor's stream: every batch before `next` is taken (inserted, or refused for
+/// good), so the sender may forget them; `seen` is one past the highest batch number that
+/// arrived, so `seen > next` says a batch was lost on the way (re-send from `next`). Sent when
+/// the stream moves and about once a second without: silence means the link is down. Body:
+/// stream u32, reserved u32, next u64, seen u64; the header's sender is the actor addressed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ack {
+    pub actor: u32,
+    pub stream: u32,
+    pub next: u64,
+    pub seen: u64,
+}
+
+impl Ack {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::Ack,
+            run,
+            sender: self.actor,
+            seq: 0,
+        };
+        let mut w = start(buf, &header);
+        w.u32(self.stream);
+        w.u32(0);
+        w.u64(self.next);
+        w.u64(self.seen);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (h, mut r) = open(bytes, Kind::Ack, run)?;
+        let stream = r.u32("stream")?;
+        r.u32("reserved")?;
+        let next = r.u64("next")?;
+        let seen = r.u64("seen")?;
+        r.finish()?;
+        Ok(Self {
+            actor: h.sender,
+            stream,
+            next,
+            seen,
+        })
     }
 }

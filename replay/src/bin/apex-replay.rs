@@ -49,7 +49,7 @@ fn main() -> Result<()> {
         }
         (false, _) => None,
     };
-    let mut server = Server::new(&run_id, &cfg, &run.spec, seed, &metrics, from)
+    let mut server = Server::new(&run_id, &cfg, &run, seed, &metrics, from)
         .context("starting the replay server")?;
     args.serve(&metrics, &run.section("metrics")?, "replay")?;
     tracing::info!(

@@ -1,4 +1,4 @@
-use crate::{TransportConfig, TransportError, ipc};
+use crate::{TransportConfig, TransportError, ipc_err};
 use apex_proto::wire::Role;
 use apex_proto::{RunId, Service};
 use iceoryx2::port::listener::Listener;
@@ -57,6 +57,13 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
         Service::Control => q(c.max_actors + 4, 2, 64, 0, true, Some(Role::Replay)),
         // Newest only, like weights: a watcher reads where the run stands, not its history.
         Service::Progress => q(2, 4, 1, 1, true, None),
+        // One message at the run's end; none kept for later (a resumed run reuses the names).
+        Service::Stop => q(2, c.max_actors + 2, 1, 0, true, None),
+        // Cumulative: a lost ack is covered by the next one.
+        Service::Acks => q(2, c.max_actors + 2, 16, 0, true, None),
+        // Questions with answers cross hosts only (zenoh queries); same-host processes read
+        // the run directory instead.
+        Service::Join => q(0, 0, 0, 0, true, None),
     }
 }
 
@@ -74,13 +81,13 @@ impl Link {
         // iceoryx2 logs to the console on its own; only its errors, unless IOX2_LOG_LEVEL says
         // otherwise (its warning that no config file exists is expected here: we pass limits).
         set_log_level_from_env_or(LogLevel::Error);
-        let node_name = NodeName::new(name).map_err(|e| ipc("node name")(&e))?;
+        let node_name = NodeName::new(name).map_err(|e| ipc_err("node name")(&e))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             // Signals are the binaries' business (clean shutdown with a final checkpoint).
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
-            .map_err(|e| ipc("create node")(&e))?;
+            .map_err(|e| ipc_err("create node")(&e))?;
         let cleaned = node.try_cleanup_dead_nodes();
         tracing::debug!(?cleaned, "cleaned up dead iceoryx2 nodes");
         Ok(Self {
@@ -91,11 +98,17 @@ impl Link {
     }
 
     fn service_name(name: &str) -> Result<ServiceName, TransportError> {
-        ServiceName::new(name).map_err(|e| ipc(format!("service name {name}"))(&e))
+        ServiceName::new(name).map_err(|e| ipc_err(format!("service name {name}"))(&e))
     }
 
     fn pubsub(&self, service: Service) -> Result<(BytesFactory, Qos), TransportError> {
         let q = qos(service, &self.cfg);
+        if q.publishers == 0 {
+            return Err(TransportError::NotCarried {
+                service: service.name(),
+                carrier: "iceoryx2",
+            });
+        }
         let name = Self::service_name(&self.run.service(service))?;
         let factory = self
             .node
@@ -109,7 +122,7 @@ impl Link {
             .history_size(q.history)
             .enable_safe_overflow(q.overwrite)
             .open_or_create()
-            .map_err(|e| ipc(format!("open {}", service.name()))(&e))?;
+            .map_err(|e| ipc_err(format!("open {}", service.name()))(&e))?;
         Ok((factory, q))
     }
 
@@ -122,7 +135,7 @@ impl Link {
             .max_listeners(4)
             .max_nodes(self.cfg.max_actors + 8)
             .open_or_create()
-            .map_err(|e| ipc(format!("open wake-{}", role.name()))(&e))
+            .map_err(|e| ipc_err(format!("open wake-{}", role.name()))(&e))
     }
 
     /// A sender of `service`'s messages.
@@ -139,14 +152,9 @@ impl Link {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(strategy)
             .create()
-            .map_err(|e| ipc(format!("publisher on {}", service.name()))(&e))?;
+            .map_err(|e| ipc_err(format!("publisher on {}", service.name()))(&e))?;
         let notifier = match q.wakes {
-            Some(role) => Some(
-                self.event(role)?
-                    .notifier_builder()
-                    .create()
-                    .map_err(|e| ipc("notifier")(&e))?,
-            ),
+            Some(role) => Some(self.notifier(role)?),
             None => None,
         };
         Ok(Sender {
@@ -166,11 +174,19 @@ impl Link {
             .buffer_size(q.buffer)
             .history_request(q.history)
             .create()
-            .map_err(|e| ipc(format!("subscriber on {}", service.name()))(&e))?;
+            .map_err(|e| ipc_err(format!("subscriber on {}", service.name()))(&e))?;
         Ok(Receiver {
             service,
             subscriber,
         })
+    }
+
+    /// A notifier of `role`'s wake event, for a thread that has no sender of its own.
+    pub fn notifier(&self, role: Role) -> Result<Notifier<Ipc>, TransportError> {
+        self.event(role)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_err("notifier")(&e))
     }
 
     /// The event that senders to `role` notify.
@@ -179,7 +195,7 @@ impl Link {
             .event(role)?
             .listener_builder()
             .create()
-            .map_err(|e| ipc("listener")(&e))?;
+            .map_err(|e| ipc_err("listener")(&e))?;
         Ok(Wake { listener })
     }
 }
@@ -218,7 +234,7 @@ impl Sender {
     pub fn refresh(&self) -> Result<(), TransportError> {
         self.publisher
             .update_connections()
-            .map_err(|e| ipc("update connections")(&e))
+            .map_err(|e| ipc_err("update connections")(&e))
     }
 
     /// Sends one message (copied once, into shared memory) and wakes its receiver; returns
@@ -231,7 +247,7 @@ impl Sender {
         let start = Instant::now();
         loop {
             let sample = self.publisher.loan_slice_uninit(bytes.len()).map_err(|e| {
-                ipc(format!(
+                ipc_err(format!(
                     "loan {} bytes on {}",
                     bytes.len(),
                     self.service.name()
@@ -240,9 +256,9 @@ impl Sender {
             let delivered = sample
                 .write_from_slice(bytes)
                 .send()
-                .map_err(|e| ipc(format!("send on {}", self.service.name()))(&e))?;
+                .map_err(|e| ipc_err(format!("send on {}", self.service.name()))(&e))?;
             if let Some(n) = &self.notifier {
-                n.notify().map_err(|e| ipc("notify")(&e))?;
+                n.notify().map_err(|e| ipc_err("notify")(&e))?;
             }
             if delivered > 0 || self.overwrite {
                 return Ok(delivered);
@@ -273,7 +289,7 @@ impl Receiver {
         while let Some(sample) = self
             .subscriber
             .receive()
-            .map_err(|e| ipc(format!("receive on {}", self.service.name()))(&e))?
+            .map_err(|e| ipc_err(format!("receive on {}", self.service.name()))(&e))?
         {
             f(sample.payload());
             n += 1;
@@ -286,7 +302,7 @@ impl Receiver {
         match self
             .subscriber
             .receive()
-            .map_err(|e| ipc(format!("receive on {}", self.service.name()))(&e))?
+            .map_err(|e| ipc_err(format!("receive on {}", self.service.name()))(&e))?
         {
             Some(sample) => {
                 f(sample.payload());
@@ -309,7 +325,7 @@ impl Wake {
             Ok(_) => Ok(()),
             // A signal (Ctrl-C) cut the sleep short: the caller's stop flag decides what next.
             Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(ipc("wait")(&e)),
+            Err(e) => Err(ipc_err("wait")(&e)),
         }
     }
 }

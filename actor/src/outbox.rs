@@ -1,0 +1,207 @@
+//! An actor's batches on their way to the replay, kept until the replay acknowledges them
+//! ([`Ack`]): at most `window` unacknowledged at once, the rest in a bounded spool.
+//!
+//! The window is the back-pressure: a replay that stops taking batches (its rate limiter, a
+//! stopped process) stops acknowledging, the window fills, the spool fills, and then the
+//! actor pauses its envs ([`SpoolFull::Pause`], the default: nothing collected is lost) or
+//! drops its oldest spooled batch, counted ([`SpoolFull::DropOldest`]: the envs keep
+//! stepping, as a robot that must not stop might). A batch is numbered when it leaves the
+//! spool, so a dropped one leaves no gap in the stream.
+//!
+//! Re-sending covers a lost link: the replay takes a stream's batches in order only, and
+//! acknowledges about once a second even when nothing moved. An ack whose `seen` is past its
+//! `next` says a batch was lost: everything from `next` is sent again. No ack for
+//! [`SILENCE`] says the link is down: the window is sent again (and again, every
+//! [`SILENCE`], until acks return). A live replay that is only slow keeps acknowledging the
+//! same `next` and gets no repeats.
+
+use apex_proto::wire::{Ack, Header};
+use apex_telemetry::{Counter, Gauge, Metrics};
+use apex_transport::{Receiver, Sender, TransportError};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+/// What an actor does when its spool is full.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpoolFull {
+    /// Stop stepping the envs until the replay takes more: nothing is lost.
+    #[default]
+    Pause,
+    /// Keep stepping; drop the oldest spooled batch (counted).
+    DropOldest,
+}
+
+/// No acknowledgement for this long: the link is taken to be down.
+pub const SILENCE: Duration = Duration::from_secs(3);
+/// Re-sends after a reported gap are at least this far apart (the re-sent batches need a
+/// round trip to show up in an ack).
+const GAP_RESEND_EVERY: Duration = Duration::from_millis(500);
+
+pub struct Outbox {
+    tx: Sender,
+    acks: Receiver,
+    actor: u32,
+    run: u64,
+    stream: u32,
+    next_seq: u64,
+    /// Sent and not yet acknowledged, oldest first, with their numbers.
+    inflight: VecDeque<(u64, Vec<u8>)>,
+    /// Encoded, not numbered, not sent: the window is full.
+    spool: VecDeque<Vec<u8>>,
+    window: usize,
+    spool_limit: usize,
+    last_ack: Instant,
+    last_resend: Instant,
+    /// Whether the replay has acknowledged anything of this stream yet.
+    heard: bool,
+    m: OutboxMetrics,
+}
+
+struct OutboxMetrics {
+    spool: Gauge,
+    inflight: Gauge,
+    resent: Counter,
+    dropped: Counter,
+}
+
+impl Outbox {
+    /// The outbox of `actor`'s stream `stream` in run `run` (its hash), sending on `tx` and
+    /// reading the replay's acknowledgements from `acks`.
+    pub fn new(
+        (tx, acks): (Sender, Receiver),
+        (actor, run, stream): (u32, u64, u32),
+        window: usize,
+        spool_limit: usize,
+        m: &Metrics,
+    ) -> Self {
+        Self {
+            tx,
+            acks,
+            actor,
+            run,
+            stream,
+            next_seq: 0,
+            inflight: VecDeque::new(),
+            spool: VecDeque::new(),
+            window: window.max(1),
+            spool_limit: spool_limit.max(1),
+            last_ack: Instant::now(),
+            last_resend: Instant::now(),
+            heard: false,
+            m: OutboxMetrics {
+                spool: m.gauge(
+                    "apex_actor_spool_batches",
+                    "Batches waiting to be sent (the replay's window is full or the link is down).",
+                    &[],
+                ),
+                inflight: m.gauge(
+                    "apex_actor_inflight_batches",
+                    "Batches sent and not yet acknowledged by the replay.",
+                    &[],
+                ),
+                resent: m.counter(
+                    "apex_actor_batches_resent_total",
+                    "Batches sent again (a gap the replay reported, or a silent link).",
+                    &[],
+                ),
+                dropped: m.counter(
+                    "apex_actor_transitions_dropped_total",
+                    "Transitions dropped by the actor, by reason.",
+                    &[("reason", "spool_full")],
+                ),
+            },
+        }
+    }
+
+    /// Queues an encoded batch (its header's number is set when it is sent).
+    pub fn push(&mut self, encoded: Vec<u8>) {
+        self.spool.push_back(encoded);
+    }
+
+    /// Whether the spool holds its limit.
+    pub fn full(&self) -> bool {
+        self.spool.len() >= self.spool_limit
+    }
+
+    /// Drops the oldest spooled batch; returns how many rows it held (`rows` reads them).
+    pub fn drop_oldest(&mut self, rows: impl Fn(&[u8]) -> usize) {
+        if let Some(b) = self.spool.pop_front() {
+            self.m.dropped.inc(rows(&b) as u64);
+        }
+    }
+
+    /// Takes an acknowledgement of this stream.
+    fn acked(&mut self, ack: &Ack) -> Result<(), TransportError> {
+        if ack.actor != self.actor || ack.stream != self.stream {
+            return Ok(());
+        }
+        self.last_ack = Instant::now();
+        while self
+            .inflight
+            .front()
+            .is_some_and(|(seq, _)| *seq < ack.next)
+        {
+            self.inflight.pop_front();
+        }
+        if ack.seen > ack.next && self.last_resend.elapsed() >= GAP_RESEND_EVERY {
+            self.resend()?;
+        }
+        Ok(())
+    }
+
+    /// Takes the replay's acknowledgements, sends what the window allows, and the window
+    /// again after a silence.
+    pub fn pump(&mut self) -> Result<(), TransportError> {
+        let (run, mut acks) = (self.run, Vec::new());
+        self.acks.drain(|b| {
+            if let Ok(a) = Ack::decode(b, run) {
+                acks.push(a);
+            }
+        })?;
+        for a in &acks {
+            self.acked(a)?;
+        }
+        if !self.inflight.is_empty()
+            && self.last_ack.elapsed() >= SILENCE
+            && self.last_resend.elapsed() >= SILENCE
+        {
+            tracing::debug!(
+                batches = self.inflight.len(),
+                "no acknowledgement for a while: sending the window again"
+            );
+            self.resend()?;
+        }
+        while self.inflight.len() < self.window
+            && let Some(mut b) = self.spool.pop_front()
+        {
+            Header::restamp(&mut b, self.next_seq);
+            self.tx.send(&b)?;
+            self.inflight.push_back((self.next_seq, b));
+            self.next_seq += 1;
+        }
+        self.m.spool.set(self.spool.len() as f64);
+        self.m.inflight.set(self.inflight.len() as f64);
+        Ok(())
+    }
+
+    fn resend(&mut self) -> Result<(), TransportError> {
+        self.last_resend = Instant::now();
+        for (_, b) in &self.inflight {
+            self.tx.send(b)?;
+        }
+        self.m.resent.inc(self.inflight.len() as u64);
+        Ok(())
+    }
+
+    /// Whether the replay has acknowledged this stream at all (it knows this actor).
+    pub fn acknowledged(&self) -> bool {
+        self.heard
+    }
+
+    /// Whether everything sent was acknowledged and nothing waits.
+    pub fn is_empty(&self) -> bool {
+        self.inflight.is_empty() && self.spool.is_empty()
+    }
+}

@@ -1,0 +1,72 @@
+use super::{Header, Kind, WireError, open, start};
+
+/// The largest text a [`RunInfo`] field may hold (1 MiB): a config is a few KiB.
+const MAX_TEXT: usize = 1 << 20;
+
+/// The replay's answer to a remote actor's join query: the run as its run directory holds it,
+/// so an actor on another host needs no copy of it. Body: u32 length + UTF-8 of `spec.json`,
+/// u32 length + UTF-8 of `config.toml`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunInfo {
+    pub spec_json: String,
+    pub config_toml: String,
+}
+
+impl RunInfo {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::RunInfo,
+            run,
+            sender: 0,
+            seq: 0,
+        };
+        let mut w = start(buf, &header);
+        for text in [&self.spec_json, &self.config_toml] {
+            w.u32(text.len() as u32);
+            w.bytes(text.as_bytes());
+        }
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (_, mut r) = open(bytes, Kind::RunInfo, run)?;
+        let mut text = |field: &'static str| -> Result<String, WireError> {
+            let n = r.u32(field)? as usize;
+            if n > MAX_TEXT {
+                return Err(WireError::Insane {
+                    field,
+                    value: n as u64,
+                });
+            }
+            String::from_utf8(r.take(n, field)?.to_vec()).map_err(|_| WireError::NotText { field })
+        };
+        let spec_json = text("spec_json")?;
+        let config_toml = text("config_toml")?;
+        r.finish()?;
+        Ok(Self {
+            spec_json,
+            config_toml,
+        })
+    }
+}
+
+/// Replay → actors: the run is over; an actor sends what it holds and exits. Header only.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stop;
+
+impl Stop {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::Stop,
+            run,
+            sender: 0,
+            seq: 0,
+        };
+        start(buf, &header);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (_, r) = open(bytes, Kind::Stop, run)?;
+        r.finish()?;
+        Ok(Self)
+    }
+}

@@ -1,0 +1,213 @@
+//! Actors on another host, over zenoh, as a user runs them: `apex train --actors 0 --listen …`
+//! on the learner's side and `apex-actor --connect … --run-id …` with no copy of the run. Here
+//! over loopback (the network-namespace tests of the issue come with the TLS endpoints).
+
+use apex_proto::wire::{Header, Hello, Role, RunInfo, VERSION};
+use apex_proto::{RunId, Service};
+use apex_telemetry::{fetch, scrape_value};
+use apex_tests::{Child, apex, apex_bin, bin, free_port, read_json, test_run_id, text, wait_for};
+use apex_transport::{Link, TransportConfig, TransportError};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const TARGET: f64 = -250.0;
+
+/// `apex-actor --connect ENDPOINT --run-id ID` with its log in `dir/actor-ID.log`.
+fn remote_actor(dir: &Path, endpoint: &str, run_id: &str, id: u32) -> Child {
+    let log = std::fs::File::create(dir.join(format!("actor-{id}.log"))).unwrap();
+    Child::spawn(
+        Command::new(bin("apex-actor"))
+            .args(["--connect", endpoint, "--run-id", run_id])
+            .args(["--actor-id", &id.to_string()])
+            .arg("--run-dir")
+            .arg(dir.join(format!("actor-{id}")))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(log),
+    )
+}
+
+fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    wait_for("the process to exit", limit, || {
+        child.0.try_wait().ok().flatten()
+    })
+}
+
+#[test]
+fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let id = test_run_id("remote");
+    // One actor is up before the run: it waits, saying what for, and joins when it comes.
+    let mut early = remote_actor(dir.path(), &endpoint, &id, 100);
+    std::thread::sleep(Duration::from_secs(3));
+    let start = Instant::now();
+    let launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
+            .args(["--run-id", &id, "--run-dir"])
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    );
+    let mut late = remote_actor(dir.path(), &endpoint, &id, 101);
+    let out = {
+        let mut l = launcher;
+        let status = wait_exit(&mut l, Duration::from_secs(600));
+        let stderr = std::io::read_to_string(l.0.stderr.take().unwrap()).unwrap_or_default();
+        assert!(status.success(), "apex train: {stderr}");
+        stderr
+    };
+    let wall = start.elapsed();
+    for (actor, id) in [(&mut early, 100), (&mut late, 101)] {
+        let status = wait_exit(actor, Duration::from_secs(30));
+        let log = std::fs::read_to_string(dir.path().join(format!("actor-{id}.log"))).unwrap();
+        assert!(status.success(), "actor {id}: {log}");
+        assert!(log.contains("the run is over"), "actor {id}: {log}");
+        assert!(log.contains("joined the run"), "actor {id}: {log}");
+    }
+    let early_log = std::fs::read_to_string(dir.path().join("actor-100.log")).unwrap();
+    assert!(
+        early_log.contains("waiting for the replay of run"),
+        "{early_log}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("run-id")).unwrap().trim(),
+        id
+    );
+
+    let summary = read_json(&run, "summary.json");
+    let best = summary["best_eval_return"]
+        .as_f64()
+        .expect("an evaluation ran");
+    assert!(best >= TARGET, "best eval return {best} < {TARGET}: {out}");
+    let stats = read_json(&run, "replay-stats.json");
+    assert_eq!(stats["rejected"], 0, "{stats}");
+    assert_eq!(stats["actor_hellos"], 2, "{stats}");
+    assert!(
+        stats["transitions_received"].as_u64().unwrap() >= summary["env_steps"].as_u64().unwrap(),
+        "{stats}"
+    );
+    eprintln!(
+        "all-remote Pendulum run: best {best:.1} in {:.1} s",
+        wall.as_secs_f64()
+    );
+}
+
+/// A replay server for Pendulum-v1 alone, listening on `endpoint`, and its metrics address.
+fn listening_replay(dir: &Path, id: &str, endpoint: &str) -> (Child, std::net::SocketAddr) {
+    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
+    std::fs::write(dir.join("spec.json"), serde_json::to_string(&spec).unwrap()).unwrap();
+    let config = format!(
+        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n[transport]\nlisten = [\"{endpoint}\"]\n"
+    );
+    std::fs::write(dir.join("config.toml"), config).unwrap();
+    let server = Child::spawn(
+        Command::new(bin("apex-replay"))
+            .arg("--run-dir")
+            .arg(dir)
+            .args(["--run-id", id])
+            .env("RUST_LOG", "warn")
+            .stderr(std::fs::File::create(dir.join("replay.log")).unwrap()),
+    );
+    let addr = wait_for("the replay's metrics", Duration::from_secs(20), || {
+        apex_process::endpoint(dir, "replay")
+    });
+    (server, addr)
+}
+
+#[test]
+fn the_run_refuses_an_actor_of_another_version_or_env_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let id = test_run_id("refuse");
+    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint);
+    let run = RunId::new(&id).unwrap();
+    let link = Link::remote(
+        &run,
+        &TransportConfig::default(),
+        std::slice::from_ref(&endpoint),
+    )
+    .unwrap();
+    let hello = |spec_hash: u64| {
+        let mut buf = Vec::new();
+        Hello {
+            role: Role::Actor,
+            id: 7,
+            pid: 1,
+            spec_hash,
+            net_hash: 0,
+        }
+        .encode(run.hash(), &mut buf);
+        buf
+    };
+    let ask = |bytes: &[u8]| {
+        wait_for(
+            "the replay to answer",
+            Duration::from_secs(30),
+            || match link.ask(Service::Join, bytes, Duration::from_secs(2)) {
+                Ok(None) => None,
+                other => Some(other),
+            },
+        )
+    };
+    // Asking what the run is: its spec and config, no files needed on this side.
+    let info = RunInfo::decode(&ask(&hello(0)).unwrap().unwrap(), run.hash()).unwrap();
+    assert!(info.spec_json.contains("Pendulum-v1"), "{}", info.spec_json);
+    assert!(info.config_toml.contains(&endpoint), "{}", info.config_toml);
+    // Started for another env: refused, naming it.
+    match ask(&hello(12345)) {
+        Err(TransportError::Refused(why)) => assert!(why.contains("env spec"), "{why}"),
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    // Built from another protocol version: refused, naming both versions.
+    let mut old = hello(0);
+    old[4..6].copy_from_slice(&(VERSION - 1).to_le_bytes());
+    assert!(Header::peek(&old).is_err());
+    match ask(&old) {
+        Err(TransportError::Refused(why)) => {
+            assert!(why.contains(&format!("version {}", VERSION - 1)), "{why}");
+            assert!(why.contains(&VERSION.to_string()), "{why}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    let page = fetch(addr, "/metrics").unwrap();
+    assert_eq!(
+        scrape_value(&page, "apex_replay_joins_refused_total"),
+        Some(2.0),
+        "{page}"
+    );
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
+}
+
+#[test]
+fn plaintext_beyond_loopback_needs_insecure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = [
+        "train",
+        "--actors",
+        "0",
+        "--listen",
+        "tcp/0.0.0.0:7447",
+        "--steps",
+        "1",
+    ];
+    let out = apex(
+        &args
+            .iter()
+            .copied()
+            .chain(["--run-dir", run.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+        Duration::from_secs(60),
+    );
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("transport.listen") && err.contains("--insecure"),
+        "{err}"
+    );
+}

@@ -1,0 +1,416 @@
+//! zenoh: the carrier between hosts. The replay's process is a zenoh *router* listening on the
+//! run's endpoints; the learner and remote actors are *clients* of it. Nothing is found by
+//! scouting (multicast and gossip are off): on a lab or robot network a process connects only
+//! where it is told. Shared memory is not compiled in (it lost stream tails with small pools).
+//!
+//! Key expressions are the services' names (`apex/<run>/<service>`), so two runs on one zenoh
+//! network never exchange a message. Received messages go into a bounded in-process queue that
+//! the role drains like an iceoryx2 subscriber. zenoh's receive task never waits on it: a
+//! blocked receive task misses the link's keep-alives and zenoh closes the link after its
+//! lease (and a sender blocked for 5 s closes it too). Back-pressure is the actors' window
+//! instead ([`apex_proto::wire::Ack`]): an actor has at most `transition_queue` batches
+//! unacknowledged, so the queue holds every actor's window, and a batch past it is dropped,
+//! counted ([`NetReceiver::overflowed`]) and sent again by its actor. Newest-only services
+//! (weights) keep their last message in the sender, which answers a late joiner's query for
+//! it: a restarted or reconnected actor gets the current weights at once, never a queue of
+//! old ones.
+
+use crate::{TransportConfig, TransportError};
+use apex_proto::{RunId, Service};
+use std::collections::VecDeque;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+use zenoh::bytes::ZBytes;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::{Session, Wait};
+
+fn net(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> TransportError {
+    let what = what.into();
+    move |e| TransportError::Net {
+        what,
+        detail: e.to_string(),
+    }
+}
+
+/// Which side of the run's zenoh endpoint this process is.
+#[derive(Clone, Debug)]
+pub enum Side {
+    /// Listens on these endpoints and routes between its clients (the replay).
+    Listen(Vec<String>),
+    /// Connects to these endpoints (the learner, a remote actor).
+    Connect(Vec<String>),
+}
+
+/// The services that cross hosts; every other one stays on the host (iceoryx2).
+pub(crate) fn carried(service: Service) -> bool {
+    matches!(
+        service,
+        Service::Transitions
+            | Service::Control
+            | Service::Weights
+            | Service::Stop
+            | Service::Acks
+            | Service::Join
+    )
+}
+
+/// A zenoh session's config for `side`: the user's file (`transport.zenoh_config`: buffer
+/// sizes, lease, later TLS) if any, then what apex needs set on top of it, everything else
+/// off. `deploy/zenoh/learner.json5` shows every key apex sets and why.
+pub(crate) fn config(side: &Side, file: Option<&Path>) -> Result<zenoh::Config, TransportError> {
+    let mut c = match file {
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| TransportError::Net {
+            what: format!("zenoh config {}", path.display()),
+            detail: e.to_string(),
+        })?,
+        None => zenoh::Config::default(),
+    };
+    let json = |v: &[String]| serde_json::to_string(v).unwrap_or_default();
+    let (mode, key, endpoints) = match side {
+        Side::Listen(e) => ("router", "listen/endpoints", e),
+        Side::Connect(e) => ("client", "connect/endpoints", e),
+    };
+    let settings = [
+        ("mode", format!("{mode:?}")),
+        (key, json(endpoints)),
+        ("scouting/multicast/enabled", "false".into()),
+        ("scouting/gossip/enabled", "false".into()),
+        // A client whose router is not up yet keeps trying instead of failing to open: the
+        // actor reports what it waits for while its join query goes unanswered.
+        ("connect/exit_on_failure", "false".into()),
+        ("connect/timeout_ms", "0".into()),
+        ("transport/shared_memory/enabled", "false".into()),
+        ("adminspace/enabled", "false".into()),
+    ];
+    for (k, v) in settings {
+        c.insert_json5(k, &v).map_err(|e| TransportError::Net {
+            what: format!("zenoh config {k} = {v}"),
+            detail: e.to_string(),
+        })?;
+    }
+    Ok(c)
+}
+
+/// One process's zenoh session with the run.
+pub(crate) struct Net {
+    session: Session,
+    run: RunId,
+    cfg: TransportConfig,
+}
+
+impl Net {
+    pub(crate) fn open(
+        run: &RunId,
+        cfg: &TransportConfig,
+        side: &Side,
+    ) -> Result<Self, TransportError> {
+        let session = zenoh::open(config(side, cfg.zenoh_config.as_deref())?)
+            .wait()
+            .map_err(net(format!("open a zenoh session ({side:?})")))?;
+        Ok(Self {
+            session,
+            run: run.clone(),
+            cfg: cfg.clone(),
+        })
+    }
+
+    fn key(&self, service: Service) -> String {
+        self.run.service(service)
+    }
+
+    pub(crate) fn sender(&self, service: Service) -> Result<NetSender, TransportError> {
+        let key = self.key(service);
+        let newest_only = service == Service::Weights;
+        let publisher = self
+            .session
+            .declare_publisher(key.clone())
+            // Data that must not be lost waits for the link; newest-only data is dropped on a
+            // congested link (the next snapshot, or the late-joiner query, replaces it).
+            .congestion_control(if newest_only || service == Service::Control {
+                CongestionControl::Drop
+            } else {
+                CongestionControl::Block
+            })
+            .priority(if service == Service::Transitions {
+                Priority::Data
+            } else {
+                Priority::InteractiveHigh
+            })
+            .wait()
+            .map_err(net(format!("publisher on {key}")))?;
+        let newest = Arc::new(Mutex::new(None::<ZBytes>));
+        let queryable = match newest_only {
+            true => {
+                let held = newest.clone();
+                Some(
+                    self.session
+                        .declare_queryable(key.clone())
+                        .callback(move |query| {
+                            let last = held.lock().ok().and_then(|g| g.clone());
+                            if let Some(bytes) = last {
+                                let _ = query.reply(query.key_expr().clone(), bytes).wait();
+                            }
+                        })
+                        .wait()
+                        .map_err(net(format!("queryable on {key}")))?,
+                )
+            }
+            false => None,
+        };
+        Ok(NetSender {
+            key,
+            publisher,
+            newest: newest_only.then_some(newest),
+            _queryable: queryable,
+        })
+    }
+
+    pub(crate) fn receiver(
+        &self,
+        service: Service,
+        wake: Option<Arc<Signal>>,
+    ) -> Result<NetReceiver, TransportError> {
+        let key = self.key(service);
+        let (cap, overwrite) = match service {
+            Service::Transitions => (
+                self.cfg.transition_queue.max(1) * self.cfg.max_actors,
+                false,
+            ),
+            Service::Weights | Service::Stop => (1, true),
+            _ => (64, true),
+        };
+        let inbox = Arc::new(Inbox {
+            queue: Mutex::new(VecDeque::new()),
+            cap,
+            overwrite,
+            overflowed: AtomicU64::new(0),
+            wake,
+        });
+        let into = inbox.clone();
+        let subscriber = self
+            .session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| into.push(sample.payload().clone()))
+            .wait()
+            .map_err(net(format!("subscriber on {key}")))?;
+        if service == Service::Weights {
+            // A late joiner asks the sender for what it holds. The reply can race a newer
+            // publication into the one-deep queue; receivers skip a version older than theirs.
+            let into = inbox.clone();
+            self.session
+                .get(key.clone())
+                .callback(move |reply| {
+                    if let Ok(sample) = reply.result() {
+                        into.push(sample.payload().clone());
+                    }
+                })
+                .timeout(Duration::from_secs(10))
+                .wait()
+                .map_err(net(format!("query {key}")))?;
+        }
+        Ok(NetReceiver {
+            inbox,
+            _subscriber: subscriber,
+        })
+    }
+
+    /// Answers queries on `service` with `handler`: `Ok(bytes)` is the reply, `Err(text)` a
+    /// refusal the asker reads as [`TransportError::Refused`].
+    pub(crate) fn serve(
+        &self,
+        service: Service,
+        handler: impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static,
+    ) -> Result<Served, TransportError> {
+        let key = self.key(service);
+        let queryable = self
+            .session
+            .declare_queryable(key.clone())
+            .callback(move |query| {
+                let asked = query.payload().map(|p| p.to_bytes().into_owned());
+                let _ = match handler(asked.as_deref().unwrap_or(&[])) {
+                    Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+                    Err(text) => query.reply_err(text).wait(),
+                };
+            })
+            .wait()
+            .map_err(net(format!("queryable on {key}")))?;
+        Ok(Served {
+            _queryable: queryable,
+        })
+    }
+
+    /// Asks `service`'s server; `None` when nobody answered within `timeout`.
+    pub(crate) fn ask(
+        &self,
+        service: Service,
+        bytes: &[u8],
+        timeout: Duration,
+    ) -> Result<Option<Vec<u8>>, TransportError> {
+        let key = self.key(service);
+        let replies = self
+            .session
+            .get(key.clone())
+            .payload(bytes.to_vec())
+            .timeout(timeout)
+            .wait()
+            .map_err(net(format!("query {key}")))?;
+        match replies.recv() {
+            Ok(reply) => match reply.into_result() {
+                Ok(sample) => Ok(Some(sample.payload().to_bytes().into_owned())),
+                Err(e) => Err(TransportError::Refused(
+                    e.payload()
+                        .try_to_string()
+                        .map(|s| s.into_owned())
+                        .unwrap_or_else(|_| {
+                            format!("refused with a {}-byte non-text reason", e.payload().len())
+                        }),
+                )),
+            },
+            // The channel closes when the query times out without a reply.
+            Err(_) => Ok(None),
+        }
+    }
+}
+
+pub(crate) struct NetSender {
+    key: String,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    newest: Option<Arc<Mutex<Option<ZBytes>>>>,
+    _queryable: Option<zenoh::query::Queryable<()>>,
+}
+
+impl NetSender {
+    /// Whether any subscriber matches (zenoh does not count them).
+    pub(crate) fn matched(&self) -> Result<bool, TransportError> {
+        self.publisher
+            .matching_status()
+            .wait()
+            .map(|s| s.matching())
+            .map_err(net(format!("matching status of {}", self.key)))
+    }
+
+    pub(crate) fn send(&self, bytes: &[u8]) -> Result<(), TransportError> {
+        let z = ZBytes::from(bytes.to_vec());
+        if let Some(newest) = &self.newest
+            && let Ok(mut held) = newest.lock()
+        {
+            *held = Some(z.clone());
+        }
+        self.publisher
+            .put(z)
+            .wait()
+            .map_err(net(format!("put on {}", self.key)))
+    }
+}
+
+/// Keeps a queryable declared.
+pub struct Served {
+    _queryable: zenoh::query::Queryable<()>,
+}
+
+/// A wake-up for a role that sleeps on its iceoryx2 event: set from zenoh's threads, turned
+/// into an iceoryx2 notification by a thread of its own (iceoryx2 ports are not `Send`).
+pub(crate) struct Signal {
+    set: Mutex<bool>,
+    cv: Condvar,
+}
+
+impl Signal {
+    pub(crate) fn new() -> Arc<Self> {
+        Arc::new(Self {
+            set: Mutex::new(false),
+            cv: Condvar::new(),
+        })
+    }
+
+    pub(crate) fn raise(&self) {
+        if let Ok(mut s) = self.set.lock() {
+            *s = true;
+            self.cv.notify_one();
+        }
+    }
+
+    /// Waits until raised (and lowers it) or `timeout`; returns whether it was raised.
+    pub(crate) fn wait(&self, timeout: Duration) -> bool {
+        let Ok(guard) = self.set.lock() else {
+            return false;
+        };
+        match self.cv.wait_timeout_while(guard, timeout, |s| !*s) {
+            Ok((mut s, _)) => std::mem::replace(&mut *s, false),
+            Err(_) => false,
+        }
+    }
+}
+
+struct Inbox {
+    queue: Mutex<VecDeque<ZBytes>>,
+    cap: usize,
+    /// Full: drop the oldest (newest-wins data) or the arriving message (counted).
+    overwrite: bool,
+    overflowed: AtomicU64,
+    wake: Option<Arc<Signal>>,
+}
+
+impl Inbox {
+    fn push(&self, bytes: ZBytes) {
+        let Ok(mut q) = self.queue.lock() else { return };
+        if q.len() >= self.cap {
+            if !self.overwrite {
+                self.overflowed.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+            q.pop_front();
+        }
+        q.push_back(bytes);
+        drop(q);
+        if let Some(w) = &self.wake {
+            w.raise();
+        }
+    }
+
+    fn pop(&self) -> Option<ZBytes> {
+        self.queue.lock().ok()?.pop_front()
+    }
+}
+
+pub(crate) struct NetReceiver {
+    inbox: Arc<Inbox>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl NetReceiver {
+    /// Messages dropped so far because the queue was full (their senders send them again).
+    pub(crate) fn overflowed(&self) -> u64 {
+        self.inbox.overflowed.load(Ordering::Relaxed)
+    }
+
+    /// Hands at most one queued message to `f`; returns whether there was one.
+    pub(crate) fn take_one(&self, f: &mut dyn FnMut(&[u8])) -> bool {
+        match self.inbox.pop() {
+            Some(z) => {
+                f(&z.to_bytes());
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_deployed_learner_config_loads_and_apex_settings_win() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/learner.json5");
+        let side = Side::Listen(vec!["tcp/127.0.0.1:7447".into()]);
+        let c = config(&side, Some(&file)).unwrap();
+        let json = format!("{c}");
+        assert!(json.contains("\"router\""), "{json}");
+        assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
+        let missing = config(&side, Some(Path::new("/nonexistent.json5"))).unwrap_err();
+        assert!(missing.to_string().contains("nonexistent"), "{missing}");
+    }
+}
