@@ -1,12 +1,13 @@
 //! An actor's batches on their way to the replay, kept until the replay acknowledges them
 //! ([`Ack`]): at most `window` unacknowledged at once, the rest in a bounded spool.
 //!
-//! The window is the back-pressure: a replay that stops taking batches (its rate limiter, a
-//! stopped process) stops acknowledging, the window fills, the spool fills, and then the
-//! actor pauses its envs ([`SpoolFull::Pause`], the default: nothing collected is lost) or
-//! drops its oldest spooled batch, counted ([`SpoolFull::DropOldest`]: the envs keep
-//! stepping, as a robot that must not stop might). A batch is numbered when it leaves the
-//! spool, so a dropped one leaves no gap in the stream.
+//! The window is the back-pressure: a replay that takes batches slowly (its rate limiter)
+//! acknowledges slowly, the window fills, and the actor waits with one batch spooled. A link
+//! that goes silent (down, or the replay stopped) lets the spool grow to its limit while the
+//! envs keep stepping; at the limit the actor pauses its envs ([`SpoolFull::Pause`], the
+//! default: nothing collected is lost) or drops its oldest spooled batch, counted
+//! ([`SpoolFull::DropOldest`]: the envs keep stepping, as a robot that must not stop might).
+//! A batch is numbered when it leaves the spool, so a dropped one leaves no gap in the stream.
 //!
 //! Re-sending covers a lost link: the replay takes a stream's batches in order only, and
 //! acknowledges about once a second even when nothing moved. An ack whose `seen` is past its
@@ -38,6 +39,17 @@ pub const SILENCE: Duration = Duration::from_secs(3);
 /// Re-sends after a reported gap are at least this far apart (the re-sent batches need a
 /// round trip to show up in an ack).
 const GAP_RESEND_EVERY: Duration = Duration::from_millis(500);
+
+/// What became of an outbox's transitions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct OutboxStats {
+    /// Dropped at a full spool (`drop_oldest`).
+    pub dropped: u64,
+    /// Batches sent again.
+    pub resent: u64,
+    /// Still held, sent or not, never acknowledged (the replay stopped first).
+    pub unacknowledged: u64,
+}
 
 pub struct Outbox {
     tx: Sender,
@@ -120,9 +132,17 @@ impl Outbox {
         self.spool.push_back(encoded);
     }
 
-    /// Whether the spool holds its limit.
+    /// Whether the spool holds its limit: `spool_limit` batches while the link is silent,
+    /// one while acks arrive (a replay that acknowledges but does not take more is throttling
+    /// this actor: running ahead would only queue stale data).
     pub fn full(&self) -> bool {
-        self.spool.len() >= self.spool_limit
+        let limit = if self.silent() { self.spool_limit } else { 1 };
+        self.spool.len() >= limit
+    }
+
+    /// Whether the replay has not acknowledged anything for [`SILENCE`] (the link is down).
+    pub fn silent(&self) -> bool {
+        self.last_ack.elapsed() >= SILENCE
     }
 
     /// Drops the oldest spooled batch; returns how many rows it held (`rows` reads them).
@@ -193,6 +213,16 @@ impl Outbox {
         }
         self.m.resent.inc(self.inflight.len() as u64);
         Ok(())
+    }
+
+    /// Its counts so far; `rows` reads an encoded batch's row count.
+    pub fn stats(&self, rows: impl Fn(&[u8]) -> usize) -> OutboxStats {
+        let held = self.inflight.iter().map(|(_, b)| b).chain(&self.spool);
+        OutboxStats {
+            dropped: self.m.dropped.get(),
+            resent: self.m.resent.get(),
+            unacknowledged: held.map(|b| rows(b) as u64).sum(),
+        }
     }
 
     /// Whether the replay has acknowledged this stream at all (it knows this actor).

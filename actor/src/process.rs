@@ -38,12 +38,13 @@ pub struct ActorsConfig {
     /// (Horgan et al. 2018, with their ε = 0.4, α = 7); SAC samples its own policy instead.
     pub noise_base: f64,
     pub noise_alpha: f64,
-    /// Batches an actor holds while the replay does not take them (its window of
-    /// `transport.transition_queue` unacknowledged batches is full: a slow replay or a lost
-    /// link), before `when_spool_full` applies.
+    /// Batches an actor holds while its link to the replay is down (past its window of
+    /// `transport.transition_queue` unacknowledged batches), before `when_spool_full` applies.
+    /// A replay that is only slow is waited for instead.
     pub spool_batches: usize,
-    /// `pause` (default: the envs wait, nothing is lost) or `drop_oldest` (the envs keep
-    /// stepping; the oldest spooled batch is dropped and counted).
+    /// With the link down and the spool full: `pause` (default: the envs wait, nothing is
+    /// lost) or `drop_oldest` (the envs keep stepping; the oldest spooled batch is dropped and
+    /// counted).
     pub when_spool_full: SpoolFull,
 }
 
@@ -171,6 +172,17 @@ struct ActorRun {
     actor: TorsoConfig,
 }
 
+/// An actor's account of its transitions, written to `<run-dir>/actor-<id>.json` at its end.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActorSummary {
+    pub actor: u32,
+    pub env_steps: u64,
+    /// Made into batches for the replay (all env steps but a last partial batch).
+    pub transitions_collected: u64,
+    #[serde(flatten)]
+    pub outbox: crate::outbox::OutboxStats,
+}
+
 struct ActorMetrics {
     env_steps: Counter,
     episodes: Counter,
@@ -193,7 +205,7 @@ impl ActorMetrics {
             episodes: m.counter("apex_actor_episodes_total", "Episodes finished.", &[]),
             sent: m.counter(
                 "apex_actor_transitions_sent_total",
-                "Transitions sent to the replay.",
+                "Transitions batched for the replay (sent, or spooled until the window allows).",
                 &[],
             ),
             batches: m.counter(
@@ -298,6 +310,7 @@ impl ActorProcess {
             pid: std::process::id(),
             spec_hash: 0,
             net_hash: 0,
+            stream: 0,
         };
         let what = format!(
             "the replay of run {} at {}",
@@ -374,6 +387,7 @@ impl ActorProcess {
             pid: std::process::id(),
             spec_hash: envs.spec().hash(),
             net_hash: net.hash(),
+            stream,
         };
         let mut buf = Vec::new();
         hello.encode(run.hash(), &mut buf);
@@ -415,6 +429,17 @@ impl ActorProcess {
             cfg,
             _link: link,
         })
+    }
+
+    /// What this actor did: every transition it collected was taken by the replay, dropped
+    /// (counted), or is still unacknowledged.
+    pub fn summary(&self) -> ActorSummary {
+        ActorSummary {
+            actor: self.id,
+            env_steps: self.m.env_steps.get(),
+            transitions_collected: self.m.sent.get(),
+            outbox: self.outbox.stats(rows_of),
+        }
     }
 
     /// Acts until `stop` is set, then sends what it holds. A send cut short by the stop
@@ -467,16 +492,16 @@ impl ActorProcess {
     /// returns `false` if `stop` was raised meanwhile.
     fn make_room(&mut self, stop: &AtomicBool) -> Result<bool, ActorError> {
         while self.outbox.full() {
-            match self.cfg.when_spool_full {
-                SpoolFull::DropOldest => self.outbox.drop_oldest(rows_of),
-                SpoolFull::Pause => {
-                    if stop.load(Ordering::Relaxed) || self.run_over()? {
-                        return Ok(false);
-                    }
-                    std::thread::sleep(Duration::from_millis(5));
-                    self.pump()?;
-                }
+            // A throttling replay (acks arrive) is always waited for.
+            if self.outbox.silent() && self.cfg.when_spool_full == SpoolFull::DropOldest {
+                self.outbox.drop_oldest(rows_of);
+                continue;
             }
+            if stop.load(Ordering::Relaxed) || self.run_over()? {
+                return Ok(false);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+            self.pump()?;
         }
         Ok(true)
     }

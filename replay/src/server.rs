@@ -68,6 +68,12 @@ pub struct ServerStats {
     pub priority_updates: u64,
     pub stale_priorities: u64,
     pub actor_hellos: u64,
+    /// Batches dropped because they came again (re-sent after a lost ack), or after a gap in
+    /// their stream (re-sent later); over all actors.
+    pub stream_duplicates: u64,
+    pub stream_gaps: u64,
+    /// Batches from other hosts dropped at a full queue (re-sent by their actors).
+    pub remote_overflowed: u64,
 }
 
 /// Sample requests queued at most; more are refused (counted as `out_of_range`).
@@ -256,6 +262,9 @@ impl Server {
             priority_updates: m.priority_updates.get(),
             stale_priorities: m.stale_priorities.get(),
             actor_hellos: m.actors.get(),
+            stream_duplicates: st.streams.values().map(|s| s.duplicates.get()).sum(),
+            stream_gaps: st.streams.values().map(|s| s.gaps.get()).sum(),
+            remote_overflowed: m.overflowed.get(),
         }
     }
 
@@ -361,14 +370,19 @@ impl Stream {
         }
     }
 
-    /// Whether batch `seq` of stream `id` is the next one (it is then taken).
-    fn takes(&mut self, id: u32, seq: u64) -> bool {
+    /// Goes over to stream `id` if it is another one (the actor restarted).
+    fn follow(&mut self, id: u32) {
         if id != self.id {
             self.id = id;
             self.next = 0;
             self.seen = 0;
         }
         self.ack_due = true;
+    }
+
+    /// Whether batch `seq` of stream `id` is the next one (it is then taken).
+    fn takes(&mut self, id: u32, seq: u64) -> bool {
+        self.follow(id);
         self.seen = self.seen.max(seq + 1);
         if seq < self.next {
             self.duplicates.inc(1);
@@ -488,6 +502,13 @@ impl State {
                 Ok(h) => match h.check(self.spec_hash, None) {
                     Ok(()) => {
                         self.refused.remove(&h.id);
+                        // Acknowledged from now on, before its first batch is taken: an
+                        // actor that hears nothing takes the link to be down.
+                        let m = &self.m.metrics;
+                        self.streams
+                            .entry(h.id)
+                            .or_insert_with(|| Stream::new(m, h.id, h.stream))
+                            .follow(h.stream);
                         // Actors repeat their hello until they hear from the replay.
                         if self.hellos.insert((h.id, h.pid)) {
                             self.m.actors.inc(1);

@@ -213,3 +213,92 @@ pub fn free_port() -> u16 {
         .map(|a| a.port())
         .expect("a free loopback port")
 }
+
+/// The hosts of a multi-host test: a learner's network namespace and one per actor host, each
+/// actor host joined to the learner's by a veth pair (`10.77.<i>.1` on the learner's side,
+/// `10.77.<i>.2` on the actor's). Every address lives inside these namespaces; dropping the
+/// value removes them (and their links), also when the test fails.
+pub struct Hosts {
+    pub learner: String,
+    pub actors: Vec<String>,
+}
+
+impl Hosts {
+    pub fn new(tag: &str, actors: usize) -> Self {
+        let base = format!("apex-{}-{tag}", std::process::id());
+        let hosts = Self {
+            learner: format!("{base}-L"),
+            actors: (1..=actors).map(|i| format!("{base}-A{i}")).collect(),
+        };
+        let ip = |args: &[&str]| {
+            let out = Command::new("ip").args(args).output().expect("run ip");
+            assert!(
+                out.status.success(),
+                "ip {args:?}: {} (multi-host tests need root and iproute2)",
+                text(&out.stderr)
+            );
+        };
+        for ns in std::iter::once(&hosts.learner).chain(&hosts.actors) {
+            ip(&["netns", "add", ns]);
+            ip(&["-n", ns, "link", "set", "lo", "up"]);
+        }
+        for (i, ns) in hosts.actors.iter().enumerate() {
+            let (i, l) = (i + 1, &hosts.learner);
+            let here = format!("vA{i}");
+            ip(&[
+                "link", "add", &here, "netns", l, "type", "veth", "peer", "name", "vL", "netns", ns,
+            ]);
+            ip(&[
+                "-n",
+                l,
+                "addr",
+                "add",
+                &format!("10.77.{i}.1/24"),
+                "dev",
+                &here,
+            ]);
+            ip(&[
+                "-n",
+                ns,
+                "addr",
+                "add",
+                &format!("10.77.{i}.2/24"),
+                "dev",
+                "vL",
+            ]);
+            ip(&["-n", l, "link", "set", &here, "up"]);
+            ip(&["-n", ns, "link", "set", "vL", "up"]);
+        }
+        hosts
+    }
+
+    /// `program` run inside namespace `ns`.
+    pub fn command(ns: &str, program: &Path) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", ns]).arg(program);
+        c
+    }
+
+    /// The learner's address as actor host `i` (1-based) reaches it.
+    pub fn learner_addr(i: usize) -> String {
+        format!("10.77.{i}.1")
+    }
+
+    /// Takes actor host `i`'s link down or up (on the learner's side).
+    pub fn set_link(&self, i: usize, up: bool) {
+        let state = if up { "up" } else { "down" };
+        let ok = Command::new("ip")
+            .args(["-n", &self.learner, "link", "set", &format!("vA{i}"), state])
+            .status()
+            .expect("run ip");
+        assert!(ok.success(), "link vA{i} {state}");
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        for ns in std::iter::once(&self.learner).chain(&self.actors) {
+            let _ = Command::new("ip").args(["netns", "del", ns]).status();
+        }
+    }
+}

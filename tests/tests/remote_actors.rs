@@ -140,6 +140,7 @@ fn the_run_refuses_an_actor_of_another_version_or_env_and_says_why() {
             pid: 1,
             spec_hash,
             net_hash: 0,
+            stream: 1,
         }
         .encode(run.hash(), &mut buf);
         buf

@@ -87,6 +87,7 @@ fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
             pid: 1,
             spec_hash,
             net_hash: 0,
+            stream: 1,
         }
         .encode(run.hash(), &mut buf);
         buf

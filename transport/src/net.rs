@@ -126,12 +126,14 @@ impl Net {
         let publisher = self
             .session
             .declare_publisher(key.clone())
-            // Data that must not be lost waits for the link; newest-only data is dropped on a
-            // congested link (the next snapshot, or the late-joiner query, replaces it).
-            .congestion_control(if newest_only || service == Service::Control {
-                CongestionControl::Drop
-            } else {
+            // Transitions wait for a congested link (the actor's window bounds how long); all
+            // else is dropped on one rather than stall its sender (the replay's loop sends the
+            // acks): acks are cumulative, weights newest-only, control repeated, the stop a
+            // courtesy to a link that is up.
+            .congestion_control(if service == Service::Transitions {
                 CongestionControl::Block
+            } else {
+                CongestionControl::Drop
             })
             .priority(if service == Service::Transitions {
                 Priority::Data

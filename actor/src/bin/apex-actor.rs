@@ -80,6 +80,16 @@ fn main() -> Result<()> {
     )
     .context("starting the actor")?;
     actor.run(&stop)?;
+    write_summary(dir, &actor)
+}
+
+/// `<dir>/actor-<id>.json`: what became of the actor's transitions.
+fn write_summary(dir: &std::path::Path, actor: &ActorProcess) -> Result<()> {
+    let s = actor.summary();
+    let path = dir.join(format!("actor-{}.json", s.actor));
+    apex_proto::write_atomic(&path, serde_json::to_string_pretty(&s)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    tracing::info!(summary = ?s, "actor done");
     Ok(())
 }
 
@@ -107,6 +117,5 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
         return Ok(());
     };
     actor.run(stop)?;
-    tracing::info!(actor = id, "done");
-    Ok(())
+    write_summary(&dir, &actor)
 }

@@ -22,7 +22,8 @@ impl Role {
 /// The protocol version travels in every header; the receiver refuses a sender whose env spec
 /// or networks differ from its own ([`Hello::check`]) and drops what it sends. Body: role u8,
 /// reserved u8 × 3, pid u32, env spec hash u64 ([`crate::RunSpec::hash`]), network spec hash
-/// u64 (of the policy it loads weights into; 0 = says nothing about networks).
+/// u64 (of the policy it loads weights into; 0 = says nothing about networks), stream u32 (of
+/// its transition batches, so the replay acknowledges it before its first batch is taken).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Hello {
     pub role: Role,
@@ -30,6 +31,7 @@ pub struct Hello {
     pub pid: u32,
     pub spec_hash: u64,
     pub net_hash: u64,
+    pub stream: u32,
 }
 
 impl Hello {
@@ -46,6 +48,7 @@ impl Hello {
         w.u32(self.pid);
         w.u64(self.spec_hash);
         w.u64(self.net_hash);
+        w.u32(self.stream);
     }
 
     /// Refuses a peer started for another env or other networks, naming which differs.
@@ -87,6 +90,7 @@ impl Hello {
         let pid = r.u32("pid")?;
         let spec_hash = r.u64("spec_hash")?;
         let net_hash = r.u64("net_hash")?;
+        let stream = r.u32("stream")?;
         r.finish()?;
         Ok(Self {
             role,
@@ -94,6 +98,7 @@ impl Hello {
             pid,
             spec_hash,
             net_hash,
+            stream,
         })
     }
 }

@@ -135,6 +135,7 @@ fn every_message_round_trips() {
         pid: 999,
         spec_hash: 5,
         net_hash: 6,
+        stream: 1,
     };
     h.encode(RUN, &mut buf);
     assert_eq!(Hello::decode(&buf, RUN).unwrap(), h);

@@ -1,0 +1,120 @@
+//! A learner host and two actor hosts, as network namespaces this test makes and removes: the
+//! run learns Pendulum-v1 with every actor remote, one actor host's link is cut for 10 s and
+//! restored, and the counts add up (what the actors collected is what the replay took, plus at
+//! most what they counted as dropped or unacknowledged at the end; nothing inserted twice).
+
+use apex_tests::{Child, Hosts, apex_bin, bin, read_json, test_run_id, wait_for};
+use std::path::Path;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+const TARGET: f64 = -250.0;
+const PORT: u16 = 7447;
+
+fn log_of(dir: &Path, name: &str) -> String {
+    std::fs::read_to_string(dir.join(name)).unwrap_or_default()
+}
+
+#[test]
+fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
+    let hosts = Hosts::new("cut", 2);
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let id = test_run_id("multi");
+    let start = Instant::now();
+    let mut launcher = Child::spawn(
+        Hosts::command(&hosts.learner, &apex_bin())
+            .args(["train", "--actors", "0", "--quiet", "--insecure"])
+            .args(["--listen", &format!("tcp/0.0.0.0:{PORT}"), "--run-id", &id])
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.path().join("train.log")).unwrap()),
+    );
+    let mut actors: Vec<Child> = hosts
+        .actors
+        .iter()
+        .enumerate()
+        .map(|(i, ns)| {
+            let (i, log) = (i + 1, format!("actor-{}.log", i + 1));
+            let endpoint = format!("tcp/{}:{PORT}", Hosts::learner_addr(i));
+            Child::spawn(
+                Hosts::command(ns, &bin("apex-actor"))
+                    .args(["--connect", &endpoint, "--run-id", &id])
+                    .args(["--actor-id", &(100 + i).to_string()])
+                    .arg("--run-dir")
+                    .arg(dir.path().join(format!("actor-{i}")))
+                    .env("RUST_LOG", "info,apex_actor::outbox=debug")
+                    .stdout(Stdio::null())
+                    .stderr(std::fs::File::create(dir.path().join(log)).unwrap()),
+            )
+        })
+        .collect();
+    wait_for(
+        "both actors to act with weights",
+        Duration::from_secs(120),
+        || {
+            (1..=2)
+                .all(|i| log_of(dir.path(), &format!("actor-{i}.log")).contains("first weights"))
+                .then_some(())
+        },
+    );
+    hosts.set_link(1, false);
+    std::thread::sleep(Duration::from_secs(10));
+    hosts.set_link(1, true);
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    let train_log = log_of(dir.path(), "train.log");
+    assert!(status.success(), "apex train: {train_log}");
+    let wall = start.elapsed();
+
+    let mut collected = 0;
+    let mut not_taken = 0;
+    for (i, actor) in actors.iter_mut().enumerate() {
+        let i = i + 1;
+        let status = wait_for("the actor to exit", Duration::from_secs(30), || {
+            actor.0.try_wait().ok().flatten()
+        });
+        let log = log_of(dir.path(), &format!("actor-{i}.log"));
+        assert!(status.success(), "actor {i}: {log}");
+        assert!(log.contains("the run is over"), "actor {i}: {log}");
+        let s = read_json(
+            &dir.path().join(format!("actor-{i}")),
+            &format!("actor-{}.json", 100 + i),
+        );
+        collected += s["transitions_collected"].as_u64().unwrap();
+        not_taken += s["dropped"].as_u64().unwrap() + s["unacknowledged"].as_u64().unwrap();
+        if i == 1 {
+            // The cut actor noticed the silence and sent its window again.
+            assert!(s["resent"].as_u64().unwrap() > 0, "{s}");
+            assert!(log.contains("sending the window again"), "{log}");
+        }
+    }
+    let summary = read_json(&run, "summary.json");
+    let best = summary["best_eval_return"]
+        .as_f64()
+        .expect("an evaluation ran");
+    assert!(best >= TARGET, "best eval return {best} < {TARGET}");
+    let stats = read_json(&run, "replay-stats.json");
+    assert_eq!(stats["rejected"], 0, "{stats}");
+    assert_eq!(stats["actor_hellos"], 2, "{stats}");
+    // Every transition an actor collected was taken once, or is counted on its side (an ack
+    // of the replay's very last batches can miss a stopping actor, so "not taken" is an upper
+    // bound at the end).
+    let received = stats["transitions_received"].as_u64().unwrap();
+    assert!(received <= collected, "{received} > {collected}: {stats}");
+    assert!(
+        received + not_taken >= collected,
+        "{received} + {not_taken} < {collected}: {stats}"
+    );
+    assert_eq!(stats["size"].as_u64().unwrap(), received, "{stats}");
+    eprintln!(
+        "two remote actor hosts, one cut for 10 s: best {best:.1} in {:.1} s; replay took {received} \
+         of {collected} collected ({} duplicates and {} gaps dropped)",
+        wall.as_secs_f64(),
+        stats["stream_duplicates"],
+        stats["stream_gaps"]
+    );
+}
