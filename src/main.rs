@@ -36,6 +36,29 @@ enum Command {
     Envs,
     /// Benchmarks: `apex bench update` times one OFENet + SAC update.
     Bench(apex::bench::BenchArgs),
+    /// Certificates for actors on other hosts: `init` makes a CA, `issue NAME` a host's
+    /// certificate and key signed by it (keys are written 0600; nothing is overwritten).
+    #[command(subcommand)]
+    Certs(CertsCommand),
+}
+
+#[derive(Subcommand)]
+enum CertsCommand {
+    /// Make the CA: DIR/ca.pem (copy it to every host) and DIR/ca.key (keep it here).
+    Init {
+        #[arg(long, default_value = "apex-certs")]
+        dir: PathBuf,
+    },
+    /// Issue DIR/NAME.pem and DIR/NAME.key: for the learner's host, list with --host every
+    /// address actors connect to; for a remote actor, its name is its identity.
+    Issue {
+        name: String,
+        /// A DNS name or IP address this host is reached at (repeatable).
+        #[arg(long = "host")]
+        hosts: Vec<String>,
+        #[arg(long, default_value = "apex-certs")]
+        dir: PathBuf,
+    },
 }
 
 /// A config enum from its TOML spelling (`sac`, `densenet`, …): one spelling for files and flags.
@@ -94,6 +117,14 @@ struct TrainArgs {
     /// The run's id, for actors started before it (transport.run_id; default: new each start).
     #[arg(long, conflicts_with = "no_apex")]
     run_id: Option<String>,
+    /// Mutual TLS for tls/ endpoints (transport.tls): the CA certificate, and this host's
+    /// certificate and key (`apex certs`).
+    #[arg(long, requires_all = ["cert", "key"], conflicts_with = "no_apex")]
+    ca: Option<PathBuf>,
+    #[arg(long, requires = "ca")]
+    cert: Option<PathBuf>,
+    #[arg(long, requires = "ca")]
+    key: Option<PathBuf>,
     /// Allow a plaintext endpoint beyond loopback (transport.insecure).
     #[arg(long, conflicts_with = "no_apex")]
     insecure: bool,
@@ -165,6 +196,15 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
         }
         if let Some(id) = &args.run_id {
             cfg.transport.run_id = Some(id.clone());
+        }
+        if let (Some(ca), Some(cert), Some(key)) = (&args.ca, &args.cert, &args.key) {
+            // Absolute: the run's processes read them from its config, from any directory.
+            let abs = |p: &PathBuf| std::path::absolute(p).unwrap_or_else(|_| p.clone());
+            cfg.transport.tls = Some(apex_transport::TlsFiles {
+                ca: abs(ca),
+                cert: abs(cert),
+                key: abs(key),
+            });
         }
     })?;
     Ok(cfg)
@@ -322,5 +362,24 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Bench(a) => apex::bench::run(a),
+        Command::Certs(CertsCommand::Init { dir }) => {
+            let ca = apex_transport::certs::init(&dir)?;
+            println!(
+                "CA certificate {} (copy it to every host); its key stays in {}",
+                ca.display(),
+                dir.display()
+            );
+            Ok(())
+        }
+        Command::Certs(CertsCommand::Issue { name, hosts, dir }) => {
+            let (cert, key) = apex_transport::certs::issue(&dir, &name, &hosts)?;
+            println!(
+                "{} and {} (mode 0600), signed by {}",
+                cert.display(),
+                key.display(),
+                dir.join("ca.pem").display()
+            );
+            Ok(())
+        }
     }
 }

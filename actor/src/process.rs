@@ -137,6 +137,13 @@ fn join(
                     link = Some(l);
                     continue;
                 }
+                // A run that does not trust this actor's certificate (or that this actor does
+                // not trust) will not change its mind: say so and stop.
+                Err(e) if e.to_string().contains("certificate") => {
+                    return Err(ActorError::Refused(format!(
+                        "the TLS handshake failed: {e}"
+                    )));
+                }
                 Err(e) => e.to_string(),
             },
             Some(l) => match l.ask(Service::Join, &buf, JOIN_TIMEOUT) {

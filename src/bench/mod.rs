@@ -59,6 +59,9 @@ pub struct BenchArgs {
     /// Ingest: the actors are remote, over zenoh (plain TCP on loopback), not shared memory.
     #[arg(long)]
     remote: bool,
+    /// Ingest with --remote: over mutual TLS instead of plain TCP.
+    #[arg(long, requires = "remote")]
+    tls: bool,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,
@@ -66,6 +69,8 @@ pub struct BenchArgs {
     run_id: Option<String>,
     #[arg(long, hide = true)]
     connect: Option<String>,
+    #[arg(long, hide = true)]
+    certs: Option<std::path::PathBuf>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {

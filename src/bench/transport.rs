@@ -24,7 +24,7 @@ use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
 use apex_run::launch::{sibling, signal};
 use apex_telemetry::{Metrics, fetch, scrape_value};
-use apex_transport::{Link, TransportConfig};
+use apex_transport::{Link, TlsFiles, TransportConfig};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -58,12 +58,8 @@ impl Drop for Kids {
 
 pub fn ingest(args: &BenchArgs) -> Result<()> {
     if let (Some("producer"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        return produce(
-            &RunId::new(id)?,
-            args.rows,
-            args.batches,
-            args.connect.as_deref(),
-        );
+        let tls = args.certs.as_deref().map(|d| files(d, "bench"));
+        return produce(&RunId::new(id)?, args, args.connect.as_deref(), tls);
     }
     let dir = tempfile::tempdir()?;
     let spec = RunSpec {
@@ -74,14 +70,27 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
     };
     std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
     // Nothing samples: this is the actors → replay path alone.
+    let proto = if args.tls { "tls" } else { "tcp" };
     let zenoh = match args.remote {
-        true => Some(format!("tcp/127.0.0.1:{}", free_port()?)),
+        true => Some(format!("{proto}/127.0.0.1:{}", free_port()?)),
         false => None,
     };
-    let listen = match &zenoh {
+    let certs = dir.path().join("certs");
+    let mut listen = match &zenoh {
         Some(e) => format!("[transport]\nlisten = [\"{e}\"]\n"),
         None => String::new(),
     };
+    if args.tls {
+        apex_transport::certs::init(&certs)?;
+        for name in ["learner", "bench"] {
+            apex_transport::certs::issue(&certs, name, &[])?;
+        }
+        let t = files(&certs, "learner");
+        listen += &format!(
+            "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
+            t.ca, t.cert, t.key
+        );
+    }
     std::fs::write(
         dir.path().join("config.toml"),
         format!(
@@ -135,6 +144,8 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                         &args.batches.to_string(),
                     ])
                     .args(zenoh.iter().flat_map(|e| ["--connect", e.as_str()]))
+                    .args(args.tls.then_some("--certs"))
+                    .args(args.tls.then_some(&certs))
                     .spawn()?,
             );
         }
@@ -166,7 +177,11 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         let rate = (total - first) / secs;
         println!(
             "RESULT apex ingest{} {} {:.3} actors={} Mtransitions/s",
-            if args.remote { "-zenoh-tcp" } else { "" },
+            match (args.remote, args.tls) {
+                (true, true) => "-zenoh-tls",
+                (true, false) => "-zenoh-tcp",
+                _ => "",
+            },
             args.rows,
             rate / 1e6,
             args.actors
@@ -182,8 +197,26 @@ fn free_port() -> Result<u16> {
         .port())
 }
 
-fn produce(run: &RunId, rows: usize, batches: usize, connect: Option<&str>) -> Result<()> {
-    let cfg = TransportConfig::default();
+/// The mutual-TLS files of `name` in a certificate directory.
+fn files(dir: &std::path::Path, name: &str) -> TlsFiles {
+    TlsFiles {
+        ca: dir.join("ca.pem"),
+        cert: dir.join(format!("{name}.pem")),
+        key: dir.join(format!("{name}.key")),
+    }
+}
+
+fn produce(
+    run: &RunId,
+    args: &BenchArgs,
+    connect: Option<&str>,
+    tls: Option<TlsFiles>,
+) -> Result<()> {
+    let (rows, batches) = (args.rows, args.batches);
+    let cfg = TransportConfig {
+        tls,
+        ..TransportConfig::default()
+    };
     let link = match connect {
         Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
         None => Link::new(run, &cfg, "bench-producer")?,

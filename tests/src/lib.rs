@@ -73,22 +73,27 @@ fn assert_fresh(bin: &Path) {
 
 /// Runs `apex args…` to completion, killing it after `limit`.
 pub fn apex(args: &[&str], limit: Duration) -> Output {
-    let mut child = Command::new(apex_bin())
+    run_bin("apex", args, limit)
+}
+
+/// Runs the workspace binary `name` with `args` (`RUST_LOG=warn`) to its end, at most `limit`.
+pub fn run_bin(name: &str, args: &[&str], limit: Duration) -> Output {
+    let mut child = Command::new(bin(name))
         .args(args)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("spawn apex");
+        .unwrap_or_else(|e| panic!("spawn {name}: {e}"));
     let deadline = Instant::now() + limit;
     loop {
-        match child.try_wait().expect("wait for apex") {
-            Some(_) => return child.wait_with_output().expect("collect apex output"),
+        match child.try_wait().expect("wait for the child") {
+            Some(_) => return child.wait_with_output().expect("collect its output"),
             None if Instant::now() > deadline => {
                 let _ = child.kill();
-                let out = child.wait_with_output().expect("collect apex output");
+                let out = child.wait_with_output().expect("collect its output");
                 panic!(
-                    "apex {args:?} ran past {limit:?}; stderr:\n{}",
+                    "{name} {args:?} ran past {limit:?}; stderr:\n{}",
                     String::from_utf8_lossy(&out.stderr)
                 );
             }

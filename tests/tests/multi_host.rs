@@ -1,9 +1,9 @@
 //! A learner host and two actor hosts, as network namespaces this test makes and removes: the
-//! run learns Pendulum-v1 with every actor remote, one actor host's link is cut for 10 s and
+//! run learns Pendulum-v1 with every actor remote, over mutual TLS, one actor host's link is cut for 10 s and
 //! restored, and the counts add up (what the actors collected is what the replay took, plus at
 //! most what they counted as dropped or unacknowledged at the end; nothing inserted twice).
 
-use apex_tests::{Child, Hosts, apex_bin, bin, read_json, test_run_id, wait_for};
+use apex_tests::{Child, Hosts, apex, apex_bin, bin, read_json, test_run_id, text, wait_for};
 use std::path::Path;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
@@ -19,13 +19,49 @@ fn log_of(dir: &Path, name: &str) -> String {
 fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
     let hosts = Hosts::new("cut", 2);
     let dir = tempfile::tempdir().unwrap();
+    // Mutual TLS, as on a real network: the learner's certificate names the addresses the
+    // actor hosts reach it at, each actor host has its own.
+    let certs = dir.path().join("certs");
+    let c = certs.to_str().unwrap();
+    let cmds: [&[&str]; 4] = [
+        &["certs", "init", "--dir", c],
+        &[
+            "certs",
+            "issue",
+            "learner",
+            "--dir",
+            c,
+            "--host",
+            "10.77.1.1",
+            "--host",
+            "10.77.2.1",
+        ],
+        &["certs", "issue", "robot-1", "--dir", c],
+        &["certs", "issue", "robot-2", "--dir", c],
+    ];
+    for args in cmds {
+        let out = apex(args, Duration::from_secs(30));
+        assert!(out.status.success(), "{}", text(&out.stderr));
+    }
+    let tls = |name: &str| {
+        let f = |ext: &str| certs.join(format!("{name}.{ext}")).display().to_string();
+        [
+            "--ca".to_string(),
+            certs.join("ca.pem").display().to_string(),
+            "--cert".to_string(),
+            f("pem"),
+            "--key".to_string(),
+            f("key"),
+        ]
+    };
     let run = dir.path().join("run");
     let id = test_run_id("multi");
     let start = Instant::now();
     let mut launcher = Child::spawn(
         Hosts::command(&hosts.learner, &apex_bin())
-            .args(["train", "--actors", "0", "--quiet", "--insecure"])
-            .args(["--listen", &format!("tcp/0.0.0.0:{PORT}"), "--run-id", &id])
+            .args(["train", "--actors", "0", "--quiet"])
+            .args(["--listen", &format!("tls/0.0.0.0:{PORT}"), "--run-id", &id])
+            .args(tls("learner"))
             .arg("--run-dir")
             .arg(&run)
             .env("RUST_LOG", "warn")
@@ -38,10 +74,11 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
         .enumerate()
         .map(|(i, ns)| {
             let (i, log) = (i + 1, format!("actor-{}.log", i + 1));
-            let endpoint = format!("tcp/{}:{PORT}", Hosts::learner_addr(i));
+            let endpoint = format!("tls/{}:{PORT}", Hosts::learner_addr(i));
             Child::spawn(
                 Hosts::command(ns, &bin("apex-actor"))
                     .args(["--connect", &endpoint, "--run-id", &id])
+                    .args(tls(&format!("robot-{i}")))
                     .args(["--actor-id", &(100 + i).to_string()])
                     .arg("--run-dir")
                     .arg(dir.path().join(format!("actor-{i}")))

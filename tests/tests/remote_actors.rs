@@ -6,7 +6,7 @@ use apex_proto::wire::{Header, Hello, Role, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{Child, apex, apex_bin, bin, free_port, read_json, test_run_id, text, wait_for};
-use apex_transport::{Link, TransportConfig, TransportError};
+use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -99,10 +99,20 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
 
 /// A replay server for Pendulum-v1 alone, listening on `endpoint`, and its metrics address.
 fn listening_replay(dir: &Path, id: &str, endpoint: &str) -> (Child, std::net::SocketAddr) {
+    listening_replay_with(dir, id, endpoint, "")
+}
+
+/// [`listening_replay`] with `extra` appended to its config.
+fn listening_replay_with(
+    dir: &Path,
+    id: &str,
+    endpoint: &str,
+    extra: &str,
+) -> (Child, std::net::SocketAddr) {
     let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
     std::fs::write(dir.join("spec.json"), serde_json::to_string(&spec).unwrap()).unwrap();
     let config = format!(
-        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n[transport]\nlisten = [\"{endpoint}\"]\n"
+        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n[transport]\nlisten = [\"{endpoint}\"]\n{extra}"
     );
     std::fs::write(dir.join("config.toml"), config).unwrap();
     let server = Child::spawn(
@@ -211,4 +221,113 @@ fn plaintext_beyond_loopback_needs_insecure() {
         err.contains("transport.listen") && err.contains("--insecure"),
         "{err}"
     );
+}
+
+/// `apex certs init` and `apex certs issue` in `dir`, through the command.
+fn certs(dir: &Path, names: &[&str]) {
+    let d = dir.to_str().unwrap();
+    let out = apex(&["certs", "init", "--dir", d], Duration::from_secs(30));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for name in names {
+        let out = apex(
+            &["certs", "issue", name, "--dir", d],
+            Duration::from_secs(30),
+        );
+        assert!(out.status.success(), "{}", text(&out.stderr));
+    }
+}
+
+fn tls(dir: &Path, name: &str) -> TlsFiles {
+    TlsFiles {
+        ca: dir.join("ca.pem"),
+        cert: dir.join(format!("{name}.pem")),
+        key: dir.join(format!("{name}.key")),
+    }
+}
+
+#[test]
+fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ours, theirs) = (dir.path().join("certs"), dir.path().join("other-ca"));
+    certs(&ours, &["learner", "robot-1"]);
+    certs(&theirs, &["robot-2"]);
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let id = test_run_id("tls");
+    let run = RunId::new(&id).unwrap();
+    let t = tls(&ours, "learner");
+    let extra = format!(
+        "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
+        t.ca, t.cert, t.key
+    );
+    let (mut server, addr) = listening_replay_with(dir.path(), &id, &endpoint, &extra);
+    let mut hello = Vec::new();
+    Hello {
+        role: Role::Actor,
+        id: 7,
+        pid: 1,
+        spec_hash: 0,
+        net_hash: 0,
+        stream: 1,
+    }
+    .encode(run.hash(), &mut hello);
+    // With a certificate of the run's CA: answered.
+    let good = TransportConfig {
+        tls: Some(tls(&ours, "robot-1")),
+        ..Default::default()
+    };
+    let link = wait_for("a TLS session", Duration::from_secs(30), || {
+        Link::remote(&run, &good, std::slice::from_ref(&endpoint)).ok()
+    });
+    let reply = wait_for("the join answer", Duration::from_secs(30), || {
+        link.ask(Service::Join, &hello, Duration::from_secs(2))
+            .ok()
+            .flatten()
+    });
+    assert!(RunInfo::decode(&reply, run.hash()).is_ok());
+    // Plaintext to the TLS endpoint: no session, nothing asked.
+    let plain = endpoint.replacen("tls/", "tcp/", 1);
+    let refused = Link::remote(&run, &TransportConfig::default(), &[plain])
+        .map(|l| l.ask(Service::Join, &hello, Duration::from_secs(2)));
+    assert!(
+        !matches!(refused, Ok(Ok(Some(_)))),
+        "a plaintext actor got an answer"
+    );
+    // A certificate of another CA: the handshake fails, the actor keeps trying, and its log
+    // says why (zenoh's warning names the certificate).
+    let other = tls(&theirs, "robot-2");
+    let log = dir.path().join("robot-2.log");
+    let mut intruder = Child::spawn(
+        Command::new(bin("apex-actor"))
+            .args(["--connect", &endpoint, "--run-id", &id, "--run-dir"])
+            .arg(dir.path().join("a2"))
+            .arg("--ca")
+            .arg(&other.ca)
+            .arg("--cert")
+            .arg(&other.cert)
+            .arg("--key")
+            .arg(&other.key)
+            .env("RUST_LOG", "info")
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    wait_for("the handshake to fail", Duration::from_secs(30), || {
+        let l = std::fs::read_to_string(&log).ok()?;
+        (l.contains("invalid peer certificate") && l.contains("waiting for")).then_some(())
+    });
+    assert!(intruder.terminate(Duration::from_secs(10)).is_some());
+    // No certificate at all for a tls/ endpoint: refused before connecting.
+    let out = apex_tests::run_bin(
+        "apex-actor",
+        &["--connect", &endpoint, "--run-id", &id],
+        Duration::from_secs(30),
+    );
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("--ca"), "{}", text(&out.stderr));
+    // Only the good actor's question reached the replay.
+    let page = fetch(addr, "/metrics").unwrap();
+    assert_eq!(
+        scrape_value(&page, "apex_replay_joins_refused_total"),
+        Some(0.0),
+        "{page}"
+    );
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
 }

@@ -22,6 +22,8 @@ pub struct TransportConfig {
     /// `[A-Za-z0-9_-]`); default: the run directory's name and the launcher's pid, new at
     /// every start. Set it for actors that are started before the run, or kept across resumes.
     pub run_id: Option<String>,
+    /// Mutual TLS for `tls/` endpoints (`apex certs` makes the files): required for them.
+    pub tls: Option<TlsFiles>,
     /// A zenoh config file (JSON5) for this process's zenoh session, for what apex leaves at
     /// zenoh's defaults (buffer sizes, lease); apex's own settings (mode, endpoints, scouting
     /// off) are applied on top. See `deploy/zenoh/learner.json5`.
@@ -41,22 +43,49 @@ impl Default for TransportConfig {
             listen: Vec::new(),
             run_id: None,
             zenoh_config: None,
+            tls: None,
             insecure: false,
         }
     }
 }
 
+/// The files of one host's side of mutual TLS: the run's CA certificate, and this host's
+/// certificate and key signed by it (`apex certs issue NAME`). Peers whose certificate another
+/// CA signed, or that have none, are refused at the handshake.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
 impl TransportConfig {
-    /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext beyond loopback
-    /// without `insecure`, and any protocol but `tcp/` (TLS is not wired up yet).
+    /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext
+    /// beyond loopback without `insecure`, `tls/` without `tls` files, any other protocol.
     pub fn check_endpoints(&self) -> Result<(), String> {
         if let Some(id) = &self.run_id {
             apex_proto::RunId::new(id).map_err(|e| e.to_string())?;
         }
+        if let Some(t) = &self.tls {
+            for f in [&t.ca, &t.cert, &t.key] {
+                if !f.is_file() {
+                    return Err(format!("tls: {} is not a readable file", f.display()));
+                }
+            }
+        }
         for e in &self.listen {
+            if e.starts_with("tls/") {
+                if self.tls.is_none() {
+                    return Err(format!(
+                        "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"
+                    ));
+                }
+                continue;
+            }
             let Some(addr) = e.strip_prefix("tcp/") else {
                 return Err(format!(
-                    "endpoint {e:?}: only tcp/HOST:PORT endpoints are supported in this build (TLS is not wired up yet)"
+                    "endpoint {e:?}: only tcp/HOST:PORT and tls/HOST:PORT endpoints are supported"
                 ));
             };
             let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
@@ -89,7 +118,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn plaintext_beyond_loopback_needs_insecure_and_tls_is_not_wired_yet() {
+    fn plaintext_beyond_loopback_needs_insecure_and_tls_needs_its_files() {
         let cfg = |listen: &str, insecure| TransportConfig {
             listen: vec![listen.into()],
             insecure,
@@ -101,7 +130,9 @@ mod tests {
             .unwrap_err();
         assert!(err.contains("insecure"), "{err}");
         assert!(cfg("tcp/0.0.0.0:7447", true).check_endpoints().is_ok());
-        assert!(cfg("tls/0.0.0.0:7447", true).check_endpoints().is_err());
+        let err = cfg("tls/0.0.0.0:7447", true).check_endpoints().unwrap_err();
+        assert!(err.contains("apex certs"), "{err}");
+        assert!(cfg("udp/0.0.0.0:7447", true).check_endpoints().is_err());
         assert_eq!(
             cfg("tcp/0.0.0.0:7447", true).local_endpoints(),
             vec!["tcp/127.0.0.1:7447".to_string()]

@@ -25,11 +25,12 @@
 //! processes leave `/dev/shm/iox2_*` files, which [`Link::new`] cleans up. zenoh finds peers
 //! by multicast and gossip unless told not to: both are off.
 
+pub mod certs;
 mod config;
 mod ipc;
 pub mod net;
 
-pub use config::TransportConfig;
+pub use config::{TlsFiles, TransportConfig};
 pub use net::Served;
 
 use apex_proto::wire::Role;

@@ -15,7 +15,7 @@
 //! it: a restarted or reconnected actor gets the current weights at once, never a queue of
 //! old ones.
 
-use crate::{TransportConfig, TransportError};
+use crate::{TlsFiles, TransportConfig, TransportError};
 use apex_proto::{RunId, Service};
 use std::collections::VecDeque;
 use std::path::Path;
@@ -59,7 +59,11 @@ pub(crate) fn carried(service: Service) -> bool {
 /// A zenoh session's config for `side`: the user's file (`transport.zenoh_config`: buffer
 /// sizes, lease, later TLS) if any, then what apex needs set on top of it, everything else
 /// off. `deploy/zenoh/learner.json5` shows every key apex sets and why.
-pub(crate) fn config(side: &Side, file: Option<&Path>) -> Result<zenoh::Config, TransportError> {
+pub(crate) fn config(
+    side: &Side,
+    file: Option<&Path>,
+    tls: Option<&TlsFiles>,
+) -> Result<zenoh::Config, TransportError> {
     let mut c = match file {
         Some(path) => zenoh::Config::from_file(path).map_err(|e| TransportError::Net {
             what: format!("zenoh config {}", path.display()),
@@ -72,7 +76,7 @@ pub(crate) fn config(side: &Side, file: Option<&Path>) -> Result<zenoh::Config, 
         Side::Listen(e) => ("router", "listen/endpoints", e),
         Side::Connect(e) => ("client", "connect/endpoints", e),
     };
-    let settings = [
+    let mut settings = vec![
         ("mode", format!("{mode:?}")),
         (key, json(endpoints)),
         ("scouting/multicast/enabled", "false".into()),
@@ -84,6 +88,19 @@ pub(crate) fn config(side: &Side, file: Option<&Path>) -> Result<zenoh::Config, 
         ("transport/shared_memory/enabled", "false".into()),
         ("adminspace/enabled", "false".into()),
     ];
+    if let Some(t) = tls {
+        let path = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
+        // Both sides present a certificate of the run's CA; the router also lists its own for
+        // clients (the learner connects to it with the same files).
+        settings.extend([
+            ("transport/link/tls/root_ca_certificate", path(&t.ca)),
+            ("transport/link/tls/listen_certificate", path(&t.cert)),
+            ("transport/link/tls/listen_private_key", path(&t.key)),
+            ("transport/link/tls/connect_certificate", path(&t.cert)),
+            ("transport/link/tls/connect_private_key", path(&t.key)),
+            ("transport/link/tls/enable_mtls", "true".into()),
+        ]);
+    }
     for (k, v) in settings {
         c.insert_json5(k, &v).map_err(|e| TransportError::Net {
             what: format!("zenoh config {k} = {v}"),
@@ -106,7 +123,8 @@ impl Net {
         cfg: &TransportConfig,
         side: &Side,
     ) -> Result<Self, TransportError> {
-        let session = zenoh::open(config(side, cfg.zenoh_config.as_deref())?)
+        let c = config(side, cfg.zenoh_config.as_deref(), cfg.tls.as_ref())?;
+        let session = zenoh::open(c)
             .wait()
             .map_err(net(format!("open a zenoh session ({side:?})")))?;
         Ok(Self {
@@ -408,11 +426,11 @@ mod tests {
     fn the_deployed_learner_config_loads_and_apex_settings_win() {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/learner.json5");
         let side = Side::Listen(vec!["tcp/127.0.0.1:7447".into()]);
-        let c = config(&side, Some(&file)).unwrap();
+        let c = config(&side, Some(&file), None).unwrap();
         let json = format!("{c}");
         assert!(json.contains("\"router\""), "{json}");
         assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
-        let missing = config(&side, Some(Path::new("/nonexistent.json5"))).unwrap_err();
+        let missing = config(&side, Some(Path::new("/nonexistent.json5")), None).unwrap_err();
         assert!(missing.to_string().contains("nonexistent"), "{missing}");
     }
 }

@@ -12,7 +12,7 @@ use apex_actor::ActorProcess;
 use apex_process::{self as process, RunArgs};
 use apex_proto::{RunDir, RunId};
 use apex_telemetry::Metrics;
-use apex_transport::TransportConfig;
+use apex_transport::{TlsFiles, TransportConfig};
 use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -34,6 +34,14 @@ struct Args {
     /// act for that run instead of one in --run-dir.
     #[arg(long, requires = "run_id")]
     connect: Vec<String>,
+    /// With --connect to a tls/ endpoint: the run's CA certificate, and this actor's
+    /// certificate and key (`apex certs issue NAME` on the machine with the CA).
+    #[arg(long, requires_all = ["connect", "cert", "key"])]
+    ca: Option<PathBuf>,
+    #[arg(long, requires = "ca")]
+    cert: Option<PathBuf>,
+    #[arg(long, requires = "ca")]
+    key: Option<PathBuf>,
     /// With --connect: a zenoh config file (JSON5) for what apex leaves at zenoh's defaults.
     #[arg(long, requires = "connect")]
     zenoh_config: Option<PathBuf>,
@@ -106,8 +114,20 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
     });
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     process::serve_metrics(metrics, &dir, "actor", args.metrics_port.unwrap_or(0))?;
+    let tls = match (&args.ca, &args.cert, &args.key) {
+        (Some(ca), Some(cert), Some(key)) => Some(TlsFiles {
+            ca: ca.clone(),
+            cert: cert.clone(),
+            key: key.clone(),
+        }),
+        _ => None,
+    };
+    if tls.is_none() && args.connect.iter().any(|e| e.starts_with("tls/")) {
+        bail!("a tls/ endpoint needs --ca, --cert and --key (apex certs issue NAME makes them)");
+    }
     let transport = TransportConfig {
         zenoh_config: args.zenoh_config.clone(),
+        tls,
         ..TransportConfig::default()
     };
     let joined = ActorProcess::remote(&args.connect, &transport, &run_id, id, metrics, stop)
