@@ -307,3 +307,19 @@ impl Drop for Hosts {
         }
     }
 }
+
+/// An actor's hello, encoded for run `run` (its hash): actor `id`, pid 1, stream 1, the given
+/// env spec hash (0: asks what the run is), no networks.
+pub fn actor_hello(run: u64, id: u32, spec_hash: u64) -> Vec<u8> {
+    let mut buf = Vec::new();
+    apex_proto::wire::Hello {
+        role: apex_proto::wire::Role::Actor,
+        id,
+        pid: 1,
+        spec_hash,
+        net_hash: 0,
+        stream: 1,
+    }
+    .encode(run, &mut buf);
+    buf
+}

@@ -2,10 +2,12 @@
 //! on the learner's side and `apex-actor --connect … --run-id …` with no copy of the run. Here
 //! over loopback (the network-namespace tests of the issue come with the TLS endpoints).
 
-use apex_proto::wire::{Header, Hello, Role, RunInfo, VERSION};
+use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
-use apex_tests::{Child, apex, apex_bin, bin, free_port, read_json, test_run_id, text, wait_for};
+use apex_tests::{
+    Child, actor_hello, apex, apex_bin, bin, free_port, read_json, test_run_id, text, wait_for,
+};
 use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -142,19 +144,7 @@ fn the_run_refuses_an_actor_of_another_version_or_env_and_says_why() {
         std::slice::from_ref(&endpoint),
     )
     .unwrap();
-    let hello = |spec_hash: u64| {
-        let mut buf = Vec::new();
-        Hello {
-            role: Role::Actor,
-            id: 7,
-            pid: 1,
-            spec_hash,
-            net_hash: 0,
-            stream: 1,
-        }
-        .encode(run.hash(), &mut buf);
-        buf
-    };
+    let hello = |spec_hash: u64| actor_hello(run.hash(), 7, spec_hash);
     let ask = |bytes: &[u8]| {
         wait_for(
             "the replay to answer",
@@ -260,16 +250,7 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         t.ca, t.cert, t.key
     );
     let (mut server, addr) = listening_replay_with(dir.path(), &id, &endpoint, &extra);
-    let mut hello = Vec::new();
-    Hello {
-        role: Role::Actor,
-        id: 7,
-        pid: 1,
-        spec_hash: 0,
-        net_hash: 0,
-        stream: 1,
-    }
-    .encode(run.hash(), &mut hello);
+    let hello = actor_hello(run.hash(), 7, 0);
     // With a certificate of the run's CA: answered.
     let good = TransportConfig {
         tls: Some(tls(&ours, "robot-1")),
@@ -322,12 +303,13 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     );
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("--ca"), "{}", text(&out.stderr));
-    // Only the good actor's question reached the replay.
+    // Only the good actor's question reached the replay: nobody else was even refused.
     let page = fetch(addr, "/metrics").unwrap();
-    assert_eq!(
-        scrape_value(&page, "apex_replay_joins_refused_total"),
-        Some(0.0),
-        "{page}"
-    );
+    for (metric, n) in [
+        ("apex_replay_joins_refused_total", 0.0),
+        ("apex_replay_actor_hellos_total", 0.0),
+    ] {
+        assert_eq!(scrape_value(&page, metric), Some(n), "{page}");
+    }
     assert!(server.terminate(Duration::from_secs(10)).is_some());
 }

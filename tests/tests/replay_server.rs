@@ -4,11 +4,11 @@
 
 use apex_process::endpoint;
 use apex_proto::wire::{
-    Ack, Expect, Header, Hello, PriorityUpdate, Role, SampleReply, SampleRequest, TransitionBatch,
+    Ack, Expect, Header, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch,
 };
 use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
-use apex_tests::{Child, bin, test_run_id, wait_for};
+use apex_tests::{Child, actor_hello, bin, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
 use std::process::Command;
 use std::time::Duration;
@@ -79,19 +79,7 @@ fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
     let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
     let mut other = spec.clone();
     other.max_episode_steps = 1000;
-    let hello = |spec_hash: u64| {
-        let mut buf = Vec::new();
-        Hello {
-            role: Role::Actor,
-            id: 1,
-            pid: 1,
-            spec_hash,
-            net_hash: 0,
-            stream: 1,
-        }
-        .encode(run.hash(), &mut buf);
-        buf
-    };
+    let hello = |spec_hash: u64| actor_hello(run.hash(), 1, spec_hash);
     let good = encoded(10, 3, 0.0, run.hash());
     let scrape = || fetch(addr, "/metrics").ok();
     let value = |page: &str, s: &str| scrape_value(page, s).unwrap_or(0.0);
