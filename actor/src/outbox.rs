@@ -127,6 +127,11 @@ impl Outbox {
         }
     }
 
+    /// The stream this outbox numbers batches in.
+    pub fn stream(&self) -> u32 {
+        self.stream
+    }
+
     /// Queues an encoded batch (its header's number is set when it is sent).
     pub fn push(&mut self, encoded: Vec<u8>) {
         self.spool.push_back(encoded);

@@ -13,7 +13,7 @@ use apex_envs::{EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::TransitionBuf;
 use apex_proto::wire::{
-    HEADER_LEN, Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot, WireError,
+    Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot, WireError,
 };
 use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -104,13 +104,6 @@ pub enum ActorError {
 /// How long a stopping actor waits for the replay to acknowledge its last batches.
 const SETTLE: Duration = Duration::from_secs(1);
 
-/// The row count of an encoded transition batch (the body's first field).
-fn rows_of(encoded: &[u8]) -> usize {
-    encoded
-        .get(HEADER_LEN..HEADER_LEN + 4)
-        .map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
-}
-
 /// How long one join question waits for the replay's answer.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -136,13 +129,6 @@ fn join(
                 Ok(l) => {
                     link = Some(l);
                     continue;
-                }
-                // A run that does not trust this actor's certificate (or that this actor does
-                // not trust) will not change its mind: say so and stop.
-                Err(e) if e.to_string().contains("certificate") => {
-                    return Err(ActorError::Refused(format!(
-                        "the TLS handshake failed: {e}"
-                    )));
                 }
                 Err(e) => e.to_string(),
             },
@@ -258,7 +244,6 @@ pub struct ActorProcess {
     /// acknowledges a batch (a control message to a replay that has not yet connected to this
     /// new sender is lost; the replay counts each process's hello once).
     hello: Vec<u8>,
-    stream: u32,
     policy: Option<Policy>,
     version: Option<u64>,
     /// Of the networks this actor's config describes: weights for others are refused.
@@ -423,7 +408,6 @@ impl ActorProcess {
             stop,
             outbox,
             hello: hello_bytes,
-            stream,
             policy: None,
             version: None,
             batch: TransitionBuf::default(),
@@ -445,7 +429,7 @@ impl ActorProcess {
             actor: self.id,
             env_steps: self.m.env_steps.get(),
             transitions_collected: self.m.sent.get(),
-            outbox: self.outbox.stats(rows_of),
+            outbox: self.outbox.stats(TransitionBatch::rows_in),
         }
     }
 
@@ -501,7 +485,7 @@ impl ActorProcess {
         while self.outbox.full() {
             // A throttling replay (acks arrive) is always waited for.
             if self.outbox.silent() && self.cfg.when_spool_full == SpoolFull::DropOldest {
-                self.outbox.drop_oldest(rows_of);
+                self.outbox.drop_oldest(TransitionBatch::rows_in);
                 continue;
             }
             if stop.load(Ordering::Relaxed) || self.run_over()? {
@@ -615,7 +599,7 @@ impl ActorProcess {
         let mut encoded = Vec::new();
         TransitionBatch {
             actor: self.id,
-            stream: self.stream,
+            stream: self.outbox.stream(),
             // Numbered when it leaves the outbox.
             seq: 0,
             rows: self.batch.rows(),

@@ -398,6 +398,14 @@ impl Stream {
 }
 
 impl State {
+    /// Actor `actor`'s stream, made (as stream `id`) on first sight.
+    fn stream(&mut self, actor: u32, id: u32) -> &mut Stream {
+        let m = &self.m.metrics;
+        self.streams
+            .entry(actor)
+            .or_insert_with(|| Stream::new(m, actor, id))
+    }
+
     /// Tells every actor whose stream moved how far it is taken, and every other one about
     /// once a second (so an actor tells a throttled replay from a lost link).
     fn acknowledge(&mut self, acks: &Sender) {
@@ -435,12 +443,7 @@ impl State {
             Err(e) => return self.reject(Service::Transitions, &e),
         };
         let b = batch.batch();
-        let m = &self.m.metrics;
-        let stream = self
-            .streams
-            .entry(b.actor)
-            .or_insert_with(|| Stream::new(m, b.actor, b.stream));
-        if !stream.takes(b.stream, b.seq) {
+        if !self.stream(b.actor, b.stream).takes(b.stream, b.seq) {
             return;
         }
         if !self.refused.is_empty() && self.refused.contains(&b.actor) {
@@ -504,11 +507,7 @@ impl State {
                         self.refused.remove(&h.id);
                         // Acknowledged from now on, before its first batch is taken: an
                         // actor that hears nothing takes the link to be down.
-                        let m = &self.m.metrics;
-                        self.streams
-                            .entry(h.id)
-                            .or_insert_with(|| Stream::new(m, h.id, h.stream))
-                            .follow(h.stream);
+                        self.stream(h.id, h.stream).follow(h.stream);
                         // Actors repeat their hello until they hear from the replay.
                         if self.hellos.insert((h.id, h.pid)) {
                             self.m.actors.inc(1);

@@ -323,3 +323,31 @@ pub fn actor_hello(run: u64, id: u32, spec_hash: u64) -> Vec<u8> {
     .encode(run, &mut buf);
     buf
 }
+
+/// An `apex-replay` for Pendulum-v1 on its own in `dir` (run id `id`; a capacity of 1000 and
+/// no warm-up), with `extra` appended to its `config.toml`; returns it and its metrics address.
+pub fn start_replay(dir: &Path, id: &str, extra: &str) -> (Child, std::net::SocketAddr) {
+    let spec = apex_envs::make("Pendulum-v1")
+        .expect("Pendulum-v1")
+        .spec()
+        .clone();
+    let spec = serde_json::to_string(&spec).expect("a spec serialises");
+    std::fs::write(dir.join("spec.json"), spec).expect("write spec.json");
+    let config =
+        format!("seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n{extra}");
+    std::fs::write(dir.join("config.toml"), config).expect("write config.toml");
+    let server = Child::spawn(
+        Command::new(bin("apex-replay"))
+            .arg("--run-dir")
+            .arg(dir)
+            .args(["--run-id", id])
+            .env("RUST_LOG", "warn")
+            .stderr(std::fs::File::create(dir.join("replay.log")).expect("replay.log")),
+    );
+    let addr = wait_for(
+        "the replay's metrics endpoint",
+        Duration::from_secs(20),
+        || apex_process::endpoint(dir, "replay"),
+    );
+    (server, addr)
+}

@@ -1,12 +1,13 @@
 //! Actors on another host, over zenoh, as a user runs them: `apex train --actors 0 --listen …`
 //! on the learner's side and `apex-actor --connect … --run-id …` with no copy of the run. Here
-//! over loopback (the network-namespace tests of the issue come with the TLS endpoints).
+//! over loopback; `multi_host.rs` runs the same across network namespaces.
 
 use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
-    Child, actor_hello, apex, apex_bin, bin, free_port, read_json, test_run_id, text, wait_for,
+    Child, actor_hello, apex, apex_bin, bin, free_port, read_json, start_replay, test_run_id, text,
+    wait_for,
 };
 use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
@@ -99,36 +100,18 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     );
 }
 
-/// A replay server for Pendulum-v1 alone, listening on `endpoint`, and its metrics address.
-fn listening_replay(dir: &Path, id: &str, endpoint: &str) -> (Child, std::net::SocketAddr) {
-    listening_replay_with(dir, id, endpoint, "")
-}
-
-/// [`listening_replay`] with `extra` appended to its config.
-fn listening_replay_with(
+/// A replay alone, listening on `endpoint`, with `extra` in its config.
+fn listening_replay(
     dir: &Path,
     id: &str,
     endpoint: &str,
     extra: &str,
 ) -> (Child, std::net::SocketAddr) {
-    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
-    std::fs::write(dir.join("spec.json"), serde_json::to_string(&spec).unwrap()).unwrap();
-    let config = format!(
-        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n[transport]\nlisten = [\"{endpoint}\"]\n{extra}"
-    );
-    std::fs::write(dir.join("config.toml"), config).unwrap();
-    let server = Child::spawn(
-        Command::new(bin("apex-replay"))
-            .arg("--run-dir")
-            .arg(dir)
-            .args(["--run-id", id])
-            .env("RUST_LOG", "warn")
-            .stderr(std::fs::File::create(dir.join("replay.log")).unwrap()),
-    );
-    let addr = wait_for("the replay's metrics", Duration::from_secs(20), || {
-        apex_process::endpoint(dir, "replay")
-    });
-    (server, addr)
+    start_replay(
+        dir,
+        id,
+        &format!("[transport]\nlisten = [\"{endpoint}\"]\n{extra}"),
+    )
 }
 
 #[test]
@@ -136,7 +119,7 @@ fn the_run_refuses_an_actor_of_another_version_or_env_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("refuse");
-    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint);
+    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, "");
     let run = RunId::new(&id).unwrap();
     let link = Link::remote(
         &run,
@@ -249,7 +232,7 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
         t.ca, t.cert, t.key
     );
-    let (mut server, addr) = listening_replay_with(dir.path(), &id, &endpoint, &extra);
+    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, &extra);
     let hello = actor_hello(run.hash(), 7, 0);
     // With a certificate of the run's CA: answered.
     let good = TransportConfig {

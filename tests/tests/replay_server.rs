@@ -2,15 +2,13 @@
 //! batches are rejected and counted by reason, it keeps serving, and what the learner samples
 //! holds only the good data.
 
-use apex_process::endpoint;
 use apex_proto::wire::{
     Ack, Expect, Header, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch,
 };
 use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
-use apex_tests::{Child, actor_hello, bin, test_run_id, wait_for};
+use apex_tests::{actor_hello, start_replay, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
-use std::process::Command;
 use std::time::Duration;
 
 /// `n` transitions with rewards `first, first + 1, …`, encoded for `run`.
@@ -40,34 +38,11 @@ fn encoded_with(n: usize, obs_dim: usize, reward: &[f32], run: u64) -> Vec<u8> {
     bytes
 }
 
-/// A replay server for Pendulum-v1 in `dir`, and its metrics address.
-fn start_replay(dir: &std::path::Path, id: &str) -> (Child, std::net::SocketAddr) {
-    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
-    std::fs::write(dir.join("spec.json"), serde_json::to_string(&spec).unwrap()).unwrap();
-    std::fs::write(
-        dir.join("config.toml"),
-        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n",
-    )
-    .unwrap();
-    let server = Child::spawn(
-        Command::new(bin("apex-replay"))
-            .args(["--run-dir", dir.to_str().unwrap(), "--run-id", id])
-            .env("RUST_LOG", "warn")
-            .stderr(std::fs::File::create(dir.join("replay.log")).unwrap()),
-    );
-    let addr = wait_for(
-        "the replay's metrics endpoint",
-        Duration::from_secs(20),
-        || endpoint(dir, "replay"),
-    );
-    (server, addr)
-}
-
 #[test]
 fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
     let dir = tempfile::tempdir().unwrap();
     let id = test_run_id("hello");
-    let (mut server, addr) = start_replay(dir.path(), &id);
+    let (mut server, addr) = start_replay(dir.path(), &id, "");
     let run = RunId::new(&id).unwrap();
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
     let control = link.sender(Service::Control).unwrap();
@@ -116,7 +91,7 @@ fn an_actor_started_for_another_env_is_refused_with_its_transitions() {
 fn bad_batches_are_rejected_counted_and_never_sampled() {
     let dir = tempfile::tempdir().unwrap();
     let id = test_run_id("replay");
-    let (mut server, addr) = start_replay(dir.path(), &id);
+    let (mut server, addr) = start_replay(dir.path(), &id, "");
 
     let run = RunId::new(&id).unwrap();
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
@@ -250,7 +225,7 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
 fn a_stream_is_taken_in_order_once_and_acknowledged() {
     let dir = tempfile::tempdir().unwrap();
     let id = test_run_id("stream");
-    let (mut server, addr) = start_replay(dir.path(), &id);
+    let (mut server, addr) = start_replay(dir.path(), &id, "");
     let run = RunId::new(&id).unwrap();
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
     let tx = link.sender(Service::Transitions).unwrap();

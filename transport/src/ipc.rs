@@ -61,10 +61,14 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
         Service::Stop => q(2, c.max_actors + 2, 1, 0, true, None),
         // Cumulative: a lost ack is covered by the next one.
         Service::Acks => q(2, c.max_actors + 2, 16, 0, true, None),
-        // Questions with answers cross hosts only (zenoh queries); same-host processes read
-        // the run directory instead.
-        Service::Join => q(0, 0, 0, 0, true, None),
+        Service::Join => unreachable!("not carried by iceoryx2 (see `carried`)"),
     }
+}
+
+/// The services iceoryx2 carries: all but questions with answers (zenoh queries), which only
+/// processes of other hosts ask; this host's processes read the run directory instead.
+pub(crate) fn carried(service: Service) -> bool {
+    service != Service::Join
 }
 
 /// One process's attachment to a run's services.
@@ -102,13 +106,13 @@ impl Link {
     }
 
     fn pubsub(&self, service: Service) -> Result<(BytesFactory, Qos), TransportError> {
-        let q = qos(service, &self.cfg);
-        if q.publishers == 0 {
+        if !carried(service) {
             return Err(TransportError::NotCarried {
                 service: service.name(),
                 carrier: "iceoryx2",
             });
         }
+        let q = qos(service, &self.cfg);
         let name = Self::service_name(&self.run.service(service))?;
         let factory = self
             .node

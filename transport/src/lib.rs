@@ -133,7 +133,7 @@ impl Link {
     /// A sender of `service`'s messages on every carrier of this link that carries it.
     pub fn sender(&self, service: Service) -> Result<Sender, TransportError> {
         let ipc = match &self.ipc {
-            Some(l) if service != Service::Join => Some(l.sender(service)?),
+            Some(l) if ipc::carried(service) => Some(l.sender(service)?),
             _ => None,
         };
         let net = match &self.net {
@@ -149,7 +149,7 @@ impl Link {
     /// A receiver of `service`'s messages from every carrier of this link that carries it.
     pub fn receiver(&self, service: Service) -> Result<Receiver, TransportError> {
         let ipc = match &self.ipc {
-            Some(l) if service != Service::Join => Some(l.receiver(service)?),
+            Some(l) if ipc::carried(service) => Some(l.receiver(service)?),
             _ => None,
         };
         let wakes = self.signal.as_ref().map(|(_, s, _)| s.clone());

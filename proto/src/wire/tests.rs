@@ -77,6 +77,7 @@ fn every_message_round_trips() {
             TransitionBatch::view(&bytes, &EXPECT).unwrap().batch(),
             b.batch()
         );
+        assert_eq!(TransitionBatch::rows_in(&bytes), 5);
     }
     let mut buf = Vec::new();
     let w = WeightSnapshot {

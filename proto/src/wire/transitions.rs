@@ -68,6 +68,14 @@ impl TransitionBatch<'_> {
         Ok(())
     }
 
+    /// The row count an encoded batch declares (0 if it is too short to say), without
+    /// validating it: for a sender that keeps its own encoded batches.
+    pub fn rows_in(encoded: &[u8]) -> usize {
+        encoded
+            .get(super::HEADER_LEN..super::HEADER_LEN + 4)
+            .map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    }
+
     /// Validates a batch and reads it in place: columns borrow `bytes` where they are aligned
     /// for f32 (as messages in shared memory are), and are copied only where not. Every value
     /// is checked (finite floats, 0/1 flags, non-negative priorities), so a [`TransitionView`]
