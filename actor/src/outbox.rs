@@ -15,6 +15,10 @@
 //! [`SILENCE`] says the link is down: the window is sent again (and again, every
 //! [`SILENCE`], until acks return). A live replay that is only slow keeps acknowledging the
 //! same `next` and gets no repeats.
+//!
+//! The outbox also keeps the actor's view of its link ([`LinkStatus`], sent in each
+//! heartbeat): the round trip (the replay echoes the heartbeat's clock in its next ack), the
+//! bytes of acks received, and how often the link came back after a silence.
 
 use apex_proto::wire::{Ack, Header};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -49,6 +53,8 @@ pub struct OutboxStats {
     pub resent: u64,
     /// Still held, sent or not, never acknowledged (the replay stopped first).
     pub unacknowledged: u64,
+    /// Times the link came back after a silence.
+    pub reconnects: u64,
 }
 
 pub struct Outbox {
@@ -68,7 +74,26 @@ pub struct Outbox {
     last_resend: Instant,
     /// Whether the replay has acknowledged anything of this stream yet.
     heard: bool,
+    /// Whether the link is taken to be down (silent after it was heard).
+    down: bool,
+    /// The actor's clock, which heartbeats carry and acks echo.
+    epoch: Instant,
+    last_echo: u64,
+    rtt: Option<Duration>,
+    bytes_in: u64,
     m: OutboxMetrics,
+}
+
+/// The actor's view of its link, as its heartbeats report it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LinkStatus {
+    /// The last round trip, if one was timed.
+    pub rtt: Option<Duration>,
+    pub reconnects: u64,
+    /// Batches not yet sent.
+    pub spooled: u64,
+    /// Bytes of acknowledgements received.
+    pub bytes_in: u64,
 }
 
 struct OutboxMetrics {
@@ -76,6 +101,9 @@ struct OutboxMetrics {
     inflight: Gauge,
     resent: Counter,
     dropped: Counter,
+    up: Gauge,
+    rtt: Gauge,
+    reconnects: Counter,
 }
 
 impl Outbox {
@@ -102,6 +130,11 @@ impl Outbox {
             last_ack: Instant::now(),
             last_resend: Instant::now(),
             heard: false,
+            down: false,
+            epoch: Instant::now(),
+            last_echo: 0,
+            rtt: None,
+            bytes_in: 0,
             m: OutboxMetrics {
                 spool: m.gauge(
                     "apex_actor_spool_batches",
@@ -123,7 +156,37 @@ impl Outbox {
                     "Transitions dropped by the actor, by reason.",
                     &[("reason", "spool_full")],
                 ),
+                up: m.gauge(
+                    "apex_actor_link_up",
+                    "1 while the replay acknowledges, 0 after a silence (the link is taken to be down).",
+                    &[],
+                ),
+                rtt: m.gauge(
+                    "apex_actor_link_rtt_seconds",
+                    "Round trip of a heartbeat to the replay and its echo in an ack.",
+                    &[],
+                ),
+                reconnects: m.counter(
+                    "apex_actor_link_reconnects_total",
+                    "Times the link came back after a silence.",
+                    &[],
+                ),
             },
+        }
+    }
+
+    /// Microseconds on the actor's clock, for a heartbeat's `sent_us` (never 0).
+    pub fn clock_us(&self) -> u64 {
+        self.epoch.elapsed().as_micros() as u64 + 1
+    }
+
+    /// The link as this outbox sees it.
+    pub fn link(&self) -> LinkStatus {
+        LinkStatus {
+            rtt: self.rtt,
+            reconnects: self.m.reconnects.get(),
+            spooled: self.spool.len() as u64,
+            bytes_in: self.bytes_in,
         }
     }
 
@@ -162,7 +225,25 @@ impl Outbox {
         if ack.actor != self.actor || ack.stream != self.stream {
             return Ok(());
         }
+        if self.down {
+            self.down = false;
+            self.m.reconnects.inc(1);
+            tracing::info!(
+                actor = self.actor,
+                silent_s = self.last_ack.elapsed().as_secs(),
+                spooled = self.spool.len(),
+                "the replay answers again: sending what was held"
+            );
+        }
+        self.heard = true;
+        self.m.up.set(1.0);
         self.last_ack = Instant::now();
+        if ack.echo > self.last_echo {
+            self.last_echo = ack.echo;
+            let rtt = Duration::from_micros(self.clock_us().saturating_sub(ack.echo));
+            self.rtt = Some(rtt);
+            self.m.rtt.set(rtt.as_secs_f64());
+        }
         while self
             .inflight
             .front()
@@ -179,14 +260,25 @@ impl Outbox {
     /// Takes the replay's acknowledgements, sends what the window allows, and the window
     /// again after a silence.
     pub fn pump(&mut self) -> Result<(), TransportError> {
-        let (run, mut acks) = (self.run, Vec::new());
+        let (run, mut acks, mut bytes) = (self.run, Vec::new(), 0);
         self.acks.drain(|b| {
+            bytes += b.len() as u64;
             if let Ok(a) = Ack::decode(b, run) {
                 acks.push(a);
             }
         })?;
+        self.bytes_in += bytes;
         for a in &acks {
             self.acked(a)?;
+        }
+        if self.heard && !self.down && self.silent() {
+            self.down = true;
+            self.m.up.set(0.0);
+            tracing::warn!(
+                actor = self.actor,
+                "no acknowledgement for {} s: the link is taken to be down; holding batches",
+                SILENCE.as_secs()
+            );
         }
         if !self.inflight.is_empty()
             && self.last_ack.elapsed() >= SILENCE
@@ -227,6 +319,7 @@ impl Outbox {
             dropped: self.m.dropped.get(),
             resent: self.m.resent.get(),
             unacknowledged: held.map(|b| rows(b) as u64).sum(),
+            reconnects: self.m.reconnects.get(),
         }
     }
 

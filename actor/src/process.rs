@@ -32,8 +32,6 @@ pub struct ActorsConfig {
     pub envs_per_actor: usize,
     /// Transitions collected before they are sent as one batch.
     pub flush_rows: usize,
-    /// Steps (of all envs together) between heartbeats.
-    pub heartbeat_every: usize,
     /// TD3 exploration noise of actor `i` of `N`: `σ_i = base^(1 + α·i/(N−1))`, Ape-X's ladder
     /// (Horgan et al. 2018, with their ε = 0.4, α = 7); SAC samples its own policy instead.
     pub noise_base: f64,
@@ -54,7 +52,6 @@ impl Default for ActorsConfig {
             count: 2,
             envs_per_actor: 4,
             flush_rows: 64,
-            heartbeat_every: 100,
             noise_base: 0.4,
             noise_alpha: 7.0,
             spool_batches: 1024,
@@ -106,6 +103,8 @@ const SETTLE: Duration = Duration::from_secs(1);
 
 /// How long one join question waits for the replay's answer.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(5);
+/// Heartbeats are this far apart: well within the replay's lease on a link.
+const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
 
 /// Connects to `connect` and asks to join until the replay answers, with backoff; returns
 /// the link and the answer, or `Ok(None)` if `stop` is raised first.
@@ -255,6 +254,9 @@ pub struct ActorProcess {
     obs_dim: usize,
     act_dim: usize,
     steps: u64,
+    last_heartbeat: Instant,
+    /// Bytes of weights and stop messages received (the outbox counts the acks).
+    bytes_in: u64,
     m: ActorMetrics,
     _link: Link,
 }
@@ -416,6 +418,8 @@ impl ActorProcess {
             obs_dim,
             act_dim,
             steps: 0,
+            last_heartbeat: Instant::now() - HEARTBEAT_EVERY,
+            bytes_in: 0,
             m: ActorMetrics::new(metrics),
             cfg,
             _link: link,
@@ -493,15 +497,21 @@ impl ActorProcess {
             }
             std::thread::sleep(Duration::from_millis(5));
             self.pump()?;
+            // Waiting is not dead: the replay keeps this actor's lease.
+            self.heartbeat()?;
         }
         Ok(true)
     }
 
     /// Whether the replay said the run is over.
     fn run_over(&mut self) -> Result<bool, ActorError> {
-        let mut over = false;
+        let (mut over, mut bytes) = (false, 0);
         let run = self.run;
-        self.stop.drain(|b| over |= Stop::decode(b, run).is_ok())?;
+        self.stop.drain(|b| {
+            bytes += b.len() as u64;
+            over |= Stop::decode(b, run).is_ok();
+        })?;
+        self.bytes_in += bytes;
         if over {
             tracing::info!(actor = self.id, "the run is over: stopping");
         }
@@ -512,13 +522,15 @@ impl ActorProcess {
     fn refresh_weights(&mut self) {
         // Decoded in place: the one copy out of shared memory is the one the loader keeps.
         let (run, net_hash) = (self.run, self.net_hash);
-        let mut newest = None;
+        let (mut newest, mut bytes) = (None, 0);
         let drained = self.weights.drain(|b| {
+            bytes += b.len() as u64;
             newest = Some(
                 WeightSnapshot::view(b, run, Some(net_hash))
                     .map(|w| (w.version, w.safetensors.to_vec())),
             )
         });
+        self.bytes_in += bytes;
         if let Err(e) = drained {
             tracing::warn!(error = %e, "weights receive failed");
         }
@@ -572,21 +584,32 @@ impl ActorProcess {
         if self.batch.len() >= self.cfg.flush_rows {
             self.flush()?;
         }
-        if self
-            .steps
-            .is_multiple_of(self.cfg.heartbeat_every.max(1) as u64)
-        {
-            let hb = Heartbeat {
-                actor: self.id,
-                seq: self.steps,
-                env_steps: self.m.env_steps.get(),
-                weight_version: self.version.unwrap_or(0),
-            };
-            hb.encode(self.run, &mut self.buf);
-            self.control.send(&self.buf)?;
-            if !self.outbox.acknowledged() {
-                self.control.send(&self.hello)?;
-            }
+        self.heartbeat()
+    }
+
+    /// Says how this actor and its link are, once every [`HEARTBEAT_EVERY`]; and hello again
+    /// until the replay acknowledges this actor.
+    fn heartbeat(&mut self) -> Result<(), ActorError> {
+        if self.last_heartbeat.elapsed() < HEARTBEAT_EVERY {
+            return Ok(());
+        }
+        self.last_heartbeat = Instant::now();
+        let link = self.outbox.link();
+        let hb = Heartbeat {
+            actor: self.id,
+            seq: self.steps,
+            env_steps: self.m.env_steps.get(),
+            weight_version: self.version.unwrap_or(0),
+            sent_us: self.outbox.clock_us(),
+            rtt_us: link.rtt.map_or(0, |d| d.as_micros() as u64),
+            bytes_in: self.bytes_in + link.bytes_in,
+            spooled: link.spooled.min(u32::MAX as u64) as u32,
+            reconnects: link.reconnects.min(u32::MAX as u64) as u32,
+        };
+        hb.encode(self.run, &mut self.buf);
+        self.control.send(&self.buf)?;
+        if !self.outbox.acknowledged() {
+            self.control.send(&self.hello)?;
         }
         Ok(())
     }

@@ -83,16 +83,26 @@ pub fn init_logging() {
 }
 
 /// Logs to `writer` (say, stderr around a progress bar); `RUST_LOG` filters (default `info`,
-/// with zenoh's session chatter at `warn`).
+/// with zenoh's session chatter at `warn`). Refusals of the run's zenoh access control are
+/// counted whatever the filter ([`apex_transport::acl`]).
 pub fn init_logging_to<W>(writer: W)
 where
     W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
 {
+    use tracing_subscriber::Layer;
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(writer)
+    let _ = tracing_subscriber::registry()
+        .with(apex_transport::acl::layer())
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(writer)
+                // Colours only on a terminal: logs of the launched roles go to files.
+                .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+                .with_filter(filter),
+        )
         .try_init();
 }
 

@@ -4,6 +4,8 @@
 //! shared memory, no metrics, no process code.
 
 mod error;
+#[cfg(feature = "server")]
+mod links;
 mod prioritized;
 mod rate_limiter;
 #[cfg(feature = "server")]

@@ -10,6 +10,7 @@
 //! and the server carries on. An actor whose hello names another env spec is refused, and its
 //! transitions with it, until it says hello with the run's spec.
 
+use crate::links::Links;
 use crate::{
     PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
     ReplayError,
@@ -74,6 +75,8 @@ pub struct ServerStats {
     pub stream_gaps: u64,
     /// Batches from other hosts dropped at a full queue (re-sent by their actors).
     pub remote_overflowed: u64,
+    /// Messages of other hosts' processes that access control refused.
+    pub acl_denied: u64,
 }
 
 /// Sample requests queued at most; more are refused (counted as `out_of_range`).
@@ -110,6 +113,7 @@ struct ServerMetrics {
     stale_priorities: Counter,
     actors: Counter,
     overflowed: Counter,
+    denied: Counter,
     /// `rejected_total{service, reason}`, created on first use.
     rejected: HashMap<(&'static str, &'static str), Counter>,
     metrics: Metrics,
@@ -123,6 +127,7 @@ impl ServerMetrics {
             transitions: m.counter("apex_replay_transitions_received_total", "Transitions accepted into the replay.", &[]),
             evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are lost in transport: actors wait for acknowledgements and re-send what was not taken.", &[]),
             overflowed: m.counter("apex_replay_remote_batches_overflowed_total", "Batches from other hosts dropped on arrival because the queue was full (an actor past its window); their actors re-send them.", &[]),
+            denied: m.counter("apex_replay_acl_denied_total", "Messages and declarations of other hosts' processes refused by access control (publishing weights, reading transitions, anything but an actor's part); each kind is logged once with the peer's identity.", &[]),
             size: m.gauge("apex_replay_size", "Transitions held.", &[]),
             sampled: m.counter("apex_replay_sampled_batches_total", "Minibatches sent to the learner.", &[]),
             samples_per_insert: m.gauge("apex_replay_samples_per_insert", "Sampled transitions per inserted transition (after min_size).", &[]),
@@ -159,15 +164,16 @@ struct State {
     hellos: HashSet<(u32, u32)>,
     /// Each actor's stream of batches, as far as it is taken.
     streams: HashMap<u32, Stream>,
-    /// Remote batches dropped on arrival so far (a full queue), as the transport counts them.
+    /// Remote batches dropped on arrival so far (a full queue), and access-control refusals,
+    /// as the transport counts them.
     overflowed: u64,
+    denied: u64,
     rng: StdRng,
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
     buf: Vec<u8>,
-    /// The learner's newest grad step, as its priority updates say.
-    learner_step: u64,
-    lags: HashMap<u32, Gauge>,
+    /// Each actor's link as its heartbeats tell it, and the learner's step clock.
+    links: Links,
     rejected: u64,
     m: ServerMetrics,
 }
@@ -238,12 +244,12 @@ impl Server {
             hellos: HashSet::new(),
             streams: HashMap::new(),
             overflowed: 0,
+            denied: 0,
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
             pending: VecDeque::new(),
             sample: PrioritizedBatch::default(),
             buf: Vec::new(),
-            learner_step: 0,
-            lags: HashMap::new(),
+            links: Links::new(metrics),
             rejected: 0,
             m: ServerMetrics::new(metrics),
         };
@@ -265,6 +271,7 @@ impl Server {
             stream_duplicates: st.streams.values().map(|s| s.duplicates.get()).sum(),
             stream_gaps: st.streams.values().map(|s| s.gaps.get()).sum(),
             remote_overflowed: m.overflowed.get(),
+            acl_denied: m.denied.get(),
         }
     }
 
@@ -273,7 +280,6 @@ impl Server {
         self.state.replay.save(path)
     }
 
-    /// Serves until `stop` is set.
     /// Serves until `stop` is set, then tells the actors the run is over.
     pub fn run(&mut self, stop: &AtomicBool) -> Result<(), ServerError> {
         while !stop.load(Ordering::Relaxed) {
@@ -293,9 +299,16 @@ impl Server {
         let (io, st) = (&self.io, &mut self.state);
         while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
         st.acknowledge(&io.acks);
-        let overflowed = io.transitions.overflowed();
-        st.m.overflowed.inc(overflowed - st.overflowed);
-        st.overflowed = overflowed;
+        st.links.expire();
+        catch_up(
+            &st.m.overflowed,
+            &mut st.overflowed,
+            io.transitions.overflowed(),
+        );
+        catch_up(&st.m.denied, &mut st.denied, apex_transport::acl::denied());
+        for refusal in apex_transport::acl::take_refusals() {
+            tracing::warn!(%refusal, "access control denied a peer of another host");
+        }
         io.priorities.drain(|b| st.update_priorities(b))?;
         io.requests.drain(|b| st.request(b))?;
         io.control.drain(|b| st.control(b))?;
@@ -304,6 +317,12 @@ impl Server {
         st.m.samples_per_insert.set(st.limiter.samples_per_insert());
         Ok(())
     }
+}
+
+/// Raises `counter` to `total`, a count kept outside the metrics (by the transport).
+fn catch_up(counter: &Counter, last: &mut u64, total: u64) {
+    counter.inc(total.saturating_sub(*last));
+    *last = total;
 }
 
 /// The answer to a remote actor's join question (a [`Hello`]): the run's spec and config
@@ -418,6 +437,7 @@ impl State {
                 stream: s.id,
                 next: s.next,
                 seen: s.seen,
+                echo: self.links.echo(actor),
             }
             .encode(self.expect.run, &mut self.buf);
             if let Err(e) = acks.send(&self.buf) {
@@ -443,6 +463,7 @@ impl State {
             Err(e) => return self.reject(Service::Transitions, &e),
         };
         let b = batch.batch();
+        self.links.received(b.actor, bytes.len());
         if !self.stream(b.actor, b.stream).takes(b.stream, b.seq) {
             return;
         }
@@ -473,7 +494,7 @@ impl State {
             Ok(u) => u,
             Err(e) => return self.reject(Service::Priorities, &e),
         };
-        self.learner_step = self.learner_step.max(u.grad_step);
+        self.links.learner_at(u.grad_step);
         match self.replay.update_priorities(&u.keys, &u.priorities) {
             Ok(o) => {
                 self.m.priority_updates.inc(o.applied as u64);
@@ -524,15 +545,11 @@ impl State {
             },
             Ok(Kind::Heartbeat) => match Heartbeat::decode(bytes, self.expect.run) {
                 Ok(hb) => {
-                    let id = hb.actor;
-                    let lag = self.lags.entry(id).or_insert_with(|| {
-                        self.m.metrics.gauge(
-                            "apex_actor_weight_lag",
-                            "Learner grad steps since the weights an actor acts with.",
-                            &[("actor", &id.to_string())],
-                        )
-                    });
-                    lag.set(self.learner_step.saturating_sub(hb.weight_version) as f64);
+                    self.links.heartbeat(&hb, bytes.len());
+                    // Answered at once, so the echo times the link, not the ack period.
+                    if let Some(s) = self.streams.get_mut(&hb.actor) {
+                        s.ack_due = true;
+                    }
                 }
                 Err(e) => self.reject(Service::Control, &e),
             },

@@ -259,12 +259,6 @@ fn supervise(
                 "plaintext endpoint beyond loopback (transport.insecure): anyone on that network can join this run"
             );
         }
-        if cfg.transport.listen.iter().any(|e| e.starts_with("tls/")) {
-            tracing::warn!(
-                "zenoh 1.10's TLS link reads and writes one rustls session from two tasks (eclipse-zenoh/zenoh#2557): \
-                 under heavy ingest it can lose batches or crash the replay; actor-sized batches ran clean in apex's tests"
-            );
-        }
         tracing::info!(
             "actors on other hosts: apex-actor --connect {} --run-id {}",
             cfg.transport.listen.join(" --connect "),

@@ -26,6 +26,26 @@ pub enum What {
     Envs,
 }
 
+/// zenoh's link for `--remote`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum NetLink {
+    Tcp,
+    /// Mutual TLS over TCP.
+    Tls,
+    /// Mutual TLS over QUIC (UDP), the same certificates.
+    Quic,
+}
+
+impl NetLink {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Tcp => "tcp",
+            Self::Tls => "tls",
+            Self::Quic => "quic",
+        }
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     what: What,
@@ -56,12 +76,10 @@ pub struct BenchArgs {
     /// The env to step (envs).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
-    /// Ingest: the actors are remote, over zenoh (plain TCP on loopback), not shared memory.
-    #[arg(long)]
-    remote: bool,
-    /// Ingest with --remote: over mutual TLS instead of plain TCP.
-    #[arg(long, requires = "remote")]
-    tls: bool,
+    /// Ingest: the actors are remote, over zenoh on loopback (plain TCP unless named), not
+    /// shared memory.
+    #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "tcp")]
+    remote: Option<NetLink>,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,

@@ -13,7 +13,7 @@
 //!
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
-use super::BenchArgs;
+use super::{BenchArgs, NetLink};
 use anyhow::{Context, Result, bail};
 use apex_actor::outbox::Outbox;
 use apex_nets::burn::tensor::Device;
@@ -70,17 +70,17 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
     };
     std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
     // Nothing samples: this is the actors → replay path alone.
-    let proto = if args.tls { "tls" } else { "tcp" };
     let zenoh = match args.remote {
-        true => Some(format!("{proto}/127.0.0.1:{}", free_port()?)),
-        false => None,
+        Some(link) => Some(format!("{}/127.0.0.1:{}", link.name(), free_port()?)),
+        None => None,
     };
+    let secure = matches!(args.remote, Some(NetLink::Tls | NetLink::Quic));
     let certs = dir.path().join("certs");
     let mut listen = match &zenoh {
         Some(e) => format!("[transport]\nlisten = [\"{e}\"]\n"),
         None => String::new(),
     };
-    if args.tls {
+    if secure {
         apex_transport::certs::init(&certs)?;
         for name in ["learner", "bench"] {
             apex_transport::certs::issue(&certs, name, &[])?;
@@ -144,8 +144,8 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                         &args.batches.to_string(),
                     ])
                     .args(zenoh.iter().flat_map(|e| ["--connect", e.as_str()]))
-                    .args(args.tls.then_some("--certs"))
-                    .args(args.tls.then_some(&certs))
+                    .args(secure.then_some("--certs"))
+                    .args(secure.then_some(&certs))
                     .spawn()?,
             );
         }
@@ -177,11 +177,8 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         let rate = (total - first) / secs;
         println!(
             "RESULT apex ingest{} {} {:.3} actors={} Mtransitions/s",
-            match (args.remote, args.tls) {
-                (true, true) => "-zenoh-tls",
-                (true, false) => "-zenoh-tcp",
-                _ => "",
-            },
+            args.remote
+                .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
             args.rows,
             rate / 1e6,
             args.actors

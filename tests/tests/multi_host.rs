@@ -127,6 +127,10 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
             // The cut actor noticed the silence and sent its window again.
             assert!(s["resent"].as_u64().unwrap() > 0, "{s}");
             assert!(log.contains("sending the window again"), "{log}");
+            // It took its link to be down, and saw it come back.
+            assert!(log.contains("the link is taken to be down"), "{log}");
+            assert!(log.contains("the replay answers again"), "{log}");
+            assert!(s["reconnects"].as_u64().unwrap() >= 1, "{s}");
         }
     }
     let summary = read_json(&run, "summary.json");
@@ -147,6 +151,14 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
         "{received} + {not_taken} < {collected}: {stats}"
     );
     assert_eq!(stats["size"].as_u64().unwrap(), received, "{stats}");
+    // The replay saw the cut actor's lease run out.
+    let replay_log = log_of(&run, "logs/replay.log");
+    assert!(
+        replay_log.contains("actor's link is down") && replay_log.contains("actor=101"),
+        "{replay_log}"
+    );
+    // Access control let everything of the actors' part through, on real interfaces too.
+    assert_eq!(stats["acl_denied"], 0, "{stats}");
     eprintln!(
         "two remote actor hosts, one cut for 10 s: best {best:.1} in {:.1} s; replay took {received} \
          of {collected} collected ({} duplicates and {} gaps dropped)",

@@ -2,7 +2,7 @@
 //! on the learner's side and `apex-actor --connect … --run-id …` with no copy of the run. Here
 //! over loopback; `multi_host.rs` runs the same across network namespaces.
 
-use apex_proto::wire::{Header, RunInfo, VERSION};
+use apex_proto::wire::{Header, Role, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
@@ -89,6 +89,8 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     assert!(best >= TARGET, "best eval return {best} < {TARGET}: {out}");
     let stats = read_json(&run, "replay-stats.json");
     assert_eq!(stats["rejected"], 0, "{stats}");
+    // Access control let everything of an actor's part through.
+    assert_eq!(stats["acl_denied"], 0, "{stats}");
     assert_eq!(stats["actor_hellos"], 2, "{stats}");
     assert!(
         stats["transitions_received"].as_u64().unwrap() >= summary["env_steps"].as_u64().unwrap(),
@@ -295,4 +297,86 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         assert_eq!(scrape_value(&page, metric), Some(n), "{page}");
     }
     assert!(server.terminate(Duration::from_secs(10)).is_some());
+}
+
+#[test]
+fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs_dir = dir.path().join("certs");
+    certs(&certs_dir, &["learner", "robot-1", "robot-2"]);
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let id = test_run_id("acl");
+    let run = RunId::new(&id).unwrap();
+    let t = tls(&certs_dir, "learner");
+    let extra = format!(
+        "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
+        t.ca, t.cert, t.key
+    );
+    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, &extra);
+    let remote = |name: &str| {
+        let cfg = TransportConfig {
+            tls: Some(tls(&certs_dir, name)),
+            ..Default::default()
+        };
+        let link = wait_for("a TLS session", Duration::from_secs(30), || {
+            Link::remote(&run, &cfg, std::slice::from_ref(&endpoint)).ok()
+        });
+        // Up once the join question is answered.
+        wait_for("the join answer", Duration::from_secs(30), || {
+            let hello = actor_hello(run.hash(), 7, 0);
+            link.ask(Service::Join, &hello, Duration::from_secs(2))
+                .ok()
+                .flatten()
+        });
+        link
+    };
+    let (honest, intruder) = (remote("robot-1"), remote("robot-2"));
+    // The learner's side: the replay's host, over the router's unix socket.
+    let local = TransportConfig {
+        listen: vec![endpoint.clone()],
+        ..Default::default()
+    };
+    let learner = Link::for_role(&run, &local, Role::Learner, "acl-test-learner").unwrap();
+    let weights_in = honest.receiver(Service::Weights).unwrap();
+    let transitions_out = honest.sender(Service::Transitions).unwrap();
+    let (real, fake) = (
+        learner.sender(Service::Weights).unwrap(),
+        intruder.sender(Service::Weights).unwrap(),
+    );
+    let peek = intruder.receiver(Service::Transitions).unwrap();
+    let (mut got_real, mut got_fake, mut peeked) = (0, 0, 0);
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(20)
+        && (got_real < 5 || start.elapsed() < Duration::from_secs(3))
+    {
+        real.send(b"weights of the learner").unwrap();
+        fake.send(b"weights of an intruder").unwrap();
+        transitions_out.send(b"an actor's transitions").unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        weights_in
+            .drain(|b| match b {
+                b"weights of the learner" => got_real += 1,
+                _ => got_fake += 1,
+            })
+            .unwrap();
+        peeked += peek.drain(|_| ()).unwrap();
+    }
+    // The learner's weights reach the actor, so the path works; the intruder's never do.
+    assert!(got_real >= 5, "the learner's weights did not arrive");
+    assert_eq!(got_fake, 0, "an actor published weights");
+    assert_eq!(peeked, 0, "an actor read another's transitions");
+    let page = fetch(addr, "/metrics").unwrap();
+    let denied = scrape_value(&page, "apex_replay_acl_denied_total").unwrap_or(0.0);
+    // Its subscription, and each of its weight puts.
+    assert!(denied >= 2.0, "{page}");
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
+    let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap();
+    assert!(
+        log.contains("access control denied a peer") && log.contains("robot-2"),
+        "the refusal names the peer: {log}"
+    );
+    assert!(
+        !log.contains("robot-1"),
+        "the honest actor was refused: {log}"
+    );
 }

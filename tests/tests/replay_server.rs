@@ -3,13 +3,13 @@
 //! holds only the good data.
 
 use apex_proto::wire::{
-    Ack, Expect, Header, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch,
+    Ack, Expect, Header, Heartbeat, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch,
 };
 use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{actor_hello, start_replay, test_run_id, wait_for};
 use apex_transport::{Link, TransportConfig};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// `n` transitions with rewards `first, first + 1, …`, encoded for `run`.
 fn encoded(n: usize, obs_dim: usize, first: f32, run: u64) -> Vec<u8> {
@@ -269,5 +269,64 @@ fn a_stream_is_taken_in_order_once_and_acknowledged() {
         last.filter(|a| a.next == 4)
     });
     assert_eq!((newest.actor, newest.stream, newest.seen), (1, 1, 4));
+    assert_eq!(newest.echo, 0, "no heartbeat yet");
+
+    // A heartbeat is answered at once with its clock (the actor times its round trip), its
+    // report shows per actor, and when heartbeats stop the link is taken to be down.
+    let control = link.sender(Service::Control).unwrap();
+    control
+        .wait_for_receivers(1, Duration::from_secs(10))
+        .unwrap();
+    let mut buf = Vec::new();
+    Heartbeat {
+        actor: 1,
+        seq: 1,
+        env_steps: 20,
+        weight_version: 0,
+        sent_us: 123_456,
+        rtt_us: 2_500,
+        bytes_in: 4096,
+        spooled: 3,
+        reconnects: 1,
+    }
+    .encode(run.hash(), &mut buf);
+    control.send(&buf).unwrap();
+    let sent = Instant::now();
+    wait_for("the heartbeat's echo", Duration::from_secs(10), || {
+        let mut echoed = false;
+        acks.drain(|b| echoed |= Ack::decode(b, run.hash()).is_ok_and(|a| a.echo == 123_456))
+            .ok()?;
+        echoed.then_some(())
+    });
+    assert!(
+        sent.elapsed() < Duration::from_millis(500),
+        "{:?}",
+        sent.elapsed()
+    );
+    let page = scrape().unwrap();
+    let per_actor = |name: &str| value(&page, &format!("{name}{{actor=\"1\"}}"));
+    assert_eq!(per_actor("apex_actor_link_up"), 1.0, "{page}");
+    assert_eq!(per_actor("apex_actor_link_rtt_seconds"), 0.0025, "{page}");
+    assert_eq!(per_actor("apex_actor_spool_batches"), 3.0, "{page}");
+    assert_eq!(per_actor("apex_actor_link_reconnects_total"), 1.0, "{page}");
+    assert_eq!(
+        value(
+            &page,
+            "apex_actor_link_bytes_total{actor=\"1\",direction=\"in\"}"
+        ),
+        4096.0,
+        "{page}"
+    );
+    // Six batches and the heartbeat, as the replay received them.
+    assert!(
+        value(
+            &page,
+            "apex_actor_link_bytes_total{actor=\"1\",direction=\"out\"}"
+        ) > 6.0 * 5.0 * 4.0 * 3.0,
+        "{page}"
+    );
+    wait_for("the lease to run out", Duration::from_secs(15), || {
+        (value(&scrape()?, "apex_actor_link_up{actor=\"1\"}") == 0.0).then_some(())
+    });
     assert!(server.terminate(Duration::from_secs(10)).is_some());
 }

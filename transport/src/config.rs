@@ -62,7 +62,8 @@ pub struct TlsFiles {
 
 impl TransportConfig {
     /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext
-    /// beyond loopback without `insecure`, `tls/` without `tls` files, any other protocol.
+    /// beyond loopback without `insecure`, `tls/` or `quic/` without `tls` files, any other
+    /// protocol.
     pub fn check_endpoints(&self) -> Result<(), String> {
         if let Some(id) = &self.run_id {
             apex_proto::RunId::new(id).map_err(|e| e.to_string())?;
@@ -75,7 +76,7 @@ impl TransportConfig {
             }
         }
         for e in &self.listen {
-            if e.starts_with("tls/") {
+            if e.starts_with("tls/") || e.starts_with("quic/") {
                 if self.tls.is_none() {
                     return Err(format!(
                         "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"
@@ -85,7 +86,7 @@ impl TransportConfig {
             }
             let Some(addr) = e.strip_prefix("tcp/") else {
                 return Err(format!(
-                    "endpoint {e:?}: only tcp/HOST:PORT and tls/HOST:PORT endpoints are supported"
+                    "endpoint {e:?}: only tcp/HOST:PORT, tls/HOST:PORT and quic/HOST:PORT endpoints are supported"
                 ));
             };
             let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
@@ -98,18 +99,6 @@ impl TransportConfig {
             }
         }
         Ok(())
-    }
-
-    /// The endpoints a process of the replay's own host connects to: the listened ones, with
-    /// an any-address host (`0.0.0.0`, `[::]`) replaced by loopback.
-    pub fn local_endpoints(&self) -> Vec<String> {
-        self.listen
-            .iter()
-            .map(|e| {
-                e.replacen("/0.0.0.0:", "/127.0.0.1:", 1)
-                    .replacen("/[::]:", "/[::1]:", 1)
-            })
-            .collect()
     }
 }
 
@@ -133,10 +122,6 @@ mod tests {
         let err = cfg("tls/0.0.0.0:7447", true).check_endpoints().unwrap_err();
         assert!(err.contains("apex certs"), "{err}");
         assert!(cfg("udp/0.0.0.0:7447", true).check_endpoints().is_err());
-        assert_eq!(
-            cfg("tcp/0.0.0.0:7447", true).local_endpoints(),
-            vec!["tcp/127.0.0.1:7447".to_string()]
-        );
         let bad_id = TransportConfig {
             run_id: Some("a b".into()),
             ..Default::default()

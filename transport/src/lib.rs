@@ -25,6 +25,7 @@
 //! processes leave `/dev/shm/iox2_*` files, which [`Link::new`] cleans up. zenoh finds peers
 //! by multicast and gossip unless told not to: both are off.
 
+pub mod acl;
 pub mod certs;
 mod config;
 mod ipc;
@@ -100,7 +101,7 @@ impl Link {
         let side = match role {
             _ if cfg.listen.is_empty() => None,
             Role::Replay => Some(net::Side::Listen(cfg.listen.clone())),
-            Role::Learner => Some(net::Side::Connect(cfg.local_endpoints())),
+            Role::Learner => Some(net::Side::Local),
             Role::Actor => None,
         };
         let net = side.map(|s| net::Net::open(run, cfg, &s)).transpose()?;

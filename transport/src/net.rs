@@ -37,10 +37,22 @@ fn net(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> TransportError {
 /// Which side of the run's zenoh endpoint this process is.
 #[derive(Clone, Debug)]
 pub enum Side {
-    /// Listens on these endpoints and routes between its clients (the replay).
+    /// Listens on these endpoints and on the run's unix socket, and routes between its
+    /// clients (the replay).
     Listen(Vec<String>),
-    /// Connects to these endpoints (the learner, a remote actor).
+    /// Connects to the run's unix socket (the learner, on the replay's host).
+    Local,
+    /// Connects to these endpoints (a remote actor).
     Connect(Vec<String>),
+}
+
+/// The endpoint of the router's unix socket for `run`, where the processes of its own host
+/// connect: a socket file only the run's user can open, and the link that access control
+/// trusts ([`crate::acl`]). zenoh takes a lock beside it and removes both on close (and a
+/// stale pair left by a killed router when it listens again).
+pub fn local_socket(run: &RunId) -> String {
+    let path = std::env::temp_dir().join(format!("apex-{}.zenoh.sock", run.as_str()));
+    format!("unixsock-stream/{}", path.display())
 }
 
 /// The services that cross hosts; every other one stays on the host (iceoryx2).
@@ -60,6 +72,7 @@ pub(crate) fn carried(service: Service) -> bool {
 /// sizes, lease, later TLS) if any, then what apex needs set on top of it, everything else
 /// off. `deploy/zenoh/learner.json5` shows every key apex sets and why.
 pub(crate) fn config(
+    run: &RunId,
     side: &Side,
     file: Option<&Path>,
     tls: Option<&TlsFiles>,
@@ -73,12 +86,17 @@ pub(crate) fn config(
     };
     let json = |v: &[String]| serde_json::to_string(v).unwrap_or_default();
     let (mode, key, endpoints) = match side {
-        Side::Listen(e) => ("router", "listen/endpoints", e),
-        Side::Connect(e) => ("client", "connect/endpoints", e),
+        Side::Listen(e) => {
+            let mut all = e.clone();
+            all.push(local_socket(run));
+            ("router", "listen/endpoints", all)
+        }
+        Side::Local => ("client", "connect/endpoints", vec![local_socket(run)]),
+        Side::Connect(e) => ("client", "connect/endpoints", e.clone()),
     };
     let mut settings = vec![
         ("mode", format!("{mode:?}")),
-        (key, json(endpoints)),
+        (key, json(&endpoints)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
         // A client whose router is not up yet keeps trying instead of failing to open: the
@@ -88,6 +106,9 @@ pub(crate) fn config(
         ("transport/shared_memory/enabled", "false".into()),
         ("adminspace/enabled", "false".into()),
     ];
+    if let Side::Listen(_) = side {
+        settings.push(("access_control", crate::acl::config(run).to_string()));
+    }
     if let Some(t) = tls {
         let path = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
         // Both sides present a certificate of the run's CA; the router also lists its own for
@@ -123,7 +144,7 @@ impl Net {
         cfg: &TransportConfig,
         side: &Side,
     ) -> Result<Self, TransportError> {
-        let c = config(side, cfg.zenoh_config.as_deref(), cfg.tls.as_ref())?;
+        let c = config(run, side, cfg.zenoh_config.as_deref(), cfg.tls.as_ref())?;
         let session = zenoh::open(c)
             .wait()
             .map_err(net(format!("open a zenoh session ({side:?})")))?;
@@ -426,11 +447,14 @@ mod tests {
     fn the_deployed_learner_config_loads_and_apex_settings_win() {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/learner.json5");
         let side = Side::Listen(vec!["tcp/127.0.0.1:7447".into()]);
-        let c = config(&side, Some(&file), None).unwrap();
+        let run = RunId::new("r").unwrap();
+        let c = config(&run, &side, Some(&file), None).unwrap();
         let json = format!("{c}");
         assert!(json.contains("\"router\""), "{json}");
         assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
-        let missing = config(&side, Some(Path::new("/nonexistent.json5")), None).unwrap_err();
+        assert!(json.contains("apex-r.zenoh.sock"), "{json}");
+        assert!(json.contains("remote-sends"), "{json}");
+        let missing = config(&run, &side, Some(Path::new("/nonexistent.json5")), None).unwrap_err();
         assert!(missing.to_string().contains("nonexistent"), "{missing}");
     }
 }

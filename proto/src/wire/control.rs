@@ -103,13 +103,24 @@ impl Hello {
     }
 }
 
-/// An actor's periodic status. Body: env_steps u64, weight_version u64 (what it acts with).
+/// An actor's status, about once a second (also while its envs wait on a full spool), and
+/// the lease of its link: a replay that hears none for a few seconds takes the link to be
+/// down. Body: env_steps u64, weight_version u64 (what it acts with), sent_us u64 (the
+/// actor's own clock; the replay's next [`crate::wire::Ack`] echoes it, which times the
+/// round trip), rtt_us u64 (the last round trip, 0 before the first), bytes_in u64 (all the
+/// actor received: weights, acks), spooled u32 (batches waiting to be sent), reconnects u32
+/// (times its link came back after a silence).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Heartbeat {
     pub actor: u32,
     pub seq: u64,
     pub env_steps: u64,
     pub weight_version: u64,
+    pub sent_us: u64,
+    pub rtt_us: u64,
+    pub bytes_in: u64,
+    pub spooled: u32,
+    pub reconnects: u32,
 }
 
 impl Heartbeat {
@@ -123,18 +134,27 @@ impl Heartbeat {
         let mut w = start(buf, &header);
         w.u64(self.env_steps);
         w.u64(self.weight_version);
+        w.u64(self.sent_us);
+        w.u64(self.rtt_us);
+        w.u64(self.bytes_in);
+        w.u32(self.spooled);
+        w.u32(self.reconnects);
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
         let (h, mut r) = open(bytes, Kind::Heartbeat, run)?;
-        let env_steps = r.u64("env_steps")?;
-        let weight_version = r.u64("weight_version")?;
-        r.finish()?;
-        Ok(Self {
+        let hb = Self {
             actor: h.sender,
             seq: h.seq,
-            env_steps,
-            weight_version,
-        })
+            env_steps: r.u64("env_steps")?,
+            weight_version: r.u64("weight_version")?,
+            sent_us: r.u64("sent_us")?,
+            rtt_us: r.u64("rtt_us")?,
+            bytes_in: r.u64("bytes_in")?,
+            spooled: r.u32("spooled")?,
+            reconnects: r.u32("reconnects")?,
+        };
+        r.finish()?;
+        Ok(hb)
     }
 }

@@ -40,8 +40,9 @@ use codec::{Reader, Writer};
 pub const MAGIC: [u8; 4] = *b"APXW";
 /// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step;
 /// [`Progress`] is new. 3: [`RunInfo`], [`Stop`] and [`Ack`] are new (actors on other hosts),
-/// a [`TransitionBatch`] names its stream.
-pub const VERSION: u16 = 3;
+/// a [`TransitionBatch`] names its stream. 4: a [`Heartbeat`] reports its link (round trip,
+/// bytes, spool, reconnects), an [`Ack`] echoes the heartbeat's clock.
+pub const VERSION: u16 = 4;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.

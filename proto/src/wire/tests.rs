@@ -151,6 +151,11 @@ fn every_message_round_trips() {
         seq: 8,
         env_steps: 1000,
         weight_version: 40,
+        sent_us: 1_500_000,
+        rtt_us: 800,
+        bytes_in: 1 << 33,
+        spooled: 12,
+        reconnects: 2,
     };
     hb.encode(RUN, &mut buf);
     assert_eq!(Heartbeat::decode(&buf, RUN).unwrap(), hb);
@@ -186,6 +191,7 @@ fn every_message_round_trips() {
         stream: 9,
         next: 17,
         seen: 19,
+        echo: 1_500_000,
     };
     ack.encode(RUN, &mut buf);
     assert_eq!(Ack::decode(&buf, RUN).unwrap(), ack);

@@ -188,14 +188,17 @@ impl TransitionView<'_> {
 /// Replay → one actor's stream: every batch before `next` is taken (inserted, or refused for
 /// good), so the sender may forget them; `seen` is one past the highest batch number that
 /// arrived, so `seen > next` says a batch was lost on the way (re-send from `next`). Sent when
-/// the stream moves and about once a second without: silence means the link is down. Body:
-/// stream u32, reserved u32, next u64, seen u64; the header's sender is the actor addressed.
+/// the stream moves, on each heartbeat, and about once a second without: silence means the
+/// link is down. `echo` is the `sent_us` of the actor's newest heartbeat (0: none yet), which
+/// times the round trip on the actor's own clock. Body: stream u32, reserved u32, next u64,
+/// seen u64, echo u64; the header's sender is the actor addressed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Ack {
     pub actor: u32,
     pub stream: u32,
     pub next: u64,
     pub seen: u64,
+    pub echo: u64,
 }
 
 impl Ack {
@@ -211,6 +214,7 @@ impl Ack {
         w.u32(0);
         w.u64(self.next);
         w.u64(self.seen);
+        w.u64(self.echo);
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
@@ -219,12 +223,14 @@ impl Ack {
         r.u32("reserved")?;
         let next = r.u64("next")?;
         let seen = r.u64("seen")?;
+        let echo = r.u64("echo")?;
         r.finish()?;
         Ok(Self {
             actor: h.sender,
             stream,
             next,
             seen,
+            echo,
         })
     }
 }

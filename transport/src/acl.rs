@@ -1,0 +1,216 @@
+//! What a process on another host may do on the run's zenoh router, and counting what it was
+//! refused.
+//!
+//! The router (the replay's process) sorts its clients by the link they came on:
+//! - **local**: the run's own host, over the router's unix socket ([`crate::net::local_socket`];
+//!   only the run's user can open it). The learner publishes weights this way. Local
+//!   processes are trusted as far as the run's shared memory already trusts them.
+//! - **remote**: everyone on `tcp/`, `tls/` or `quic/` — authenticated by its certificate
+//!   when the run uses TLS, but still only an actor. It may put transitions and control
+//!   (hello, heartbeats), subscribe to weights, stop and acknowledgements, ask to join and
+//!   for the current weights; it sees which of those have a receiver. Anything else is
+//!   denied: it cannot publish weights, read other actors' transitions, or reach sampling
+//!   (which never leaves the host anyway). Wildcard subscriptions (`apex/**`) are denied
+//!   too, since a rule must cover the whole key expression.
+//!
+//! zenoh reports its decisions only as `trace` events of its access-control module; [`layer`]
+//! is that module's one trace subscriber. It counts the refusals of real messages
+//! ([`denied`], the replay's `apex_replay_acl_denied_total`) and keeps the first of each kind
+//! with the peer's identity (interface, certificate name, link, zenoh id) for the replay to
+//! log ([`take_refusals`]). zenoh also decides every kind of message for a key expression
+//! ahead, when a peer declares it (its cache): those nine decisions follow a "caching
+//! permissions" event on the same thread, and are not counted — which needs the subjects
+//! disjoint (one decision per kind).
+
+use apex_proto::{RunId, Service};
+use serde_json::{Value, json};
+use std::cell::Cell;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use tracing::field::{Field, Visit};
+use tracing::{Event, Subscriber};
+use tracing_subscriber::Layer;
+use tracing_subscriber::filter::Targets;
+use tracing_subscriber::layer::Context;
+
+/// The router's `access_control` section for `run`.
+pub(crate) fn config(run: &RunId) -> Value {
+    use Service::*;
+    let rule = |id: &str, flow: &str, messages: &[&str], services: &[Service]| {
+        let keys: Vec<String> = services.iter().map(|&s| run.service(s)).collect();
+        json!({ "id": id, "flows": [flow], "messages": messages, "permission": "allow", "key_exprs": keys })
+    };
+    let remote = [
+        rule("remote-sends", "ingress", &["put"], &[Transitions, Control]),
+        rule(
+            "remote-subscribes",
+            "ingress",
+            &["declare_subscriber"],
+            &[Weights, Stop, Acks],
+        ),
+        rule("remote-asks", "ingress", &["query"], &[Join, Weights]),
+        rule(
+            "remote-receives",
+            "egress",
+            &["put"],
+            &[Weights, Stop, Acks],
+        ),
+        rule("remote-is-answered", "egress", &["reply"], &[Join, Weights]),
+        rule(
+            "remote-sees-receivers",
+            "egress",
+            &["declare_subscriber", "declare_queryable"],
+            &[Transitions, Control, Join, Weights],
+        ),
+    ];
+    let remote_ids: Vec<&Value> = remote.iter().map(|r| &r["id"]).collect();
+    let all = [
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "reply",
+        "declare_queryable",
+        "liveliness_token",
+        "liveliness_query",
+        "declare_liveliness_subscriber",
+    ];
+    let mut rules = remote.to_vec();
+    rules.push(json!({
+        "id": "local", "flows": ["ingress", "egress"], "messages": all,
+        "permission": "allow", "key_exprs": ["**"],
+    }));
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        // Disjoint, so that a local client is never also judged (and logged) as a remote one.
+        "subjects": [
+            { "id": "remote", "link_protocols": ["tcp", "tls", "quic"] },
+            { "id": "local", "link_protocols": ["unixsock-stream"] },
+        ],
+        "policies": [
+            { "rules": remote_ids, "subjects": ["remote"] },
+            { "rules": ["local"], "subjects": ["local"] },
+        ],
+    })
+}
+
+/// zenoh's access-control module, whose `trace` events carry its decisions.
+const ACL_TARGET: &str = "zenoh::net::routing::interceptor::access_control";
+/// Decisions zenoh makes ahead when it caches a key expression: one per kind of message.
+const CACHED_KINDS: u32 = 9;
+/// Distinct refusals kept for the log at most; later ones are only counted.
+const KEPT_AT_MOST: usize = 256;
+
+static DENIED: AtomicU64 = AtomicU64::new(0);
+static REFUSALS: Mutex<Refusals> = Mutex::new(Refusals {
+    seen: Vec::new(),
+    names: Vec::new(),
+    fresh: Vec::new(),
+});
+
+thread_local! {
+    /// Decisions still to come of a cache computation on this thread.
+    static CACHING: Cell<u32> = const { Cell::new(0) };
+}
+
+/// Messages and declarations the router refused in this process so far.
+pub fn denied() -> u64 {
+    DENIED.load(Ordering::Relaxed)
+}
+
+/// The refusals of a new kind (peer, message, key) since the last call, each as one line
+/// that names the peer.
+pub fn take_refusals() -> Vec<String> {
+    REFUSALS
+        .lock()
+        .map(|mut r| std::mem::take(&mut r.fresh))
+        .unwrap_or_default()
+}
+
+/// The tracing layer that counts refusals; the process's logging installs it.
+pub fn layer<S>() -> impl Layer<S>
+where
+    S: Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+{
+    Decisions.with_filter(Targets::new().with_target(ACL_TARGET, tracing::Level::TRACE))
+}
+
+struct Refusals {
+    /// (zid, what) of the refusals kept.
+    seen: Vec<(String, String)>,
+    /// zid → the identity zenoh named it with.
+    names: Vec<(String, String)>,
+    fresh: Vec<String>,
+}
+
+impl Refusals {
+    fn name(&mut self, zid: &str, subject: &str) {
+        if self.names.len() < KEPT_AT_MOST && !self.names.iter().any(|(z, _)| z == zid) {
+            self.names.push((zid.to_string(), subject.to_string()));
+        }
+    }
+
+    fn refused(&mut self, zid: &str, what: &str) {
+        if self.seen.len() >= KEPT_AT_MOST || self.seen.iter().any(|(z, w)| z == zid && w == what) {
+            return;
+        }
+        self.seen.push((zid.to_string(), what.to_string()));
+        let who = self
+            .names
+            .iter()
+            .find(|(z, _)| z == zid)
+            .map_or(zid, |(_, n)| n.as_str());
+        self.fresh.push(format!("{who}: {what}"));
+    }
+}
+
+struct Decisions;
+
+impl<S: Subscriber> Layer<S> for Decisions {
+    fn on_event(&self, event: &Event<'_>, _: Context<'_, S>) {
+        let mut text = Message(String::new());
+        event.record(&mut text);
+        let text = text.0;
+        if text.starts_with("ACL (") && text.contains("caching permissions") {
+            CACHING.set(CACHED_KINDS);
+            return;
+        }
+        let cached = text.strip_prefix("Using cached result: ");
+        let decision = cached.unwrap_or(&text);
+        let (who, what, refused) = match decision.split_once(" is unauthorized to ") {
+            Some((who, what)) => (who, what, true),
+            None => match decision.split_once(" is authorized to ") {
+                Some((who, what)) => (who, what, false),
+                None => return,
+            },
+        };
+        let Ok(mut r) = REFUSALS.lock() else { return };
+        let zid = match who.split_once(" on ") {
+            Some((zid, subject)) => {
+                r.name(zid, subject);
+                zid
+            }
+            None => who,
+        };
+        if cached.is_none() && CACHING.get() > 0 {
+            CACHING.set(CACHING.get() - 1);
+            return;
+        }
+        if refused {
+            DENIED.fetch_add(1, Ordering::Relaxed);
+            r.refused(zid, what);
+        }
+    }
+}
+
+struct Message(String);
+
+impl Visit for Message {
+    fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            self.0 = format!("{value:?}");
+        }
+    }
+}
