@@ -305,6 +305,7 @@ impl ActorProcess {
             spec_hash: 0,
             net_hash: 0,
             stream: 0,
+            host: apex_proto::wire::hostname(),
         };
         let what = format!(
             "the replay of run {} at {}",
@@ -382,6 +383,7 @@ impl ActorProcess {
             spec_hash: envs.spec().hash(),
             net_hash: net.hash(),
             stream,
+            host: apex_proto::wire::hostname(),
         };
         let mut buf = Vec::new();
         hello.encode(run.hash(), &mut buf);

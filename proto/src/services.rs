@@ -81,6 +81,8 @@ pub enum Service {
     Control,
     /// learner → watchers (the launcher): [`crate::wire::Progress`]
     Progress,
+    /// replay → watchers (the launcher): [`crate::wire::ActorEvent`]
+    Actors,
     /// replay → actors: [`crate::wire::Stop`], the run is over.
     Stop,
     /// replay → actors: [`crate::wire::Ack`], how far each actor's stream is taken.
@@ -100,6 +102,7 @@ impl Service {
             Self::SampleReply => "sample-reply",
             Self::Control => "control",
             Self::Progress => "progress",
+            Self::Actors => "actors",
             Self::Stop => "stop",
             Self::Acks => "acks",
             Self::Join => "join",

@@ -10,8 +10,11 @@
 //! `apex_actor_spool_batches`, and how stale its weights are: `apex_actor_weight_lag` in
 //! grad steps and `apex_actor_weight_age_seconds`, the time since the learner moved past the
 //! version the actor acts with.
+//!
+//! Joins and each link going down or coming back are also events ([`Links::take_events`])
+//! that the replay publishes for the run's output.
 
-use apex_proto::wire::Heartbeat;
+use apex_proto::wire::{ActorChange, ActorEvent, Heartbeat, Hello};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
@@ -22,10 +25,13 @@ pub const LEASE: Duration = Duration::from_secs(5);
 pub(crate) struct Links {
     actors: HashMap<u32, ActorLink>,
     learner: LearnerClock,
+    events: Vec<ActorEvent>,
     metrics: Metrics,
 }
 
 struct ActorLink {
+    pid: u32,
+    host: String,
     last_heartbeat: Instant,
     up: bool,
     /// The newest heartbeat's `sent_us`, echoed in acks.
@@ -76,6 +82,7 @@ impl Links {
         Self {
             actors: HashMap::new(),
             learner: LearnerClock::default(),
+            events: Vec::new(),
             metrics: metrics.clone(),
         }
     }
@@ -83,6 +90,8 @@ impl Links {
     fn link(&mut self, actor: u32) -> &mut ActorLink {
         let m = &self.metrics;
         self.actors.entry(actor).or_insert_with(|| ActorLink {
+            pid: 0,
+            host: String::new(),
             last_heartbeat: Instant::now(),
             up: true,
             echo: 0,
@@ -90,6 +99,30 @@ impl Links {
             reported_reconnects: 0,
             m: LinkMetrics::new(m, actor),
         })
+    }
+
+    /// An actor process's hello, accepted for the first time.
+    pub(crate) fn joined(&mut self, hello: &Hello) {
+        let l = self.link(hello.id);
+        (l.pid, l.host) = (hello.pid, hello.host.clone());
+        l.last_heartbeat = Instant::now();
+        self.event(hello.id, ActorChange::Joined);
+    }
+
+    fn event(&mut self, actor: u32, change: ActorChange) {
+        if let Some(l) = self.actors.get(&actor) {
+            self.events.push(ActorEvent {
+                actor,
+                pid: l.pid,
+                change,
+                host: l.host.clone(),
+            });
+        }
+    }
+
+    /// The joins and link changes since the last call.
+    pub(crate) fn take_events(&mut self) -> Vec<ActorEvent> {
+        std::mem::take(&mut self.events)
     }
 
     /// A heartbeat of `len` bytes.
@@ -100,10 +133,8 @@ impl Links {
         );
         let l = self.link(hb.actor);
         l.last_heartbeat = Instant::now();
-        if !l.up {
-            l.up = true;
-            tracing::info!(actor = hb.actor, "actor's link is back");
-        }
+        let back = !l.up;
+        l.up = true;
         l.echo = hb.sent_us;
         l.m.up.set(1.0);
         l.m.rtt.set(hb.rtt_us as f64 * 1e-6);
@@ -122,6 +153,10 @@ impl Links {
             &mut l.reported_reconnects,
             hb.reconnects as u64,
         );
+        if back {
+            tracing::info!(actor = hb.actor, "actor's link is back");
+            self.event(hb.actor, ActorChange::LinkBack);
+        }
     }
 
     /// `len` bytes of transitions from `actor`.
@@ -141,6 +176,7 @@ impl Links {
 
     /// Marks the actors whose lease ran out as down.
     pub(crate) fn expire(&mut self) {
+        let mut down = Vec::new();
         for (&actor, l) in self.actors.iter_mut() {
             if l.up && l.last_heartbeat.elapsed() >= LEASE {
                 l.up = false;
@@ -150,7 +186,11 @@ impl Links {
                     silent_s = l.last_heartbeat.elapsed().as_secs(),
                     "actor's link is down (no heartbeat): its batches are taken again when it returns"
                 );
+                down.push(actor);
             }
+        }
+        for actor in down {
+            self.event(actor, ActorChange::LinkDown);
         }
     }
 }

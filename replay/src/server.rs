@@ -95,6 +95,8 @@ struct Io {
     stop: Sender,
     /// Tells each actor how far its stream is taken.
     acks: Sender,
+    /// Tells the run's output of actors joining and of their links.
+    actors: Sender,
     wake: Wake,
     /// Answers remote actors' join questions while the run listens for them.
     _join: Option<Served>,
@@ -219,6 +221,7 @@ impl Server {
             replies: link.sender(Service::SampleReply)?,
             stop: link.sender(Service::Stop)?,
             acks: link.sender(Service::Acks)?,
+            actors: link.sender(Service::Actors)?,
             wake: link.wake(Role::Replay)?,
             _join: link.serve(Service::Join, answer)?,
             _link: link,
@@ -300,6 +303,12 @@ impl Server {
         while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
         st.acknowledge(&io.acks);
         st.links.expire();
+        for e in st.links.take_events() {
+            e.encode(st.expect.run, &mut st.buf);
+            if let Err(e) = io.actors.send(&st.buf) {
+                tracing::debug!(error = %e, "actor event not sent");
+            }
+        }
         catch_up(
             &st.m.overflowed,
             &mut st.overflowed,
@@ -532,7 +541,13 @@ impl State {
                         // Actors repeat their hello until they hear from the replay.
                         if self.hellos.insert((h.id, h.pid)) {
                             self.m.actors.inc(1);
-                            tracing::info!(actor = h.id, pid = h.pid, "actor connected");
+                            tracing::info!(
+                                actor = h.id,
+                                pid = h.pid,
+                                host = h.host,
+                                "actor connected"
+                            );
+                            self.links.joined(&h);
                         }
                     }
                     Err(e) => {

@@ -12,7 +12,7 @@ use crate::TrainConfig;
 use crate::run_dir::{self, RunError, io};
 use apex_learner::TrainSummary;
 use apex_process as process;
-use apex_proto::wire::Progress;
+use apex_proto::wire::{ActorChange, ActorEvent, Progress, hostname};
 use apex_proto::{RunId, Service};
 use apex_transport::Link;
 use std::path::{Path, PathBuf};
@@ -154,6 +154,24 @@ impl Drop for Launcher {
     }
 }
 
+/// One line of the run's output per actor event, saying where the actor runs.
+fn report(e: &ActorEvent, here: &str) {
+    let place = match e.host.as_str() {
+        h if h == here => "this host".to_string(),
+        h => format!("{h} (another host)"),
+    };
+    match e.change {
+        ActorChange::Joined => {
+            tracing::info!(actor = e.actor, pid = e.pid, "actor joined from {place}")
+        }
+        ActorChange::LinkDown => tracing::warn!(
+            actor = e.actor,
+            "actor on {place}: link down (no heartbeat); the run goes on without it"
+        ),
+        ActorChange::LinkBack => tracing::info!(actor = e.actor, "actor on {place}: link back"),
+    }
+}
+
 fn exited(p: &mut Proc) -> Option<ExitStatus> {
     p.child.try_wait().ok().flatten()
 }
@@ -270,6 +288,8 @@ fn supervise(
     // The learner's progress messages, for the display.
     let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher")?;
     let progress = link.receiver(Service::Progress)?;
+    let actors = link.receiver(Service::Actors)?;
+    let here = hostname();
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
             tracing::info!("stopping: learner first, for its final checkpoint");
@@ -295,6 +315,13 @@ fn supervise(
             tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it");
             l.procs.retain(|p| p.role != role);
             l.spawn("apex-actor", &role, &actor_args(i, *count))?;
+        }
+        let drained = actors.drain(|b| match ActorEvent::decode(b, l.run_id.hash()) {
+            Ok(e) => report(&e, &here),
+            Err(e) => tracing::debug!(error = %e, "actor event refused"),
+        });
+        if let Err(e) = drained {
+            tracing::debug!(error = %e, "actor events receive failed");
         }
         let mut newest = None;
         if let Err(e) = progress.drain(|b| newest = Progress::decode(b, l.run_id.hash()).ok()) {

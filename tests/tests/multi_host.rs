@@ -151,11 +151,17 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
         "{received} + {not_taken} < {collected}: {stats}"
     );
     assert_eq!(stats["size"].as_u64().unwrap(), received, "{stats}");
-    // The replay saw the cut actor's lease run out.
+    // The replay saw the cut actor's lease run out, and the run's output said so.
     let replay_log = log_of(&run, "logs/replay.log");
     assert!(
         replay_log.contains("actor's link is down") && replay_log.contains("actor=101"),
         "{replay_log}"
+    );
+    assert!(
+        train_log
+            .lines()
+            .any(|l| l.contains("link down") && l.contains("actor=101")),
+        "{train_log}"
     );
     // Access control let everything of the actors' part through, on real interfaces too.
     assert_eq!(stats["acl_denied"], 0, "{stats}");

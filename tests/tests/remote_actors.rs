@@ -52,7 +52,7 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
             .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
             .args(["--run-id", &id, "--run-dir"])
             .arg(&run)
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", "warn,apex_run=info")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped()),
     );
@@ -65,6 +65,15 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
         stderr
     };
     let wall = start.elapsed();
+    // The launcher's output names each actor that joined, and where from.
+    for id in [100, 101] {
+        let joined = format!("actor={id}");
+        assert!(
+            out.lines()
+                .any(|l| l.contains("actor joined from") && l.contains(&joined)),
+            "{out}"
+        );
+    }
     for (actor, id) in [(&mut early, 100), (&mut late, 101)] {
         let status = wait_exit(actor, Duration::from_secs(30));
         let log = std::fs::read_to_string(dir.path().join(format!("actor-{id}.log"))).unwrap();

@@ -37,6 +37,11 @@ impl Writer<'_> {
     pub(crate) fn bytes(&mut self, v: &[u8]) {
         self.buf.extend_from_slice(v);
     }
+    /// u32 length + UTF-8.
+    pub(crate) fn text(&mut self, v: &str) {
+        self.u32(v.len() as u32);
+        self.bytes(v.as_bytes());
+    }
 }
 
 pub(crate) struct Reader<'a> {
@@ -65,6 +70,18 @@ impl<'a> Reader<'a> {
         let mut a = [0u8; N];
         a.copy_from_slice(self.take(N, field)?);
         Ok(a)
+    }
+
+    /// A [`Writer::text`] of at most `max` bytes.
+    pub(crate) fn text(&mut self, field: &'static str, max: usize) -> Result<String, WireError> {
+        let n = self.u32(field)? as usize;
+        if n > max {
+            return Err(WireError::Insane {
+                field,
+                value: n as u64,
+            });
+        }
+        String::from_utf8(self.take(n, field)?.to_vec()).map_err(|_| WireError::NotText { field })
     }
 
     pub(crate) fn u8(&mut self, field: &'static str) -> Result<u8, WireError> {

@@ -23,8 +23,10 @@ impl Role {
 /// or networks differ from its own ([`Hello::check`]) and drops what it sends. Body: role u8,
 /// reserved u8 × 3, pid u32, env spec hash u64 ([`crate::RunSpec::hash`]), network spec hash
 /// u64 (of the policy it loads weights into; 0 = says nothing about networks), stream u32 (of
-/// its transition batches, so the replay acknowledges it before its first batch is taken).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// its transition batches, so the replay acknowledges it before its first batch is taken),
+/// host (u32 length + UTF-8, at most [`MAX_HOST`] bytes: the machine it runs on, for the
+/// run's output).
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Hello {
     pub role: Role,
     pub id: u32,
@@ -32,6 +34,24 @@ pub struct Hello {
     pub spec_hash: u64,
     pub net_hash: u64,
     pub stream: u32,
+    pub host: String,
+}
+
+/// The longest host name a [`Hello`] or [`ActorEvent`] carries (a DNS name is at most 253).
+pub const MAX_HOST: usize = 255;
+
+/// This machine's name (`/etc/hostname`, or `HOSTNAME`), for [`Hello::host`].
+pub fn hostname() -> String {
+    let name = std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_default();
+    let name = name.trim();
+    let mut end = name.len().min(MAX_HOST);
+    while !name.is_char_boundary(end) {
+        end -= 1;
+    }
+    name[..end].to_string()
 }
 
 impl Hello {
@@ -49,6 +69,7 @@ impl Hello {
         w.u64(self.spec_hash);
         w.u64(self.net_hash);
         w.u32(self.stream);
+        w.text(&self.host);
     }
 
     /// Refuses a peer started for another env or other networks, naming which differs.
@@ -91,6 +112,7 @@ impl Hello {
         let spec_hash = r.u64("spec_hash")?;
         let net_hash = r.u64("net_hash")?;
         let stream = r.u32("stream")?;
+        let host = r.text("host", MAX_HOST)?;
         r.finish()?;
         Ok(Self {
             role,
@@ -98,6 +120,7 @@ impl Hello {
             pid,
             spec_hash,
             net_hash,
+            host,
             stream,
         })
     }
@@ -156,5 +179,68 @@ impl Heartbeat {
         };
         r.finish()?;
         Ok(hb)
+    }
+}
+
+/// What became of an actor, as the replay sees it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActorChange {
+    /// Its hello was accepted (once per process).
+    Joined = 1,
+    /// Its heartbeats stopped for the replay's lease.
+    LinkDown = 2,
+    /// Its heartbeats returned.
+    LinkBack = 3,
+}
+
+/// Replay → watchers (the launcher): an actor joined, or its link went down or came back, so
+/// the run's output shows actors of other hosts too. Body: pid u32, change u8, 3 reserved,
+/// host (as in [`Hello`]); the header's sender is the actor.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ActorEvent {
+    pub actor: u32,
+    pub pid: u32,
+    pub change: ActorChange,
+    pub host: String,
+}
+
+impl ActorEvent {
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::ActorEvent,
+            run,
+            sender: self.actor,
+            seq: 0,
+        };
+        let mut w = start(buf, &header);
+        w.u32(self.pid);
+        w.u8(self.change as u8);
+        w.bytes(&[0; 3]);
+        w.text(&self.host);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (h, mut r) = open(bytes, Kind::ActorEvent, run)?;
+        let pid = r.u32("pid")?;
+        let change = match r.u8("change")? {
+            1 => ActorChange::Joined,
+            2 => ActorChange::LinkDown,
+            3 => ActorChange::LinkBack,
+            v => {
+                return Err(WireError::Insane {
+                    field: "change",
+                    value: v as u64,
+                });
+            }
+        };
+        r.take(3, "reserved")?;
+        let host = r.text("host", MAX_HOST)?;
+        r.finish()?;
+        Ok(Self {
+            actor: h.sender,
+            pid,
+            change,
+            host,
+        })
     }
 }

@@ -21,26 +21,14 @@ impl RunInfo {
             seq: 0,
         };
         let mut w = start(buf, &header);
-        for text in [&self.spec_json, &self.config_toml] {
-            w.u32(text.len() as u32);
-            w.bytes(text.as_bytes());
-        }
+        w.text(&self.spec_json);
+        w.text(&self.config_toml);
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
         let (_, mut r) = open(bytes, Kind::RunInfo, run)?;
-        let mut text = |field: &'static str| -> Result<String, WireError> {
-            let n = r.u32(field)? as usize;
-            if n > MAX_TEXT {
-                return Err(WireError::Insane {
-                    field,
-                    value: n as u64,
-                });
-            }
-            String::from_utf8(r.take(n, field)?.to_vec()).map_err(|_| WireError::NotText { field })
-        };
-        let spec_json = text("spec_json")?;
-        let config_toml = text("config_toml")?;
+        let spec_json = r.text("spec_json", MAX_TEXT)?;
+        let config_toml = r.text("config_toml", MAX_TEXT)?;
         r.finish()?;
         Ok(Self {
             spec_json,

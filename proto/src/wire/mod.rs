@@ -27,7 +27,7 @@ mod sample;
 mod transitions;
 mod weights;
 
-pub use control::{Heartbeat, Hello, Role};
+pub use control::{ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, Role, hostname};
 pub use join::{RunInfo, Stop};
 pub use priorities::PriorityUpdate;
 pub use progress::Progress;
@@ -41,7 +41,8 @@ pub const MAGIC: [u8; 4] = *b"APXW";
 /// 2: [`Hello`] carries the network spec hash, [`PriorityUpdate`] the learner's grad step;
 /// [`Progress`] is new. 3: [`RunInfo`], [`Stop`] and [`Ack`] are new (actors on other hosts),
 /// a [`TransitionBatch`] names its stream. 4: a [`Heartbeat`] reports its link (round trip,
-/// bytes, spool, reconnects), an [`Ack`] echoes the heartbeat's clock.
+/// bytes, spool, reconnects), an [`Ack`] echoes the heartbeat's clock, a [`Hello`] names its
+/// host; [`ActorEvent`] is new.
 pub const VERSION: u16 = 4;
 pub const HEADER_LEN: usize = 32;
 
@@ -64,6 +65,7 @@ pub enum Kind {
     RunInfo = 9,
     Stop = 10,
     Ack = 11,
+    ActorEvent = 12,
 }
 
 impl Kind {
@@ -80,6 +82,7 @@ impl Kind {
             9 => Self::RunInfo,
             10 => Self::Stop,
             11 => Self::Ack,
+            12 => Self::ActorEvent,
             _ => return None,
         })
     }

@@ -137,9 +137,34 @@ fn every_message_round_trips() {
         spec_hash: 5,
         net_hash: 6,
         stream: 1,
+        host: "robot-pc".into(),
     };
     h.encode(RUN, &mut buf);
     assert_eq!(Hello::decode(&buf, RUN).unwrap(), h);
+    // A host name past the limit is refused, naming the field.
+    let long = Hello {
+        host: "x".repeat(MAX_HOST + 1),
+        ..h.clone()
+    };
+    long.encode(RUN, &mut buf);
+    assert!(matches!(
+        Hello::decode(&buf, RUN),
+        Err(WireError::Insane { field: "host", .. })
+    ));
+    for change in [
+        ActorChange::Joined,
+        ActorChange::LinkDown,
+        ActorChange::LinkBack,
+    ] {
+        let e = ActorEvent {
+            actor: 100,
+            pid: 7,
+            change,
+            host: "robot-pc".into(),
+        };
+        e.encode(RUN, &mut buf);
+        assert_eq!(ActorEvent::decode(&buf, RUN).unwrap(), e);
+    }
     assert_eq!(h.check(5, Some(6)), Ok(()));
     assert_eq!(h.check(5, None), Ok(()));
     let env = h.check(4, Some(6)).unwrap_err();
