@@ -22,7 +22,9 @@ use apex_proto::wire::{
 };
 use apex_proto::{RunDir, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
-use apex_transport::{Link, Receiver, Sender, Served, TransportConfig, TransportError, Wake};
+use apex_transport::{
+    Link, Receiver, Relay, Sender, Served, TransportConfig, TransportError, Wake,
+};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
@@ -100,6 +102,8 @@ struct Io {
     wake: Wake,
     /// Answers remote actors' join questions while the run listens for them.
     _join: Option<Served>,
+    /// The learner's newest weights, for remote actors to pull.
+    weights: Option<Relay>,
     // Keeps the node (and its services) alive as long as the ports.
     _link: Link,
 }
@@ -224,6 +228,7 @@ impl Server {
             actors: link.sender(Service::Actors)?,
             wake: link.wake(Role::Replay)?,
             _join: link.serve(Service::Join, answer)?,
+            weights: link.relay(Service::Weights)?,
             _link: link,
         };
         if !cfg.transport.listen.is_empty() {
@@ -300,6 +305,9 @@ impl Server {
     /// One pass over every queue.
     pub fn poll(&mut self) -> Result<(), ServerError> {
         let (io, st) = (&self.io, &mut self.state);
+        if let Some(w) = &io.weights {
+            w.pump()?;
+        }
         while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
         st.acknowledge(&io.acks);
         st.links.expire();

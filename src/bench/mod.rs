@@ -76,10 +76,17 @@ pub struct BenchArgs {
     /// The env to step (envs).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
-    /// Ingest: the actors are remote, over zenoh on loopback (plain TCP unless named), not
+    /// Ingest, broadcast: the actors are remote, over zenoh (plain TCP unless named), not
     /// shared memory.
     #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "tcp")]
     remote: Option<NetLink>,
+    /// With --remote: the address the other side connects to (the replay listens on all
+    /// addresses then); default loopback.
+    #[arg(long, requires = "remote")]
+    host: Option<String>,
+    /// Broadcast with --remote: run the subscribers in this network namespace (`ip netns`).
+    #[arg(long, requires = "remote")]
+    netns: Option<String>,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,

@@ -5,11 +5,16 @@
 //!   into its 1M prioritized replay; the rate is what the replay took per second, from the
 //!   first transition in to the last (its metrics are read at those two ends only). Each
 //!   producer sends as an actor does, through an [`Outbox`] (its window of unacknowledged
-//!   batches). `--remote`: over zenoh (TCP on loopback) instead of shared memory. Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
+//!   batches). Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
 //! - `broadcast`: a policy's weights of about `--bytes` to K subscriber processes; the time from
 //!   send until the last of them holds a decoded policy it can act with (each looks for new
 //!   weights every 100 µs, as an actor does between steps). Peer: `qblob 20000000 20` (one
 //!   receiver, which holds a copy of the bytes).
+//!
+//! `--remote tcp|tls|quic`: the other side is on another host, over zenoh, through an
+//! `apex-replay` (the run's router) listening on `--host` (loopback unless given); with
+//! `--netns NS` the other side runs in that network namespace (`scripts/bench-remote-weights`
+//! makes one behind a link with `tc netem` delay and loss).
 //!
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
@@ -56,70 +61,121 @@ impl Drop for Kids {
     }
 }
 
-pub fn ingest(args: &BenchArgs) -> Result<()> {
-    if let (Some("producer"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        let tls = args.certs.as_deref().map(|d| files(d, "bench"));
-        return produce(&RunId::new(id)?, args, args.connect.as_deref(), tls);
-    }
-    let dir = tempfile::tempdir()?;
-    let spec = RunSpec {
-        env_id: "bench".into(),
-        observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
-        action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
-        max_episode_steps: 1000,
-    };
-    std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
-    // Nothing samples: this is the actors → replay path alone.
-    let zenoh = match args.remote {
-        Some(link) => Some(format!("{}/127.0.0.1:{}", link.name(), free_port()?)),
-        None => None,
-    };
-    let secure = matches!(args.remote, Some(NetLink::Tls | NetLink::Quic));
-    let certs = dir.path().join("certs");
-    let mut listen = match &zenoh {
-        Some(e) => format!("[transport]\nlisten = [\"{e}\"]\n"),
-        None => String::new(),
-    };
-    if secure {
-        apex_transport::certs::init(&certs)?;
-        for name in ["learner", "bench"] {
-            apex_transport::certs::issue(&certs, name, &[])?;
+/// A bench's run directory (the peers' obs/act sizes, `config` plus a rate limiter that
+/// never lets anything be sampled) and, with `--remote`, the zenoh endpoint and certificates
+/// the other side uses: the replay listens on `--host` (loopback unless given) for it.
+struct Setup {
+    dir: tempfile::TempDir,
+    /// Where the other side connects, and its certificate directory (tls, quic).
+    connect: Option<String>,
+    certs: Option<std::path::PathBuf>,
+}
+
+impl Setup {
+    fn new(args: &BenchArgs, config: &str) -> Result<Self> {
+        let dir = tempfile::tempdir()?;
+        let spec = RunSpec {
+            env_id: "bench".into(),
+            observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
+            action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
+            max_episode_steps: 1000,
+        };
+        std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
+        let mut config = format!("{config}[rate_limiter]\nmin_size = 1000000000000\n");
+        let (mut connect, mut certs) = (None, None);
+        if let Some(link) = args.remote {
+            let port = free_port()?;
+            let host = args.host.as_deref().unwrap_or("127.0.0.1");
+            let listen = match host {
+                "127.0.0.1" => host,
+                _ => "0.0.0.0",
+            };
+            config += &format!(
+                "[transport]\nlisten = [\"{}/{listen}:{port}\"]\n",
+                link.name()
+            );
+            connect = Some(format!("{}/{host}:{port}", link.name()));
+            if link != NetLink::Tcp {
+                let d = dir.path().join("certs");
+                apex_transport::certs::init(&d)?;
+                apex_transport::certs::issue(&d, "learner", &[host.to_string()])?;
+                apex_transport::certs::issue(&d, "bench", &[])?;
+                let t = files(&d, "learner");
+                config += &format!(
+                    "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
+                    t.ca, t.cert, t.key
+                );
+                certs = Some(d);
+            } else if listen != "127.0.0.1" {
+                config += "insecure = true\n";
+            }
         }
-        let t = files(&certs, "learner");
-        listen += &format!(
-            "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
-            t.ca, t.cert, t.key
-        );
+        std::fs::write(dir.path().join("config.toml"), config)?;
+        Ok(Self {
+            dir,
+            connect,
+            certs,
+        })
     }
-    std::fs::write(
-        dir.path().join("config.toml"),
-        format!(
-            "[prioritized]\ncapacity = 1000000\n[rate_limiter]\nmin_size = 1000000000000\n{listen}"
-        ),
-    )?;
-    let replay_bin = sibling("apex-replay")?;
-    for rep in 0..args.reps {
-        let run = run_id(&format!("ingest{rep}"))?;
-        let mut kids = Kids(Vec::new());
-        kids.0.push(
-            Command::new(&replay_bin)
-                .arg("--run-dir")
-                .arg(dir.path())
-                .args(["--run-id", run.as_str()])
-                .env("RUST_LOG", "warn")
-                .spawn()
-                .with_context(|| format!("starting {}", replay_bin.display()))?,
-        );
+
+    /// Starts `apex-replay` for `run`; returns it once its metrics endpoint is up.
+    fn replay(&self, run: &RunId) -> Result<(Child, std::net::SocketAddr)> {
+        let bin = sibling("apex-replay")?;
+        let child = Command::new(&bin)
+            .arg("--run-dir")
+            .arg(self.dir.path())
+            .args(["--run-id", run.as_str()])
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
         let start = Instant::now();
-        let addr = loop {
-            if let Some(a) = endpoint(dir.path(), "replay") {
-                break a;
+        loop {
+            if let Some(a) = endpoint(self.dir.path(), "replay") {
+                return Ok((child, a));
             }
             if start.elapsed() > Duration::from_secs(30) {
                 bail!("apex-replay did not start");
             }
             std::thread::sleep(Duration::from_millis(10));
-        };
+        }
+    }
+
+    /// The other side's flags: `--connect` and `--certs` when remote.
+    fn remote_args(&self) -> Vec<std::ffi::OsString> {
+        let mut a = Vec::new();
+        if let Some(e) = &self.connect {
+            a.extend(["--connect".into(), e.into()]);
+        }
+        if let Some(d) = &self.certs {
+            a.extend(["--certs".into(), d.into()]);
+        }
+        a
+    }
+}
+
+/// The other side's link: over zenoh to `connect` (with the bench's certificate from
+/// `certs`), or this host's shared memory.
+fn other_side(run: &RunId, args: &BenchArgs, name: &str) -> Result<Link> {
+    let cfg = TransportConfig {
+        tls: args.certs.as_deref().map(|d| files(d, "bench")),
+        ..TransportConfig::default()
+    };
+    Ok(match args.connect.as_deref() {
+        Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
+        None => Link::new(run, &cfg, name)?,
+    })
+}
+
+pub fn ingest(args: &BenchArgs) -> Result<()> {
+    if let (Some("producer"), Some(id)) = (args.role.as_deref(), &args.run_id) {
+        return produce(&RunId::new(id)?, args);
+    }
+    // Nothing samples: this is the actors → replay path alone.
+    let setup = Setup::new(args, "[prioritized]\ncapacity = 1000000\n")?;
+    for rep in 0..args.reps {
+        let run = run_id(&format!("ingest{rep}"))?;
+        let (replay, addr) = setup.replay(&run)?;
+        let mut kids = Kids(vec![replay]);
         let received = || -> f64 {
             fetch(addr, "/metrics")
                 .ok()
@@ -143,9 +199,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                         "--batches",
                         &args.batches.to_string(),
                     ])
-                    .args(zenoh.iter().flat_map(|e| ["--connect", e.as_str()]))
-                    .args(secure.then_some("--certs"))
-                    .args(secure.then_some(&certs))
+                    .args(setup.remote_args())
                     .spawn()?,
             );
         }
@@ -183,7 +237,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
             rate / 1e6,
             args.actors
         );
-        let _ = std::fs::remove_dir_all(dir.path().join("endpoints"));
+        let _ = std::fs::remove_dir_all(setup.dir.path().join("endpoints"));
     }
     Ok(())
 }
@@ -203,21 +257,10 @@ fn files(dir: &std::path::Path, name: &str) -> TlsFiles {
     }
 }
 
-fn produce(
-    run: &RunId,
-    args: &BenchArgs,
-    connect: Option<&str>,
-    tls: Option<TlsFiles>,
-) -> Result<()> {
+fn produce(run: &RunId, args: &BenchArgs) -> Result<()> {
     let (rows, batches) = (args.rows, args.batches);
-    let cfg = TransportConfig {
-        tls,
-        ..TransportConfig::default()
-    };
-    let link = match connect {
-        Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
-        None => Link::new(run, &cfg, "bench-producer")?,
-    };
+    let cfg = TransportConfig::default();
+    let link = other_side(run, args, "bench-producer")?;
     let tx = link.sender(Service::Transitions)?;
     tx.wait_for_receivers(1, Duration::from_secs(30))?;
     let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
@@ -289,15 +332,29 @@ fn policy(bytes: usize) -> Result<(Vec<u8>, u64)> {
 
 pub fn broadcast(args: &BenchArgs) -> Result<()> {
     if let (Some("subscriber"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        return subscribe(&RunId::new(id)?, args.reps * args.steps, args.bytes);
+        return subscribe(&RunId::new(id)?, args);
     }
     let run = run_id("broadcast")?;
+    let setup = Setup::new(args, "")?;
+    let mut kids = Kids(Vec::new());
+    // Remote: the replay's process relays the weights, as in a run.
+    if args.remote.is_some() {
+        kids.0.push(setup.replay(&run)?.0);
+    }
     let link = Link::new(&run, &TransportConfig::default(), "bench-learner")?;
     let tx = link.sender(Service::Weights)?;
-    let mut kids = Kids(Vec::new());
     let (got_tx, got) = std::sync::mpsc::channel::<(u64, u128)>();
     for _ in 0..args.actors {
-        let mut child = Command::new(sibling("apex")?)
+        // In another network namespace (`--netns`): an actor host behind a real link.
+        let mut cmd = match &args.netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(sibling("apex")?);
+                c
+            }
+            None => Command::new(sibling("apex")?),
+        };
+        let mut child = cmd
             .args([
                 "bench",
                 "broadcast",
@@ -314,6 +371,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
                 "--bytes",
                 &args.bytes.to_string(),
             ])
+            .args(setup.remote_args())
             .stdout(Stdio::piped())
             .spawn()?;
         let out = child.stdout.take().context("subscriber stdout")?;
@@ -337,10 +395,34 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
         got.recv_timeout(Duration::from_secs(30))
             .context("a subscriber did not come up")?;
     }
-    tx.wait_for_receivers(args.actors, Duration::from_secs(30))?;
     let (payload, config_hash) = policy(args.bytes)?;
     let mut buf = Vec::new();
     let mut version = 0;
+    // A slow link (netem) takes many seconds per snapshot.
+    let patience = Duration::from_secs(if args.remote.is_some() { 600 } else { 30 });
+    if args.remote.is_none() {
+        tx.wait_for_receivers(args.actors, Duration::from_secs(30))?;
+    } else {
+        // zenoh does not count remote subscribers: one untimed snapshot, sent until every
+        // subscriber holds it, says they are all connected.
+        version = 1;
+        WeightSnapshot {
+            version,
+            config_hash,
+            safetensors: payload.clone(),
+        }
+        .encode(run.hash(), &mut buf);
+        let (mut held, start) = (0, Instant::now());
+        while held < args.actors {
+            if start.elapsed() > patience {
+                bail!("{held} of {} remote subscribers got weights", args.actors);
+            }
+            tx.send(&buf)?;
+            while let Ok((v, _)) = got.recv_timeout(Duration::from_secs(5)) {
+                held += (v == version) as usize;
+            }
+        }
+    }
     for _ in 0..args.reps {
         let mut times = Vec::new();
         for _ in 0..args.steps {
@@ -355,7 +437,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             tx.send(&buf)?;
             let mut last = t0;
             for _ in 0..args.actors {
-                let (v, t) = got.recv_timeout(Duration::from_secs(30))?;
+                let (v, t) = got.recv_timeout(patience)?;
                 if v != version {
                     bail!("subscriber reported version {v}, expected {version}");
                 }
@@ -365,7 +447,9 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
         }
         times.sort_by(f64::total_cmp);
         println!(
-            "RESULT apex broadcast {} {:.3} actors={} ms (median of {})",
+            "RESULT apex broadcast{} {} {:.3} actors={} ms (median of {})",
+            args.remote
+                .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
             args.bytes,
             times[times.len() / 2],
             args.actors,
@@ -377,10 +461,12 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
 
 /// An actor's side: it looks for new weights between steps (here, every 100 µs) and loads
 /// the newest into a policy it can act with, as `apex-actor` does.
-fn subscribe(run: &RunId, versions: usize, bytes: usize) -> Result<()> {
-    let (_, config_hash) = policy(bytes)?;
+fn subscribe(run: &RunId, args: &BenchArgs) -> Result<()> {
+    // A remote subscriber also gets the publisher's first, untimed snapshot.
+    let versions = args.reps * args.steps + args.connect.is_some() as usize;
+    let (_, config_hash) = policy(args.bytes)?;
     let device = Device::flex();
-    let link = Link::new(run, &TransportConfig::default(), "bench-actor")?;
+    let link = other_side(run, args, "bench-actor")?;
     let rx = link.receiver(Service::Weights)?;
     rx.drain(|_| {})?;
     let mut out = std::io::stdout().lock();
@@ -398,6 +484,9 @@ fn subscribe(run: &RunId, versions: usize, bytes: usize) -> Result<()> {
         match newest {
             Some(w) => {
                 let (version, weights) = w?;
+                if version <= held {
+                    continue;
+                }
                 let (policy, _) = Policy::from_bytes(weights, &device)?;
                 std::hint::black_box(policy);
                 held = version;

@@ -2,7 +2,7 @@
 //! on the learner's side and `apex-actor --connect … --run-id …` with no copy of the run. Here
 //! over loopback; `multi_host.rs` runs the same across network namespaces.
 
-use apex_proto::wire::{Header, Role, RunInfo, VERSION};
+use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
@@ -340,12 +340,8 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
         link
     };
     let (honest, intruder) = (remote("robot-1"), remote("robot-2"));
-    // The learner's side: the replay's host, over the router's unix socket.
-    let local = TransportConfig {
-        listen: vec![endpoint.clone()],
-        ..Default::default()
-    };
-    let learner = Link::for_role(&run, &local, Role::Learner, "acl-test-learner").unwrap();
+    // The learner's side, on the replay's host: the replay relays its weights.
+    let learner = Link::new(&run, &TransportConfig::default(), "acl-test-learner").unwrap();
     let weights_in = honest.receiver(Service::Weights).unwrap();
     let transitions_out = honest.sender(Service::Transitions).unwrap();
     let (real, fake) = (

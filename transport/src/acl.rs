@@ -1,17 +1,16 @@
 //! What a process on another host may do on the run's zenoh router, and counting what it was
 //! refused.
 //!
-//! The router (the replay's process) sorts its clients by the link they came on:
-//! - **local**: the run's own host, over the router's unix socket ([`crate::net::local_socket`];
-//!   only the run's user can open it). The learner publishes weights this way. Local
-//!   processes are trusted as far as the run's shared memory already trusts them.
-//! - **remote**: everyone on `tcp/`, `tls/` or `quic/` — authenticated by its certificate
-//!   when the run uses TLS, but still only an actor. It may put transitions and control
-//!   (hello, heartbeats), subscribe to weights, stop and acknowledgements, ask to join and
-//!   for the current weights; it sees which of those have a receiver. Anything else is
-//!   denied: it cannot publish weights, read other actors' transitions, or reach sampling
-//!   (which never leaves the host anyway). Wildcard subscriptions (`apex/**`) are denied
-//!   too, since a rule must cover the whole key expression.
+//! Every client of the router (the replay's process) is on another host — the processes of
+//! the run's own host use shared memory, and the replay itself is the router's own session,
+//! which access control does not judge. A client is authenticated by its certificate when the
+//! run uses TLS, but it is still only an actor: it may put transitions and control (hello,
+//! heartbeats), subscribe to stop and acknowledgements, and ask to join and for newer
+//! weights (the replay answers; see [`crate::net`]); it sees which of those have a receiver.
+//! Anything else is denied: it cannot publish or serve weights, read other actors'
+//! transitions, or reach sampling (which never leaves the host anyway). Wildcard
+//! subscriptions (`apex/**`) are denied too, since a rule must cover the whole key
+//! expression.
 //!
 //! zenoh reports its decisions only as `trace` events of its access-control module; [`layer`]
 //! is that module's one trace subscriber. It counts the refusals of real messages
@@ -19,8 +18,8 @@
 //! with the peer's identity (interface, certificate name, link, zenoh id) for the replay to
 //! log ([`take_refusals`]). zenoh also decides every kind of message for a key expression
 //! ahead, when a peer declares it (its cache): those nine decisions follow a "caching
-//! permissions" event on the same thread, and are not counted — which needs the subjects
-//! disjoint (one decision per kind).
+//! permissions" event on the same thread, and are not counted — which needs each peer to
+//! match one subject (one decision per kind).
 
 use apex_proto::{RunId, Service};
 use serde_json::{Value, json};
@@ -40,21 +39,16 @@ pub(crate) fn config(run: &RunId) -> Value {
         let keys: Vec<String> = services.iter().map(|&s| run.service(s)).collect();
         json!({ "id": id, "flows": [flow], "messages": messages, "permission": "allow", "key_exprs": keys })
     };
-    let remote = [
+    let rules = [
         rule("remote-sends", "ingress", &["put"], &[Transitions, Control]),
         rule(
             "remote-subscribes",
             "ingress",
             &["declare_subscriber"],
-            &[Weights, Stop, Acks],
+            &[Stop, Acks],
         ),
         rule("remote-asks", "ingress", &["query"], &[Join, Weights]),
-        rule(
-            "remote-receives",
-            "egress",
-            &["put"],
-            &[Weights, Stop, Acks],
-        ),
+        rule("remote-receives", "egress", &["put"], &[Stop, Acks]),
         rule("remote-is-answered", "egress", &["reply"], &[Join, Weights]),
         rule(
             "remote-sees-receivers",
@@ -63,36 +57,13 @@ pub(crate) fn config(run: &RunId) -> Value {
             &[Transitions, Control, Join, Weights],
         ),
     ];
-    let remote_ids: Vec<&Value> = remote.iter().map(|r| &r["id"]).collect();
-    let all = [
-        "put",
-        "delete",
-        "declare_subscriber",
-        "query",
-        "reply",
-        "declare_queryable",
-        "liveliness_token",
-        "liveliness_query",
-        "declare_liveliness_subscriber",
-    ];
-    let mut rules = remote.to_vec();
-    rules.push(json!({
-        "id": "local", "flows": ["ingress", "egress"], "messages": all,
-        "permission": "allow", "key_exprs": ["**"],
-    }));
+    let ids: Vec<&Value> = rules.iter().map(|r| &r["id"]).collect();
     json!({
         "enabled": true,
         "default_permission": "deny",
         "rules": rules,
-        // Disjoint, so that a local client is never also judged (and logged) as a remote one.
-        "subjects": [
-            { "id": "remote", "link_protocols": ["tcp", "tls", "quic"] },
-            { "id": "local", "link_protocols": ["unixsock-stream"] },
-        ],
-        "policies": [
-            { "rules": remote_ids, "subjects": ["remote"] },
-            { "rules": ["local"], "subjects": ["local"] },
-        ],
+        "subjects": [{ "id": "remote" }],
+        "policies": [{ "rules": ids, "subjects": ["remote"] }],
     })
 }
 

@@ -7,12 +7,13 @@
 //!
 //! Which carriers a link has follows from the run's config and the process's role:
 //! - every process of the run's host speaks iceoryx2;
-//! - with `transport.listen` set, the replay is also the run's zenoh router on those endpoints
-//!   and the learner its client, so remote actors get weights and send transitions;
+//! - with `transport.listen` set, the replay is also the run's zenoh router on those endpoints:
+//!   remote actors send it transitions, and it relays the learner's weights to them
+//!   ([`Link::relay`]);
 //! - a remote actor ([`Link::remote`]) speaks zenoh only, to the endpoint it was given.
 //!
-//! Only transitions, control, weights, stop and join cross hosts ([`net`]); sampling and
-//! priorities stay between the replay and the learner on their host.
+//! Only transitions, control, weights, acks, stop and join cross hosts ([`net`]); sampling
+//! and priorities stay between the replay and the learner on their host.
 //!
 //! Every receiving role has one *wake* event (`apex/<run>/wake-<role>`): a sender notifies it
 //! after each message, and the receiver sleeps on it instead of polling, which matters when
@@ -90,7 +91,7 @@ impl Link {
     }
 
     /// [`Link::new`] for the replay or the learner: with `cfg.listen` set, the replay also
-    /// listens for other hosts and the learner reaches them through it.
+    /// listens for other hosts.
     pub fn for_role(
         run: &RunId,
         cfg: &TransportConfig,
@@ -101,8 +102,7 @@ impl Link {
         let side = match role {
             _ if cfg.listen.is_empty() => None,
             Role::Replay => Some(net::Side::Listen(cfg.listen.clone())),
-            Role::Learner => Some(net::Side::Local),
-            Role::Actor => None,
+            Role::Learner | Role::Actor => None,
         };
         let net = side.map(|s| net::Net::open(run, cfg, &s)).transpose()?;
         let signal = match (&net, role) {
@@ -192,6 +192,20 @@ impl Link {
             .transpose()
     }
 
+    /// Offers the newest of `service`'s messages on this host to the receivers of other
+    /// hosts: each asks for a newer one than it holds and gets it at its own link's pace
+    /// (the replay relays the learner's weights this way; [`Relay::pump`] forwards).
+    /// `None` on a link that reaches no other host.
+    pub fn relay(&self, service: Service) -> Result<Option<Relay>, TransportError> {
+        match (&self.ipc, &self.net) {
+            (Some(i), Some(n)) => Ok(Some(Relay {
+                from: i.receiver(service)?,
+                to: n.offer(service)?,
+            })),
+            _ => Ok(None),
+        }
+    }
+
     /// Asks the run a question; `Ok(None)` when nobody answered within `timeout` (the other
     /// side is not up, or the link is down), [`TransportError::Refused`] with the reason when
     /// it said no.
@@ -270,6 +284,27 @@ fn spawn_waker(
             what: "wake thread".into(),
             detail: "ended before opening its notifier".into(),
         }),
+    }
+}
+
+/// This host's newest message of a service, offered to other hosts ([`Link::relay`]).
+pub struct Relay {
+    from: ipc::Receiver,
+    to: net::NetOffer,
+}
+
+impl Relay {
+    /// Offers the newest message that arrived since the last call; returns whether one did.
+    pub fn pump(&self) -> Result<bool, TransportError> {
+        let mut newest = None;
+        self.from.drain(|b| newest = Some(b.to_vec()))?;
+        Ok(match newest {
+            Some(b) => {
+                self.to.set(&b);
+                true
+            }
+            None => false,
+        })
     }
 }
 

@@ -10,10 +10,16 @@
 //! lease (and a sender blocked for 5 s closes it too). Back-pressure is the actors' window
 //! instead ([`apex_proto::wire::Ack`]): an actor has at most `transition_queue` batches
 //! unacknowledged, so the queue holds every actor's window, and a batch past it is dropped,
-//! counted ([`NetReceiver::overflowed`]) and sent again by its actor. Newest-only services
-//! (weights) keep their last message in the sender, which answers a late joiner's query for
-//! it: a restarted or reconnected actor gets the current weights at once, never a queue of
-//! old ones.
+//! counted ([`NetReceiver::overflowed`]) and sent again by its actor.
+//!
+//! Weights are pulled, not pushed ([`NetOffer`]): a remote receiver asks for a newer snapshot
+//! than the one it holds, the replay's process answers at once if it has one or as soon as
+//! the learner publishes one (the question waits up to [`ASK_NEWER`]), and the answer travels
+//! at that receiver's link's pace, from a thread of its own. A pushed 20 MB snapshot had 50
+//! ms (zenoh's deadline for a message in fragments) to enter each link's queue and never
+//! reached an actor behind a 50 Mbit/s link; a blocking push would hold every other actor
+//! behind the slowest. Pulled, a slow actor gets fewer versions, always the newest, and
+//! nobody waits on it; a restarted or reconnected actor gets the current weights at once.
 
 use crate::{TlsFiles, TransportConfig, TransportError};
 use apex_proto::{RunId, Service};
@@ -37,23 +43,14 @@ fn net(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> TransportError {
 /// Which side of the run's zenoh endpoint this process is.
 #[derive(Clone, Debug)]
 pub enum Side {
-    /// Listens on these endpoints and on the run's unix socket, and routes between its
-    /// clients (the replay).
+    /// Listens on these endpoints and routes between its clients (the replay).
     Listen(Vec<String>),
-    /// Connects to the run's unix socket (the learner, on the replay's host).
-    Local,
     /// Connects to these endpoints (a remote actor).
     Connect(Vec<String>),
 }
 
-/// The endpoint of the router's unix socket for `run`, where the processes of its own host
-/// connect: a socket file only the run's user can open, and the link that access control
-/// trusts ([`crate::acl`]). zenoh takes a lock beside it and removes both on close (and a
-/// stale pair left by a killed router when it listens again).
-pub fn local_socket(run: &RunId) -> String {
-    let path = std::env::temp_dir().join(format!("apex-{}.zenoh.sock", run.as_str()));
-    format!("unixsock-stream/{}", path.display())
-}
+/// How long a receiver's question for newer weights waits for them at the server.
+pub const ASK_NEWER: Duration = Duration::from_secs(5);
 
 /// The services that cross hosts; every other one stays on the host (iceoryx2).
 pub(crate) fn carried(service: Service) -> bool {
@@ -86,17 +83,12 @@ pub(crate) fn config(
     };
     let json = |v: &[String]| serde_json::to_string(v).unwrap_or_default();
     let (mode, key, endpoints) = match side {
-        Side::Listen(e) => {
-            let mut all = e.clone();
-            all.push(local_socket(run));
-            ("router", "listen/endpoints", all)
-        }
-        Side::Local => ("client", "connect/endpoints", vec![local_socket(run)]),
-        Side::Connect(e) => ("client", "connect/endpoints", e.clone()),
+        Side::Listen(e) => ("router", "listen/endpoints", e),
+        Side::Connect(e) => ("client", "connect/endpoints", e),
     };
     let mut settings = vec![
         ("mode", format!("{mode:?}")),
-        (key, json(&endpoints)),
+        (key, json(endpoints)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
         // A client whose router is not up yet keeps trying instead of failing to open: the
@@ -161,14 +153,13 @@ impl Net {
 
     pub(crate) fn sender(&self, service: Service) -> Result<NetSender, TransportError> {
         let key = self.key(service);
-        let newest_only = service == Service::Weights;
         let publisher = self
             .session
             .declare_publisher(key.clone())
             // Transitions wait for a congested link (the actor's window bounds how long); all
             // else is dropped on one rather than stall its sender (the replay's loop sends the
-            // acks): acks are cumulative, weights newest-only, control repeated, the stop a
-            // courtesy to a link that is up.
+            // acks): acks are cumulative, control repeated, the stop a courtesy to a link
+            // that is up.
             .congestion_control(if service == Service::Transitions {
                 CongestionControl::Block
             } else {
@@ -181,29 +172,36 @@ impl Net {
             })
             .wait()
             .map_err(net(format!("publisher on {key}")))?;
-        let newest = Arc::new(Mutex::new(None::<ZBytes>));
-        let queryable = match newest_only {
-            true => {
-                let held = newest.clone();
-                Some(
-                    self.session
-                        .declare_queryable(key.clone())
-                        .callback(move |query| {
-                            let last = held.lock().ok().and_then(|g| g.clone());
-                            if let Some(bytes) = last {
-                                let _ = query.reply(query.key_expr().clone(), bytes).wait();
-                            }
-                        })
-                        .wait()
-                        .map_err(net(format!("queryable on {key}")))?,
-                )
-            }
-            false => None,
-        };
-        Ok(NetSender {
-            key,
-            publisher,
-            newest: newest_only.then_some(newest),
+        Ok(NetSender { key, publisher })
+    }
+
+    /// Offers the newest of `service`'s messages to the receivers of other hosts, who pull it
+    /// ([`NetOffer::set`] replaces it).
+    pub(crate) fn offer(&self, service: Service) -> Result<NetOffer, TransportError> {
+        let key = self.key(service);
+        let state = Arc::new(Mutex::new(Offered::default()));
+        let held = state.clone();
+        let queryable = self
+            .session
+            .declare_queryable(key.clone())
+            .callback(move |query| {
+                let have = query
+                    .payload()
+                    .and_then(|p| <[u8; 8]>::try_from(p.to_bytes().as_ref()).ok())
+                    .map_or(0, u64::from_le_bytes);
+                let Ok(mut o) = held.lock() else { return };
+                match &o.newest {
+                    Some(bytes) if o.serial > have => answer(query, o.serial, bytes.clone()),
+                    _ => {
+                        o.waiting.retain(|(asked, _)| asked.elapsed() < ASK_NEWER);
+                        o.waiting.push((std::time::Instant::now(), query));
+                    }
+                }
+            })
+            .wait()
+            .map_err(net(format!("queryable on {key}")))?;
+        Ok(NetOffer {
+            state,
             _queryable: queryable,
         })
     }
@@ -229,6 +227,14 @@ impl Net {
             overflowed: AtomicU64::new(0),
             wake,
         });
+        if service == Service::Weights {
+            return Ok(NetReceiver {
+                inbox: inbox.clone(),
+                _source: Source::Pull {
+                    _thread: pull(self.session.clone(), key, inbox)?,
+                },
+            });
+        }
         let into = inbox.clone();
         let subscriber = self
             .session
@@ -236,24 +242,11 @@ impl Net {
             .callback(move |sample| into.push(sample.payload().clone()))
             .wait()
             .map_err(net(format!("subscriber on {key}")))?;
-        if service == Service::Weights {
-            // A late joiner asks the sender for what it holds. The reply can race a newer
-            // publication into the one-deep queue; receivers skip a version older than theirs.
-            let into = inbox.clone();
-            self.session
-                .get(key.clone())
-                .callback(move |reply| {
-                    if let Ok(sample) = reply.result() {
-                        into.push(sample.payload().clone());
-                    }
-                })
-                .timeout(Duration::from_secs(10))
-                .wait()
-                .map_err(net(format!("query {key}")))?;
-        }
         Ok(NetReceiver {
             inbox,
-            _subscriber: subscriber,
+            _source: Source::Subscriber {
+                _declared: subscriber,
+            },
         })
     }
 
@@ -318,8 +311,6 @@ impl Net {
 pub(crate) struct NetSender {
     key: String,
     publisher: zenoh::pubsub::Publisher<'static>,
-    newest: Option<Arc<Mutex<Option<ZBytes>>>>,
-    _queryable: Option<zenoh::query::Queryable<()>>,
 }
 
 impl NetSender {
@@ -333,17 +324,122 @@ impl NetSender {
     }
 
     pub(crate) fn send(&self, bytes: &[u8]) -> Result<(), TransportError> {
-        let z = ZBytes::from(bytes.to_vec());
-        if let Some(newest) = &self.newest
-            && let Ok(mut held) = newest.lock()
-        {
-            *held = Some(z.clone());
-        }
         self.publisher
-            .put(z)
+            .put(ZBytes::from(bytes.to_vec()))
             .wait()
             .map_err(net(format!("put on {}", self.key)))
     }
+}
+
+/// What an offer holds: its newest message, numbered, and the questions waiting for a newer
+/// one than it.
+#[derive(Default)]
+struct Offered {
+    serial: u64,
+    newest: Option<ZBytes>,
+    waiting: Vec<(std::time::Instant, zenoh::query::Query)>,
+}
+
+/// The newest of a service's messages, offered to other hosts' receivers ([`Net::offer`]).
+pub(crate) struct NetOffer {
+    state: Arc<Mutex<Offered>>,
+    _queryable: zenoh::query::Queryable<()>,
+}
+
+impl NetOffer {
+    /// Replaces the offered message and answers every receiver waiting for it.
+    pub(crate) fn set(&self, bytes: &[u8]) {
+        let Ok(mut o) = self.state.lock() else { return };
+        let z = ZBytes::from(bytes.to_vec());
+        o.serial += 1;
+        o.newest = Some(z.clone());
+        let serial = o.serial;
+        for (_, query) in o.waiting.drain(..) {
+            answer(query, serial, z.clone());
+        }
+    }
+}
+
+/// Replies to `query` with message `serial` from a thread of its own: the reply waits for
+/// room on the asker's link (the asker's question asks for blocking; a slow link holds only
+/// this thread), and says its serial in the attachment for the asker's next question.
+fn answer(query: zenoh::query::Query, serial: u64, bytes: ZBytes) {
+    let spawned = std::thread::Builder::new()
+        .name("apex-offer".into())
+        .spawn(move || {
+            let _ = query
+                .reply(query.key_expr().clone(), bytes)
+                .attachment(serial.to_le_bytes().to_vec())
+                .wait();
+        });
+    if let Err(e) = spawned {
+        tracing::warn!(error = %e, "could not answer a weights question");
+    }
+}
+
+/// Asks `key`'s offer for a newer message than the last one received, again and again, and
+/// queues each answer in `inbox`; stops when the returned flag is set.
+fn pull(session: Session, key: String, inbox: Arc<Inbox>) -> Result<Puller, TransportError> {
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stopped = stop.clone();
+    std::thread::Builder::new()
+        .name("apex-pull".into())
+        .spawn(move || {
+            let mut have = 0u64;
+            while !stopped.load(Ordering::Relaxed) {
+                let asked = std::time::Instant::now();
+                let replies = session
+                    .get(key.as_str())
+                    .payload(have.to_le_bytes().to_vec())
+                    .consolidation(zenoh::query::ConsolidationMode::None)
+                    // The answer waits for room on this link instead of being dropped.
+                    .congestion_control(CongestionControl::Block)
+                    // The answer may be 20 MB on a slow link: time to arrive after the wait.
+                    .timeout(ASK_NEWER * 12)
+                    .wait();
+                if let Ok(replies) = replies {
+                    while let Ok(reply) = replies.recv() {
+                        let Ok(sample) = reply.result() else { continue };
+                        let serial = sample
+                            .attachment()
+                            .and_then(|a| <[u8; 8]>::try_from(a.to_bytes().as_ref()).ok())
+                            .map(u64::from_le_bytes);
+                        if let Some(serial) = serial.filter(|&s| s > have) {
+                            have = serial;
+                            inbox.push(sample.payload().clone());
+                        }
+                    }
+                }
+                // Nobody there (the run not up, the link down): ask again, not in a loop.
+                if asked.elapsed() < Duration::from_millis(100) {
+                    std::thread::sleep(Duration::from_millis(500));
+                }
+            }
+        })
+        .map_err(|e| TransportError::Net {
+            what: format!("spawn the puller of {}", "weights"),
+            detail: e.to_string(),
+        })?;
+    Ok(Puller(stop))
+}
+
+/// Stops its puller thread when dropped (after the question in flight).
+struct Puller(Arc<std::sync::atomic::AtomicBool>);
+
+impl Drop for Puller {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// What feeds a receiver's inbox.
+enum Source {
+    Subscriber {
+        _declared: zenoh::pubsub::Subscriber<()>,
+    },
+    Pull {
+        _thread: Puller,
+    },
 }
 
 /// Keeps a queryable declared.
@@ -418,7 +514,7 @@ impl Inbox {
 
 pub(crate) struct NetReceiver {
     inbox: Arc<Inbox>,
-    _subscriber: zenoh::pubsub::Subscriber<()>,
+    _source: Source,
 }
 
 impl NetReceiver {
@@ -452,7 +548,6 @@ mod tests {
         let json = format!("{c}");
         assert!(json.contains("\"router\""), "{json}");
         assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
-        assert!(json.contains("apex-r.zenoh.sock"), "{json}");
         assert!(json.contains("remote-sends"), "{json}");
         let missing = config(&run, &side, Some(Path::new("/nonexistent.json5")), None).unwrap_err();
         assert!(missing.to_string().contains("nonexistent"), "{missing}");
