@@ -2,7 +2,10 @@
 //! XML files) records a trajectory with terminations and resets (`mujoco/gymnasium_trajectory.py`);
 //! our env starts each episode from the recorded state, replays the recorded float32 actions
 //! and must match every observation, reward, reward term and terminated/truncated flag within
-//! 1e-6 relative. Needs `scripts/setup-mujoco --venv` (scripts/test runs it).
+//! 1e-6 relative. The reset noise, which those trajectories skip (they start from recorded
+//! states), is compared as a distribution: the initial observations of many seeded resets of
+//! gymnasium's env and of ours, dimension by dimension (a two-sample Kolmogorov–Smirnov
+//! test). Needs `scripts/setup-mujoco --venv` (scripts/test runs it).
 #![cfg(feature = "mujoco")]
 
 use apex_envs::mujoco::{
@@ -20,7 +23,8 @@ const RTOL: f64 = 1e-6;
 /// Below float32's normal range the observation's one rounding is not relative.
 const ATOL: f64 = 1e-30;
 
-fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
+/// Runs `envs/mujoco/<script>` with `args` in gymnasium's Python, in `dir`.
+fn gymnasium(script: &str, args: &[&str], dir: &Path) {
     let python = mujoco_home().join("venv/bin/python");
     assert!(
         python.is_file(),
@@ -31,17 +35,25 @@ fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
     // would carry that checkout's compile-time path.
     let crate_dir = std::env::var_os("CARGO_MANIFEST_DIR")
         .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
-    let script = crate_dir.join("mujoco/gymnasium_trajectory.py");
-    let out = dir.join(format!("{id}.json"));
+    let script = crate_dir.join("mujoco").join(script);
     // MuJoCo's Python side writes MUJOCO_LOG.TXT into its working directory.
     let status = Command::new(&python)
         .current_dir(dir)
         .arg(&script)
-        .args([id, &STEPS.to_string(), "0"])
-        .arg(&out)
+        .args(args)
         .status()
-        .expect("run the gymnasium recorder");
-    assert!(status.success(), "{} failed for {id}", script.display());
+        .expect("run gymnasium");
+    assert!(status.success(), "{} {args:?} failed", script.display());
+}
+
+fn gymnasium_trajectory(id: &str, dir: &Path) -> Value {
+    let out = dir.join(format!("{id}.json"));
+    let out_arg = out.to_string_lossy().into_owned();
+    gymnasium(
+        "gymnasium_trajectory.py",
+        &[id, &STEPS.to_string(), "0", &out_arg],
+        dir,
+    );
     serde_json::from_slice(&std::fs::read(&out).expect("read the trajectory")).expect("json")
 }
 
@@ -168,4 +180,113 @@ fn ant_matches_gymnasium() {
 #[test]
 fn humanoid_matches_gymnasium() {
     parity::<Humanoid>();
+}
+
+/// Resets on each side: at α = 0.01 over an observation's dimensions, the test tells a noise
+/// 50 % wider (checked below) from gymnasium's.
+const RESETS: usize = 4000;
+
+/// The two-sample Kolmogorov–Smirnov statistic: the largest gap between the empirical
+/// distribution functions of `a` and `b`.
+fn ks(a: &mut [f64], b: &mut [f64]) -> f64 {
+    a.sort_by(f64::total_cmp);
+    b.sort_by(f64::total_cmp);
+    let (mut i, mut j, mut d) = (0, 0, 0.0f64);
+    while i < a.len() && j < b.len() {
+        let x = a[i].min(b[j]);
+        while i < a.len() && a[i] <= x {
+            i += 1;
+        }
+        while j < b.len() && b[j] <= x {
+            j += 1;
+        }
+        d = d.max((i as f64 / a.len() as f64 - j as f64 / b.len() as f64).abs());
+    }
+    d
+}
+
+fn reset_noise<T: Task>() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("resets.json");
+    let out_arg = out.to_string_lossy().into_owned();
+    gymnasium(
+        "gymnasium_resets.py",
+        &[T::ID, &RESETS.to_string(), &out_arg],
+        dir.path(),
+    );
+    let theirs: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let theirs: Vec<Vec<f64>> = theirs["obs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| {
+            let row = o.as_array().unwrap().iter();
+            // Rounded as ours are: observations are float32 (a constant like a body's mass is
+            // otherwise "another distribution" by its last bits).
+            row.map(|x| x.as_f64().unwrap() as f32 as f64).collect()
+        })
+        .collect();
+    let mut env = MujocoEnv::<T>::new().unwrap();
+    let dim = env.spec().obs_dim();
+    let mut obs = vec![0.0f32; dim];
+    let ours: Vec<Vec<f64>> = (0..RESETS as u64)
+        .map(|seed| {
+            // Seeds gymnasium did not use: the same distribution, not the same draws.
+            env.reset(Some(1_000_000 + seed), &mut obs).unwrap();
+            obs.iter().map(|&x| x as f64).collect()
+        })
+        .collect();
+    assert_eq!(theirs[0].len(), dim);
+    // The critical value of the KS statistic for two samples of n at level α / dim.
+    let n = RESETS as f64;
+    let alpha = 0.01 / dim as f64;
+    let critical = (-(alpha / 2.0).ln() / 2.0).sqrt() * (2.0 / n).sqrt();
+    // Dimension k of every row, its spread about the mean widened by `scale`.
+    let column = |rows: &[Vec<f64>], k: usize, scale: f64| -> Vec<f64> {
+        let mean = rows.iter().map(|r| r[k]).sum::<f64>() / rows.len() as f64;
+        rows.iter().map(|r| mean + (r[k] - mean) * scale).collect()
+    };
+    let mut worst = (0.0f64, 0);
+    let mut told_apart = 0;
+    for k in 0..dim {
+        let d = ks(&mut column(&ours, k, 1.0), &mut column(&theirs, k, 1.0));
+        if d > worst.0 {
+            worst = (d, k);
+        }
+        // The same test sees a noise 50 % wider (where the dimension varies at all).
+        let wider = ks(&mut column(&ours, k, 1.5), &mut column(&theirs, k, 1.0));
+        told_apart += (wider > critical) as usize;
+    }
+    assert!(
+        worst.0 <= critical,
+        "{}: initial observation {} is distributed otherwise than gymnasium's (KS {:.4} > {:.4}; \
+         ours {:?}…, gymnasium's {:?}…)",
+        T::ID,
+        worst.1,
+        worst.0,
+        critical,
+        &column(&ours, worst.1, 1.0)[..3],
+        &column(&theirs, worst.1, 1.0)[..3],
+    );
+    assert!(
+        told_apart > 0,
+        "{}: the test cannot tell a 50 % wider noise apart",
+        T::ID
+    );
+    eprintln!(
+        "{}: {RESETS} resets, worst KS {:.4} (dimension {}) <= {:.4}; a 50 % wider noise is told apart in {told_apart} of {dim} dimensions",
+        T::ID,
+        worst.0,
+        worst.1,
+        critical
+    );
+}
+
+#[test]
+fn reset_noise_is_distributed_as_gymnasiums() {
+    reset_noise::<HalfCheetah>();
+    reset_noise::<Hopper>();
+    reset_noise::<Walker2d>();
+    reset_noise::<Ant>();
+    reset_noise::<Humanoid>();
 }
