@@ -229,6 +229,16 @@ fn tls(dir: &Path, name: &str) -> TlsFiles {
     }
 }
 
+/// A replay alone on a TLS `endpoint`, with the learner's certificate of `certs`.
+fn tls_replay(dir: &Path, id: &str, endpoint: &str, certs: &Path) -> (Child, std::net::SocketAddr) {
+    let t = tls(certs, "learner");
+    let extra = format!(
+        "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
+        t.ca, t.cert, t.key
+    );
+    listening_replay(dir, id, endpoint, &extra)
+}
+
 #[test]
 fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     let dir = tempfile::tempdir().unwrap();
@@ -238,12 +248,7 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let id = test_run_id("tls");
     let run = RunId::new(&id).unwrap();
-    let t = tls(&ours, "learner");
-    let extra = format!(
-        "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
-        t.ca, t.cert, t.key
-    );
-    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, &extra);
+    let (mut server, addr) = tls_replay(dir.path(), &id, &endpoint, &ours);
     let hello = actor_hello(run.hash(), 7, 0);
     // With a certificate of the run's CA: answered.
     let good = TransportConfig {
@@ -316,12 +321,7 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let id = test_run_id("acl");
     let run = RunId::new(&id).unwrap();
-    let t = tls(&certs_dir, "learner");
-    let extra = format!(
-        "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
-        t.ca, t.cert, t.key
-    );
-    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, &extra);
+    let (mut server, addr) = tls_replay(dir.path(), &id, &endpoint, &certs_dir);
     let remote = |name: &str| {
         let cfg = TransportConfig {
             tls: Some(tls(&certs_dir, name)),
