@@ -341,11 +341,23 @@ impl NetSender {
 
 /// What an offer holds: its newest message, numbered, and the questions waiting for a newer
 /// one than it.
-#[derive(Default)]
 struct Offered {
     serial: u64,
     newest: Option<ZBytes>,
     waiting: Vec<(std::time::Instant, zenoh::query::Query)>,
+}
+
+impl Default for Offered {
+    /// Numbers start at the wall clock's microseconds, so a restarted replay's messages are
+    /// newer than anything a receiver holds from the one before.
+    fn default() -> Self {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH);
+        Self {
+            serial: now.map_or(0, |d| d.as_micros() as u64),
+            newest: None,
+            waiting: Vec::new(),
+        }
+    }
 }
 
 /// The newest of a service's messages, offered to other hosts' receivers ([`Net::offer`]).
