@@ -81,6 +81,10 @@ pub struct ServerStats {
     pub acl_denied: u64,
 }
 
+/// The run's end is told this many times, this far apart.
+const STOP_REPEATS: usize = 5;
+const STOP_EVERY: Duration = Duration::from_millis(100);
+
 /// Sample requests queued at most; more are refused (counted as `out_of_range`).
 const MAX_PENDING: usize = 1024;
 
@@ -296,8 +300,12 @@ impl Server {
         }
         let mut buf = Vec::new();
         Stop.encode(self.state.expect.run, &mut buf);
-        if let Err(e) = self.io.stop.send(&buf) {
-            tracing::warn!(error = %e, "could not tell the actors the run is over");
+        // Said a few times: over zenoh a stop is dropped rather than wait on a busy link.
+        for _ in 0..STOP_REPEATS {
+            if let Err(e) = self.io.stop.send(&buf) {
+                tracing::warn!(error = %e, "could not tell the actors the run is over");
+            }
+            std::thread::sleep(STOP_EVERY);
         }
         Ok(())
     }

@@ -96,14 +96,6 @@ pub(crate) fn config(
         ("connect/exit_on_failure", "false".into()),
         ("connect/timeout_ms", "0".into()),
         ("transport/shared_memory/enabled", "false".into()),
-        // A message that must not be dropped (an actor's transitions, weights answered to a
-        // slow link) may wait this long for room before zenoh closes the link: its default 5 s
-        // closed links that were only slow (4 actors pulling 20 MB each over 50 Mbit/s). A
-        // dead link is found by its lease first.
-        (
-            "transport/link/tx/queue/congestion_control/block/wait_before_close",
-            "60000000".into(),
-        ),
         ("adminspace/enabled", "false".into()),
     ];
     if let Side::Listen(_) = side {
