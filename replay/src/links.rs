@@ -143,16 +143,8 @@ impl Links {
         l.m.age.set(age.as_secs_f64());
         l.m.bytes_out.inc(len as u64);
         // A restarted actor starts its totals over: counted from there.
-        let follow = |c: &Counter, last: &mut u64, now: u64| {
-            c.inc(now.checked_sub(*last).unwrap_or(now));
-            *last = now;
-        };
-        follow(&l.m.bytes_in, &mut l.reported_bytes_in, hb.bytes_in);
-        follow(
-            &l.m.reconnects,
-            &mut l.reported_reconnects,
-            hb.reconnects as u64,
-        );
+        (l.m.bytes_in).follow(&mut l.reported_bytes_in, hb.bytes_in);
+        (l.m.reconnects).follow(&mut l.reported_reconnects, hb.reconnects as u64);
         if back {
             tracing::info!(actor = hb.actor, "actor's link is back");
             self.event(hb.actor, ActorChange::LinkBack);

@@ -325,12 +325,8 @@ impl Server {
                 tracing::debug!(error = %e, "actor event not sent");
             }
         }
-        catch_up(
-            &st.m.overflowed,
-            &mut st.overflowed,
-            io.transitions.overflowed(),
-        );
-        catch_up(&st.m.denied, &mut st.denied, apex_transport::acl::denied());
+        (st.m.overflowed).follow(&mut st.overflowed, io.transitions.overflowed());
+        (st.m.denied).follow(&mut st.denied, apex_transport::acl::denied());
         for refusal in apex_transport::acl::take_refusals() {
             tracing::warn!(%refusal, "access control denied a peer of another host");
         }
@@ -342,12 +338,6 @@ impl Server {
         st.m.samples_per_insert.set(st.limiter.samples_per_insert());
         Ok(())
     }
-}
-
-/// Raises `counter` to `total`, a count kept outside the metrics (by the transport).
-fn catch_up(counter: &Counter, last: &mut u64, total: u64) {
-    counter.inc(total.saturating_sub(*last));
-    *last = total;
 }
 
 /// The answer to a remote actor's join question (a [`Hello`]): the run's spec and config

@@ -31,6 +31,14 @@ impl Counter {
     pub fn get(&self) -> u64 {
         self.0.get()
     }
+
+    /// Follows `total`, a count kept elsewhere (another process, the transport), whose value
+    /// at the last call is `last`: adds what it grew by; a total that started over (smaller
+    /// than `last`: its process restarted) counts from zero.
+    pub fn follow(&self, last: &mut u64, total: u64) {
+        self.inc(total.checked_sub(*last).unwrap_or(total));
+        *last = total;
+    }
 }
 
 /// A value that goes up and down.

@@ -104,10 +104,9 @@ fn write_summary(dir: &std::path::Path, actor: &ActorProcess) -> Result<()> {
 fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
     let run_id = RunId::new(args.run_id.as_deref().unwrap_or_default())?;
     let id = args.actor_id.unwrap_or_else(|| {
-        let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+        let host = apex_proto::wire::hostname();
         // The high bit keeps default ids clear of the run's own actors (0, 1, …).
-        (apex_proto::fnv1a(format!("{}/{}", host.trim(), std::process::id()).as_bytes()) as u32)
-            | 1 << 31
+        (apex_proto::fnv1a(format!("{host}/{}", std::process::id()).as_bytes()) as u32) | 1 << 31
     });
     let dir = args.run_dir.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("apex-actor-{}-{id}", run_id.as_str()))
