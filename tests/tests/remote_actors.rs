@@ -349,6 +349,10 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
         intruder.sender(Service::Weights).unwrap(),
     );
     let peek = intruder.receiver(Service::Transitions).unwrap();
+    // Serving weights is publishing them when actors pull: its queryable must be refused too.
+    let _served = intruder
+        .serve(Service::Weights, |_| Ok(b"weights of an intruder".to_vec()))
+        .unwrap();
     let (mut got_real, mut got_fake, mut peeked) = (0, 0, 0);
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(20)
@@ -372,7 +376,8 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
     assert_eq!(peeked, 0, "an actor read another's transitions");
     let page = fetch(addr, "/metrics").unwrap();
     let denied = scrape_value(&page, "apex_replay_acl_denied_total").unwrap_or(0.0);
-    // Its subscription, and each of its weight puts.
+    // Its subscription and its queryable (its puts may not even leave its host: no one
+    // subscribes to weights).
     assert!(denied >= 2.0, "{page}");
     assert!(server.terminate(Duration::from_secs(10)).is_some());
     let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap();
