@@ -36,6 +36,9 @@ enum Command {
     Envs,
     /// Benchmarks: `apex bench update` times one OFENet + SAC update.
     Bench(apex::bench::BenchArgs),
+    /// Learning curves of runs (and of peers' JSON lines) as an SVG: return against
+    /// wall-clock time and against env steps.
+    Plot(apex::plot::PlotArgs),
     /// Certificates for actors on other hosts: `init` makes a CA, `issue NAME` a host's
     /// certificate and key signed by it (keys are written 0600; nothing is overwritten).
     #[command(subcommand)]
@@ -89,6 +92,10 @@ struct TrainArgs {
     /// Total env steps.
     #[arg(long)]
     steps: Option<usize>,
+    /// Wall-clock budget of the run, e.g. 20m or 1h30m (time_limit); when spent, the run ends
+    /// as on Ctrl-C: a final evaluation, a checkpoint and the summary.
+    #[arg(long, value_parser = humantime::parse_duration)]
+    time: Option<std::time::Duration>,
     #[arg(long)]
     seed: Option<u64>,
     /// cpu | gpu (gpu needs a `--features gpu` build)
@@ -100,8 +107,8 @@ struct TrainArgs {
     /// Where config, metrics and checkpoint go (default: runs/<env>-<algo>-s<seed>-<time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Continue the run in this directory from its checkpoint (--steps may extend it), in the
-    /// mode it ran in.
+    /// Continue the run in this directory from its checkpoint (--steps and --time may extend
+    /// it), in the mode it ran in.
     #[arg(long, conflicts_with_all = ["env", "algo", "no_ofe", "arch", "units", "layers", "seed", "config", "run_dir", "device"])]
     resume: Option<PathBuf>,
     /// Actor processes of the distributed mode (default: the config's actors.count).
@@ -175,6 +182,9 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
         }
         if let Some(steps) = args.steps {
             l.total_steps = steps;
+        }
+        if args.time.is_some() {
+            l.time_limit = args.time;
         }
         if let Some(seed) = args.seed {
             l.seed = seed;
@@ -267,7 +277,7 @@ fn print_summary(s: &TrainSummary) {
 fn train(args: TrainArgs) -> Result<()> {
     let (cfg, dir, resumed) = match &args.resume {
         Some(dir) => {
-            let (cfg, at) = run_dir::resumable(dir, args.steps)?;
+            let (cfg, at) = run_dir::resumable(dir, args.steps, args.time)?;
             (cfg, dir.clone(), Some(at))
         }
         None => {
@@ -362,6 +372,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Bench(a) => apex::bench::run(a),
+        Command::Plot(a) => apex::plot::run(a),
         Command::Certs(CertsCommand::Init { dir }) => {
             let ca = apex_transport::certs::init(&dir)?;
             println!(

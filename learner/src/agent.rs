@@ -1,9 +1,9 @@
 //! Every network and optimiser of one agent, and one update end to end: batch upload, the
-//! OFENet step, then SAC or TD3 on the part of the agent they change ([`crate::rl`]).
+//! OFENet step and SAC or TD3 on the part of the agent they change ([`crate::rl`]).
 
 use crate::adam::{Adam, AdamConfig};
 use crate::config::LearnerConfig;
-use crate::features::Features;
+use crate::features::{FeatureView, Features};
 use crate::rl::Rl;
 pub use crate::rl::{BatchTensors, Temperature, UpdateStats};
 use crate::srank::srank;
@@ -49,7 +49,7 @@ pub struct Agent {
     /// for a sleeping thread to wake. `None` when the networks are too small for any op to
     /// split: then handing each update to the pool costs more than it could gain (Pendulum's
     /// preset: 45 s instead of 39 s).
-    pool: Option<Arc<rayon::ThreadPool>>,
+    pub(crate) pool: Option<Arc<rayon::ThreadPool>>,
     /// RL updates done (OFENet pre-training steps not counted).
     pub grad_steps: u64,
     /// OFENet auxiliary steps done, pre-training included.
@@ -163,7 +163,10 @@ impl Agent {
         loss
     }
 
-    /// One OFENet step then one RL step on the same batch, as the thesis' Algorithm 1.
+    /// One OFENet step and one RL step on the same batch (the thesis' Algorithm 1). With
+    /// `concurrent_aux` (and a learner pool) the two run at once on two threads: the RL step
+    /// then reads the features OFENet had before this batch's aux step, one aux step behind
+    /// Algorithm 1's order, which makes the two steps independent.
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
         self.update_weighted(batch, None)
     }
@@ -176,14 +179,23 @@ impl Agent {
 
     fn update_here(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
         let t = self.tensors(batch, weights);
-        let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
-        self.aux_steps += u64::from(aux_loss.is_some());
-        let view = self.features.view();
-        let (rl, cfg) = (&mut self.rl, &self.cfg);
-        let mut stats = match cfg.algo {
-            Algo::Sac => crate::sac::update(rl, cfg, &t, &view),
-            Algo::Td3 => crate::td3::update(rl, cfg, &t, &view, self.grad_steps),
+        let (cfg, grad_steps) = (&self.cfg, self.grad_steps);
+        let (aux_loss, mut stats) = match cfg.concurrent_aux && self.pool.is_some() {
+            true => {
+                let view = self.features.view();
+                let (features, rl) = (&mut self.features, &mut self.rl);
+                rayon::join(
+                    || features.aux_step(&t.s, &t.a, &t.s_next),
+                    || rl_step(rl, cfg, &t, &view, grad_steps),
+                )
+            }
+            false => {
+                let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
+                let view = self.features.view();
+                (aux_loss, rl_step(&mut self.rl, cfg, &t, &view, grad_steps))
+            }
         };
+        self.aux_steps += u64::from(aux_loss.is_some());
         stats.aux_loss = aux_loss;
         self.grad_steps += 1;
         stats
@@ -241,6 +253,20 @@ impl Agent {
         self.rl.critic = nets.critic;
         self.rl.critic_target = nets.critic_target;
         self.rl.temperature = nets.temperature;
+    }
+}
+
+/// The RL half of an update: SAC's or TD3's, on the features of `view`.
+fn rl_step(
+    rl: &mut Rl,
+    cfg: &LearnerConfig,
+    t: &BatchTensors,
+    view: &FeatureView,
+    grad_steps: u64,
+) -> UpdateStats {
+    match cfg.algo {
+        Algo::Sac => crate::sac::update(rl, cfg, t, view),
+        Algo::Td3 => crate::td3::update(rl, cfg, t, view, grad_steps),
     }
 }
 

@@ -8,6 +8,27 @@ use apex_nets::{DeviceChoice, OfenetConfig, TorsoConfig};
 use apex_proto::Algo;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::time::Duration;
+
+/// `Option<Duration>` as humans write it in TOML: "20m", "90s", "1h 30m".
+mod human_duration {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use std::time::Duration;
+
+    pub fn serialize<S: Serializer>(d: &Option<Duration>, s: S) -> Result<S::Ok, S::Error> {
+        match d {
+            Some(d) => s.serialize_str(&humantime::format_duration(*d).to_string()),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Duration>, D::Error> {
+        let text = String::deserialize(d)?;
+        humantime::parse_duration(&text).map(Some).map_err(|e| {
+            serde::de::Error::custom(format!("{text:?} is not a duration ({e}), e.g. \"20m\""))
+        })
+    }
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -84,6 +105,12 @@ pub struct LearnerConfig {
     pub seed: u64,
     /// Env steps of the whole run.
     pub total_steps: usize,
+    /// Wall-clock budget of the whole run, resumed sessions included ("20m", "1h 30m"; none
+    /// by default): when it is spent the run ends as on Ctrl-C — a final evaluation, a
+    /// checkpoint, `summary.json`. With actors running ahead of the learner, env steps no
+    /// longer measure a run; the thesis' Table 3.3 compares at a fixed wall-clock budget.
+    #[serde(with = "human_duration")]
+    pub time_limit: Option<Duration>,
     pub device: DeviceChoice,
     /// Threads the learner's tensor ops may use (large GEMMs are split across them); 0 = every
     /// core.
@@ -114,6 +141,10 @@ pub struct LearnerConfig {
     /// Distributed mode: minibatches requested from the replay ahead of the update that
     /// uses them, so sampling overlaps the update.
     pub sample_prefetch: usize,
+    /// Run an update's OFENet aux step and its RL step at once, on two of the learner's
+    /// threads; the RL step then reads OFENet's features from before this batch's aux step
+    /// (one aux step behind Algorithm 1's order). `false`: one after the other.
+    pub concurrent_aux: bool,
 }
 
 impl Default for LearnerConfig {
@@ -123,6 +154,7 @@ impl Default for LearnerConfig {
             algo: Algo::Sac,
             seed: 0,
             total_steps: 1_000_000,
+            time_limit: None,
             device: DeviceChoice::Cpu,
             threads: 0,
             use_ofenet: true,
@@ -142,6 +174,7 @@ impl Default for LearnerConfig {
             td3: Td3Config::default(),
             publish_weights_every: 100,
             sample_prefetch: 4,
+            concurrent_aux: true,
         }
     }
 }
@@ -219,6 +252,9 @@ impl LearnerConfig {
             if v == 0 {
                 return Err(invalid(key, "must be positive"));
             }
+        }
+        if self.time_limit.is_some_and(|t| t.is_zero()) {
+            return Err(invalid("time_limit", "must be positive"));
         }
         if self.use_ofenet {
             if self.ofenet.layers == 0 {

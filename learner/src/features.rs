@@ -51,11 +51,11 @@ impl Features {
         Some(value)
     }
 
-    /// Eval-mode, gradient-free snapshots for one RL update.
+    /// Eval-mode, gradient-free snapshots for one RL update, BatchNorm folded into the layers.
     pub fn view(&self) -> FeatureView {
         FeatureView {
-            online: self.ofenet.as_ref().map(Module::valid),
-            target: self.target.clone(),
+            online: self.ofenet.as_ref().map(|o| o.valid().folded()),
+            target: self.target.as_ref().map(Ofenet::folded),
         }
     }
 

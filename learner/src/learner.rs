@@ -7,7 +7,8 @@
 //! The loop (thesis Algorithm 1, and its Ape-X form in chapter 3):
 //! 1. a fresh run pre-trains OFENet: `ofenet_pretrain_steps` auxiliary updates on warm-up
 //!    batches, then publishes the policy (before that, actors act uniformly at random);
-//! 2. until the run has `total_steps` env steps, or `stop` is raised: one batch → one OFENet +
+//! 2. until the run has `total_steps` env steps, its `time_limit` is spent, or `stop` is
+//!    raised: one batch → one OFENet +
 //!    one RL update → its new priorities back to the experience → the policy to the sink every
 //!    `publish_weights_every` updates; an evaluation every `eval_every` env steps (on the
 //!    evaluator thread), a checkpoint every `checkpoint_every`;
@@ -21,8 +22,8 @@ use crate::checkpoint::{self, CheckpointError, Probe, TrainState};
 use crate::config::{ConfigError, LearnerConfig};
 use crate::evaluator::{Evaluator, Job};
 use crate::metrics::{MetricsWriter, Record};
-use apex_proto::Batch;
 use apex_proto::wire::Progress;
+use apex_proto::{Batch, Draw};
 use apex_replay::{ReplayBuffer, ReplayError};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use serde::{Deserialize, Serialize};
@@ -67,14 +68,6 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ 
     }
 }
 
-/// What a batch is drawn for: pre-training batches do not pay for env steps (a source that
-/// meters collection against updates does not count them).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Draw {
-    Pretrain,
-    Update,
-}
-
 /// Where minibatches come from.
 pub trait Experience {
     /// Waits for the next minibatch (the warm-up is the source's to collect first); `false`
@@ -101,10 +94,23 @@ pub trait WeightSink {
     fn publish(&mut self, agent: &Agent) -> Result<(), TrainError>;
 }
 
+/// Why a run ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum End {
+    /// It has `total_steps` env steps.
+    Steps,
+    /// Its `time_limit` is spent.
+    Time,
+    /// Ctrl-C, SIGTERM, or the launcher's stop.
+    Stopped,
+}
+
 /// What a finished run reports (`summary.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainSummary {
     pub run_dir: PathBuf,
+    pub ended: End,
     pub env_steps: u64,
     pub grad_steps: u64,
     pub best_eval_return: Option<f64>,
@@ -243,7 +249,6 @@ impl Learner {
         sink: &mut dyn WeightSink,
         stop: &AtomicBool,
     ) -> Result<TrainSummary, TrainError> {
-        let stopping = || stop.load(Ordering::Relaxed);
         tracing::info!(
             run_dir = %self.run_dir.display(),
             env = %self.cfg.env_id,
@@ -265,8 +270,14 @@ impl Learner {
         };
         let mut next_eval = next(self.state.env_steps, every);
         let mut next_ckpt = next(self.state.env_steps, self.cfg.checkpoint_every as u64);
-        while self.sync(exp) < total && !stopping() {
+        let mut end = End::Steps;
+        while self.sync(exp) < total {
+            if let Some(e) = self.ended(stop) {
+                end = e;
+                break;
+            }
             if !exp.next_batch(Draw::Update, stop)? {
+                end = End::Stopped;
                 break;
             }
             let mut stats = self.agent.update_weighted(exp.batch(), exp.weights());
@@ -292,11 +303,16 @@ impl Learner {
             self.collect_evals(false)?;
             self.report();
         }
-        if stopping() {
-            tracing::info!(
+        match end {
+            End::Steps => {}
+            End::Time => tracing::info!(
+                env_steps = self.state.env_steps,
+                "time limit reached: evaluating, checkpointing"
+            ),
+            End::Stopped => tracing::info!(
                 env_steps = self.state.env_steps,
                 "stopped: evaluating, checkpointing"
-            );
+            ),
         }
         sink.publish(&self.agent)?;
         if self.evaluated_at != Some(self.agent.grad_steps) {
@@ -306,6 +322,7 @@ impl Learner {
         self.checkpoint(exp)?;
         let summary = TrainSummary {
             run_dir: self.run_dir.clone(),
+            ended: end,
             env_steps: self.state.env_steps,
             grad_steps: self.agent.grad_steps,
             best_eval_return: self.state.best_eval_return,
@@ -327,7 +344,7 @@ impl Learner {
         if self.agent.uses_ofenet() {
             let mut last = None;
             for _ in 0..self.cfg.ofenet_pretrain_steps {
-                if !exp.next_batch(Draw::Pretrain, stop)? {
+                if self.out_of_time() || !exp.next_batch(Draw::Pretrain, stop)? {
                     return Ok(());
                 }
                 last = self.agent.aux_update(exp.batch());
@@ -348,6 +365,21 @@ impl Learner {
 
     fn wall_s(&self) -> f64 {
         self.state.wall_s + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Why the run should end now, before its steps are done.
+    fn ended(&self, stop: &AtomicBool) -> Option<End> {
+        if stop.load(Ordering::Relaxed) {
+            Some(End::Stopped)
+        } else if self.out_of_time() {
+            Some(End::Time)
+        } else {
+            None
+        }
+    }
+
+    fn out_of_time(&self) -> bool {
+        (self.cfg.time_limit).is_some_and(|t| self.wall_s() >= t.as_secs_f64())
     }
 
     fn report(&mut self) {

@@ -4,11 +4,11 @@
 //! over the run's shared-memory services ([`apex_transport`]).
 
 use crate::agent::Agent;
-use crate::learner::{Draw, Experience, TrainError, WeightSink};
+use crate::learner::{Experience, TrainError, WeightSink};
 use apex_proto::wire::{
     Expect, PriorityUpdate, Progress, Role, SampleReply, SampleRequest, WeightSnapshot,
 };
-use apex_proto::{Batch, PrioritizedBatch};
+use apex_proto::{Batch, Draw, PrioritizedBatch};
 use apex_proto::{RunId, Service};
 use apex_replay::ReplayBuffer;
 use apex_telemetry::{Counter, Metrics, Seconds};
@@ -123,13 +123,15 @@ pub struct ReplayClient {
 
 impl Experience for ReplayClient {
     /// Keeps `sample_prefetch` requests in flight and waits for the next reply. The replay's
-    /// rate limiter decides when it answers; pre-training batches are requested like others.
-    fn next_batch(&mut self, _draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
+    /// rate limiter decides when it answers; each request says what it is `draw`n for (the
+    /// replay counts only updates against its replay ratio).
+    fn next_batch(&mut self, draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
         while self.outstanding < self.prefetch {
             SampleRequest {
                 seq: self.seq,
                 batch_size: self.batch_size as u32,
                 batches: 1,
+                draw,
             }
             .encode(self.expect.run, &mut self.buf);
             self.requests.send(&self.buf)?;

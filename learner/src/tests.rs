@@ -153,3 +153,31 @@ fn the_update_after_a_checkpoint_reload_is_the_update_without_one() {
         assert_eq!(bits(a), bits(b));
     }
 }
+
+#[test]
+fn a_concurrent_update_is_the_rl_step_on_the_features_from_before_the_aux_step() {
+    // Wide enough critics for the learner's pool (the only case the two steps overlap in).
+    let mut cfg = pendulum_config();
+    cfg.critic.units = 256;
+    cfg.batch_size = 256;
+    cfg.threads = 2;
+    let mut batch = Batch::default();
+    pendulum_replay(100)
+        .sample(256, &mut StdRng::seed_from_u64(2), &mut batch)
+        .unwrap();
+    let mut concurrent = Agent::new(&cfg, 3, 1, Device::flex());
+    assert!(concurrent.pool.is_some());
+    let mut ordered = Agent::new(&cfg, 3, 1, Device::flex());
+    for _ in 0..3 {
+        concurrent.update(&batch);
+        // By hand: the view first, then the aux step, then the RL step on that view.
+        let t = ordered.tensors(&batch, None);
+        let view = ordered.features.view();
+        ordered.features.aux_step(&t.s, &t.a, &t.s_next);
+        sac::update(&mut ordered.rl, &ordered.cfg, &t, &view);
+    }
+    let ofenet = |a: &Agent| params(a.features.ofenet().unwrap());
+    assert_eq!(ofenet(&concurrent), ofenet(&ordered));
+    assert_eq!(params(&concurrent.rl.critic), params(&ordered.rl.critic));
+    assert_eq!(params(&concurrent.rl.actor), params(&ordered.rl.actor));
+}

@@ -24,7 +24,7 @@ mod torso;
 pub use activation::Activation;
 pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
 pub use critic::TwinCritic;
-pub use dense::{PARALLEL_MACS, activate, dense};
+pub use dense::{PARALLEL_MACS, activate, dense, dense_bn};
 pub use device::{DeviceChoice, DeviceError, device};
 pub use ofenet::{Ofenet, OfenetConfig};
 pub use policy::{Policy, PolicyError, PolicySpec};

@@ -99,6 +99,17 @@ impl Ofenet {
         self.phi_s.out_dim()
     }
 
+    /// Both branches with their BatchNorm folded in ([`Torso::folded`]): the eval-mode
+    /// features of a [`Module::valid`] OFENet at the cost of its dense layers alone.
+    pub fn folded(&self) -> Ofenet {
+        Ofenet {
+            phi_s: self.phi_s.folded(),
+            phi_sa: self.phi_sa.folded(),
+            head: self.head.clone(),
+            target_dims: self.target_dims.clone(),
+        }
+    }
+
     pub fn z_sa_dim(&self) -> usize {
         self.phi_sa.out_dim()
     }

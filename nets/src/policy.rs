@@ -45,7 +45,10 @@ const SPEC_KEY: &str = "apex_policy_spec";
 /// Everything an actor process needs to turn observations into actions.
 #[derive(Clone, Debug)]
 pub struct Policy {
+    /// As trained: what [`Policy::to_bytes`] writes.
     phi_s: Option<Torso>,
+    /// The same map with BatchNorm folded in ([`Torso::folded`]): what [`Policy::act`] runs.
+    features: Option<Torso>,
     actor: Actor,
     device: Device,
 }
@@ -59,8 +62,10 @@ impl Policy {
             .into_iter()
             .next()
             .unwrap_or_else(Device::flex);
+        let phi_s = ofenet.map(|o| o.phi_s.valid());
         Self {
-            phi_s: ofenet.map(|o| o.phi_s.valid()),
+            features: phi_s.as_ref().map(Torso::folded),
+            phi_s,
             actor,
             device,
         }
@@ -120,6 +125,7 @@ impl Policy {
             )));
         }
         let policy = Self {
+            features: nets.phi_s.as_ref().map(Torso::folded),
             phi_s: nets.phi_s,
             actor: nets.actor,
             device: device.clone(),
@@ -130,7 +136,7 @@ impl Policy {
     fn features(&self, obs: &[f32]) -> Tensor<2> {
         let n = obs.len() / self.obs_dim();
         let x = from_rows(obs, n, self.obs_dim(), &self.device);
-        match &self.phi_s {
+        match &self.features {
             Some(phi_s) => phi_s.forward(x),
             None => x,
         }

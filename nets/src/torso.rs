@@ -1,5 +1,5 @@
-use crate::{Activation, activate, dense};
-use burn::module::Module;
+use crate::{Activation, activate, dense, dense_bn};
+use burn::module::{Module, Param};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -110,6 +110,28 @@ impl Torso {
         self.out_dim
     }
 
+    /// This torso in eval mode with every BatchNorm folded into its layer's weights:
+    /// `γ (x W + b − μ) / √(σ² + ε) + β = x (W g) + ((b − μ) g + β)` with `g = γ / √(σ² + ε)`,
+    /// one fused dense op per layer instead of a GEMM and BatchNorm's eight tensor ops. For
+    /// inference snapshots (actors, and the features an RL update reads): call it on a
+    /// [`Module::valid`] torso, and train nothing of the result.
+    pub fn folded(&self) -> Torso {
+        let layers = match self.norms.is_empty() {
+            true => self.layers.clone(),
+            false => (self.layers.iter().zip(&self.norms))
+                .map(|(layer, bn)| fold(layer, bn))
+                .collect(),
+        };
+        Torso {
+            layers,
+            norms: Vec::new(),
+            arch: self.arch,
+            activation: self.activation,
+            in_dim: self.in_dim,
+            out_dim: self.out_dim,
+        }
+    }
+
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
@@ -118,6 +140,11 @@ impl Torso {
                 _ => h.clone(),
             };
             let y = match self.norms.get(i) {
+                Some(bn) if trains(bn, &input) => {
+                    let (y, mean, var) = dense_bn(input, layer, bn, self.activation);
+                    track_statistics(bn, mean, var);
+                    y
+                }
                 Some(bn) => activate(bn.forward(dense(input, layer, None)), self.activation),
                 None => dense(input, layer, Some(self.activation)),
             };
@@ -128,6 +155,38 @@ impl Torso {
             };
         }
         h
+    }
+}
+
+/// burn's rule for BatchNorm's train mode: a device that records gradients, and a layer that
+/// is not frozen.
+fn trains(bn: &BatchNorm, x: &Tensor<2>) -> bool {
+    x.device().is_autodiff() && bn.training.is_enabled()
+}
+
+/// `running ← (1 − momentum) running + momentum · batch`, for the mean and the biased
+/// variance, as burn's `BatchNorm::forward` does in train mode.
+fn track_statistics(bn: &BatchNorm, mean: Tensor<1>, var: Tensor<1>) {
+    let m = bn.momentum;
+    for (running, batch) in [(&bn.running_mean, mean), (&bn.running_var, var)] {
+        let old = running.value_sync().to_device(&batch.device());
+        let new = old.mul_scalar(1.0 - m).add(batch.detach().mul_scalar(m));
+        running.update(new.detach());
+    }
+}
+
+/// `layer` followed by eval-mode `bn`, as one affine map (see [`Torso::folded`]).
+fn fold(layer: &Linear, bn: &BatchNorm) -> Linear {
+    let g = bn.gamma.val() / bn.running_var.value().add_scalar(bn.epsilon).sqrt();
+    let weight = layer.weight.val() * g.clone().unsqueeze_dim(0);
+    let bias = match &layer.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros(g.dims(), &g.device()),
+    };
+    let bias = (bias - bn.running_mean.value()) * g + bn.beta.val();
+    Linear {
+        weight: Param::from_tensor(weight),
+        bias: Some(Param::from_tensor(bias)),
     }
 }
 
@@ -162,6 +221,88 @@ mod tests {
                 assert_eq!(t.out_dim(), want);
                 assert_eq!(t.forward(x.clone()).dims(), [4, want], "{arch:?} bn={bn}");
             }
+        }
+    }
+
+    #[test]
+    fn a_folded_torso_is_the_eval_mode_torso() {
+        let dev = Device::flex().autodiff();
+        let normal = |shape: [usize; 2]| {
+            Tensor::<2>::random(shape, burn::tensor::Distribution::Normal(0.5, 2.0), &dev)
+        };
+        for arch in [Arch::Densenet, Arch::Mlp] {
+            let mut t = cfg(arch, 6, 3, true).init(5, &dev);
+            // A few train-mode passes move the running statistics off their initial 0 and 1;
+            // an Adam-free nudge of γ and β does the same for the affine part.
+            for _ in 0..4 {
+                t.forward(normal([64, 5]));
+            }
+            t = t.map(&mut Nudge);
+            let eval = t.valid();
+            let x = normal([16, 5]).without_autodiff();
+            let want = crate::to_vec(eval.forward(x.clone()));
+            let got = crate::to_vec(eval.folded().forward(x));
+            for (w, g) in want.iter().zip(&got) {
+                assert!(
+                    (w - g).abs() <= 1e-4 * (1.0 + w.abs()),
+                    "{arch:?}: {w} vs {g}"
+                );
+            }
+            assert!(eval.folded().norms.is_empty());
+        }
+    }
+
+    #[test]
+    fn train_mode_layers_track_running_statistics_as_burns_batch_norm() {
+        let dev = Device::flex().autodiff();
+        let c = cfg(Arch::Densenet, 6, 2, true);
+        let fused = c.init(5, &dev);
+        // Its own running statistics (a clone would share them).
+        let stock = c.init(5, &dev).load_record(fused.clone().into_record());
+        let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
+            for (x, y) in a.iter().zip(&b) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "{what}: {x} vs {y}"
+                );
+            }
+        };
+        for _ in 0..3 {
+            let x =
+                Tensor::<2>::random([32, 5], burn::tensor::Distribution::Normal(1.0, 2.0), &dev);
+            let got = crate::to_vec(fused.forward(x.clone()));
+            // burn's layers, one by one.
+            let mut h = x;
+            for (layer, bn) in stock.layers.iter().zip(&stock.norms) {
+                let y = stock.activation.apply(bn.forward(layer.forward(h.clone())));
+                h = Tensor::cat(vec![h, y], 1);
+            }
+            close(got, crate::to_vec(h), "output");
+        }
+        for (f, s) in fused.norms.iter().zip(&stock.norms) {
+            close(
+                crate::to_vec(f.running_mean.value()),
+                crate::to_vec(s.running_mean.value()),
+                "running mean",
+            );
+            close(
+                crate::to_vec(f.running_var.value()),
+                crate::to_vec(s.running_var.value()),
+                "running var",
+            );
+            assert_ne!(
+                crate::to_vec(f.running_var.value()),
+                vec![1.0; 6],
+                "the statistics moved"
+            );
+        }
+    }
+
+    /// Adds 0.3 to every float parameter, so γ ≠ 1 and β ≠ 0.
+    struct Nudge;
+    impl burn::module::ModuleMapper for Nudge {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| t.add_scalar(0.3))
         }
     }
 

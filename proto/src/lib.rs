@@ -21,4 +21,4 @@ pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};
 pub use spec::RunSpec;
 pub use tensor_file::FileError;
-pub use vocab::{Algo, Mode, fnv1a};
+pub use vocab::{Algo, Draw, Mode, fnv1a};

@@ -35,6 +35,17 @@ pub enum Mode {
     Single,
 }
 
+/// What a minibatch is for, said by the learner in each sample request: the replay's rate
+/// limiter counts only [`Draw::Update`] batches against the replay ratio, and the first one
+/// tells it that the warm-up is over (the learner has just published its first policy).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Draw {
+    /// OFENet pre-training on the warm-up data (thesis: 10k auxiliary updates before RL).
+    Pretrain,
+    /// One OFENet + RL update.
+    Update,
+}
+
 /// FNV-1a, 64 bit: the one cheap, stable hash of the protocol (run ids, specs, networks).
 pub fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {

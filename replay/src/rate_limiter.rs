@@ -1,9 +1,19 @@
-//! Reverb's `SampleToInsertRatio` rate limiter: sampling waits until the replay holds
-//! `min_size` transitions, and afterwards the number of sampled transitions is kept within
-//! `tolerance` of `samples_per_insert × inserted`, blocking whichever side runs ahead. It bounds
-//! the replay ratio whatever the relative speed of actors and learner.
+//! Reverb's `SampleToInsertRatio` rate limiter, with the Ape-X warm-up as its own phase.
+//!
+//! **Warm-up.** Sampling waits until the replay holds `min_size` transitions (the actors act
+//! uniformly at random until the learner's first policy). Pre-training batches (OFENet's
+//! auxiliary updates, [`Draw::Pretrain`]) may be drawn from then on and are not counted; with
+//! `hold_warm_up`, inserts past `min_size` wait until the learner asks for its first update
+//! batch — it has just published its first policy — so the replay holds `min_size` random
+//! transitions (plus the batch that crossed it), not whatever the actors collect while OFENet
+//! pre-trains (tried at 70 env steps per update: 700k random transitions).
+//!
+//! **Training.** From the first update batch on, the update batches sampled are kept within
+//! `tolerance` of `samples_per_insert × (transitions inserted since)`, blocking whichever side
+//! runs ahead. It bounds the replay ratio whatever the relative speed of actors and learner.
 
 use crate::ReplayError;
+use apex_proto::Draw;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -15,6 +25,9 @@ pub struct RateLimiterConfig {
     pub samples_per_insert: f64,
     /// Allowed drift from the target, in sampled transitions.
     pub tolerance: f64,
+    /// Past `min_size`, inserts wait for the learner's first update batch (see the module doc).
+    /// Off for a replay that no learner samples.
+    pub hold_warm_up: bool,
 }
 
 impl Default for RateLimiterConfig {
@@ -23,6 +36,7 @@ impl Default for RateLimiterConfig {
             min_size: 10_000,
             samples_per_insert: 0.0,
             tolerance: 0.0,
+            hold_warm_up: true,
         }
     }
 }
@@ -31,10 +45,10 @@ impl Default for RateLimiterConfig {
 pub struct RateLimiter {
     cfg: RateLimiterConfig,
     inserted: u64,
+    /// Update transitions sampled since training started.
     sampled: u64,
-    // Reverb's bounds on `inserted · spi − sampled`.
-    min_diff: f64,
-    max_diff: f64,
+    /// Transitions inserted when the learner asked for its first update batch (`None`: warm-up).
+    trained_from: Option<u64>,
 }
 
 impl RateLimiter {
@@ -55,13 +69,11 @@ impl RateLimiter {
                 "must be at least max(1, samples_per_insert), or neither side could ever move",
             ));
         }
-        let centre = cfg.samples_per_insert * cfg.min_size as f64;
         Ok(Self {
-            min_diff: centre - cfg.tolerance,
-            max_diff: centre + cfg.tolerance,
             cfg,
             inserted: 0,
             sampled: 0,
+            trained_from: None,
         })
     }
 
@@ -69,46 +81,61 @@ impl RateLimiter {
         self.cfg.samples_per_insert > 0.0
     }
 
-    /// Whether `n` more transitions may be sampled now.
-    pub fn can_sample(&self, n: u64) -> bool {
+    /// `samples_per_insert × inserted − sampled` since training started (or would, now).
+    fn drift(&self, inserted: u64, sampled: u64) -> f64 {
+        let base = self.trained_from.unwrap_or(self.inserted);
+        inserted.saturating_sub(base) as f64 * self.cfg.samples_per_insert - sampled as f64
+    }
+
+    /// Whether `n` more transitions may be sampled now, for `draw`.
+    pub fn can_sample(&self, n: u64, draw: Draw) -> bool {
         if self.inserted < self.cfg.min_size {
             return false;
         }
-        !self.ratio_on()
-            || self.inserted as f64 * self.cfg.samples_per_insert - (self.sampled + n) as f64
-                >= self.min_diff
+        draw == Draw::Pretrain
+            || !self.ratio_on()
+            || self.drift(self.inserted, self.sampled + n) >= -self.cfg.tolerance
     }
 
     /// Whether `n` more transitions may be inserted now. Inserts while the replay is below
     /// `min_size` are never held back, so it can always fill (sampling could not unblock them).
     /// With batched inserts the tolerance must cover `n × samples_per_insert`.
     pub fn can_insert(&self, n: u64) -> bool {
-        if !self.ratio_on() || self.inserted < self.cfg.min_size {
+        if self.inserted < self.cfg.min_size {
             return true;
         }
-        (self.inserted + n) as f64 * self.cfg.samples_per_insert - self.sampled as f64
-            <= self.max_diff
+        if self.trained_from.is_none() {
+            return !self.cfg.hold_warm_up;
+        }
+        !self.ratio_on() || self.drift(self.inserted + n, self.sampled) <= self.cfg.tolerance
     }
 
-    /// Counts `inserted` transitions as done and sampled exactly on target, as for a replay
-    /// restored from a snapshot.
+    /// Counts `inserted` transitions as done, as for a replay restored from a snapshot: they
+    /// are its warm-up, and the ratio starts again at the learner's next update batch.
     pub fn resume_at(&mut self, inserted: u64) {
         self.inserted = inserted;
-        let past_min = inserted.saturating_sub(self.cfg.min_size) as f64;
-        self.sampled = (past_min * self.cfg.samples_per_insert) as u64;
     }
 
     pub fn inserted(&mut self, n: u64) {
         self.inserted += n;
     }
 
-    pub fn sampled(&mut self, n: u64) {
-        self.sampled += n;
+    pub fn sampled(&mut self, n: u64, draw: Draw) {
+        if draw == Draw::Update {
+            self.trained_from.get_or_insert(self.inserted);
+            self.sampled += n;
+        }
     }
 
-    /// Sampled transitions per inserted transition so far (after `min_size`).
+    /// Transitions the replay had taken when training started (`None`: still warming up).
+    pub fn trained_from(&self) -> Option<u64> {
+        self.trained_from
+    }
+
+    /// Update transitions sampled per transition inserted since training started.
     pub fn samples_per_insert(&self) -> f64 {
-        self.sampled as f64 / (self.inserted.saturating_sub(self.cfg.min_size).max(1)) as f64
+        let since = self.inserted - self.trained_from.unwrap_or(self.inserted);
+        self.sampled as f64 / since.max(1) as f64
     }
 }
 
@@ -116,29 +143,64 @@ impl RateLimiter {
 mod tests {
     use super::*;
 
+    fn limiter(min_size: u64, samples_per_insert: f64, tolerance: f64) -> RateLimiter {
+        RateLimiter::new(RateLimiterConfig {
+            min_size,
+            samples_per_insert,
+            tolerance,
+            hold_warm_up: true,
+        })
+        .unwrap()
+    }
+
     #[test]
     fn sampling_waits_for_the_minimum_size() {
-        let mut r = RateLimiter::new(RateLimiterConfig {
-            min_size: 100,
-            ..Default::default()
+        let mut r = limiter(100, 0.0, 0.0);
+        r.inserted(99);
+        assert!(!r.can_sample(1, Draw::Pretrain) && !r.can_sample(1, Draw::Update));
+        r.inserted(1);
+        assert!(
+            r.can_sample(1_000_000, Draw::Update),
+            "no ratio: only the minimum size"
+        );
+    }
+
+    #[test]
+    fn the_warm_up_holds_min_size_random_transitions_until_the_first_update() {
+        let mut r = limiter(1000, 3.66, 4096.0);
+        // One batch may cross min_size; then actors wait while OFENet pre-trains.
+        assert!(r.can_insert(600));
+        r.inserted(600);
+        assert!(r.can_insert(600));
+        r.inserted(600);
+        for _ in 0..10_000 {
+            assert!(r.can_sample(256, Draw::Pretrain));
+            r.sampled(256, Draw::Pretrain);
+            assert!(!r.can_insert(1), "inserts wait for the first update");
+        }
+        assert_eq!(r.trained_from(), None);
+        // The first update batch starts the ratio at what the replay holds, with nothing owed.
+        assert!(r.can_sample(256, Draw::Update));
+        r.sampled(256, Draw::Update);
+        assert_eq!(r.trained_from(), Some(1200));
+        assert!(r.can_insert(70));
+        // Without the hold (a replay that no learner samples) actors run on.
+        let mut free = RateLimiter::new(RateLimiterConfig {
+            hold_warm_up: false,
+            ..r.cfg.clone()
         })
         .unwrap();
-        r.inserted(99);
-        assert!(!r.can_sample(1));
-        r.inserted(1);
-        assert!(r.can_sample(1_000_000), "no ratio: only the minimum size");
+        free.inserted(5000);
+        assert!(free.can_insert(1_000_000));
     }
 
     #[test]
     fn holds_the_ratio_within_the_tolerance_whoever_runs_ahead() {
         // A greedy learner (sample whenever allowed) against an actor that inserts in bursts.
-        let cfg = RateLimiterConfig {
-            min_size: 1000,
-            samples_per_insert: 8.0,
-            tolerance: 512.0,
-        };
-        let mut r = RateLimiter::new(cfg.clone()).unwrap();
+        let (spi, tol) = (8.0, 512.0);
+        let mut r = limiter(1000, spi, tol);
         let (mut ins, mut smp) = (0u64, 0u64);
+        let mut base = None;
         for round in 0..10_000 {
             let burst = 1 + (round % 7) as u64 * 10;
             if r.can_insert(burst) {
@@ -146,22 +208,20 @@ mod tests {
                 ins += burst;
             }
             for _ in 0..50 {
-                if r.can_sample(256) {
-                    r.sampled(256);
+                if r.can_sample(256, Draw::Update) {
+                    base.get_or_insert(ins);
+                    r.sampled(256, Draw::Update);
                     smp += 256;
                 }
             }
-            if ins >= cfg.min_size {
-                let drift = (ins - cfg.min_size) as f64 * cfg.samples_per_insert - smp as f64;
-                assert!(
-                    drift.abs() <= cfg.tolerance + 256.0 + 8.0 * 70.0,
-                    "drift {drift}"
-                );
+            if let Some(base) = base {
+                let drift = (ins - base) as f64 * spi - smp as f64;
+                assert!(drift.abs() <= tol + 256.0 + spi * 70.0, "drift {drift}");
             }
         }
         let got = r.samples_per_insert();
-        assert!((got - 8.0).abs() < 0.1, "samples per insert {got}");
-        assert!(smp > 0 && ins > cfg.min_size);
+        assert!((got - spi).abs() < 0.1, "samples per insert {got}");
+        assert!(smp > 0 && ins > 1000);
     }
 
     #[test]
@@ -170,6 +230,7 @@ mod tests {
             min_size: 10,
             samples_per_insert: 4.0,
             tolerance: 1.0,
+            hold_warm_up: true,
         })
         .unwrap_err();
         assert!(err.to_string().contains("tolerance"), "{err}");

@@ -20,7 +20,7 @@ use apex_proto::wire::{
     Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, RunInfo, SampleReplyRef,
     SampleRequest, Stop, TransitionBatch, WireError,
 };
-use apex_proto::{RunDir, RunId, Service};
+use apex_proto::{Draw, RunDir, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{
     Link, Receiver, Relay, Sender, Served, TransportConfig, TransportError, Wake,
@@ -79,6 +79,9 @@ pub struct ServerStats {
     pub remote_overflowed: u64,
     /// Messages of other hosts' processes that access control refused.
     pub acl_denied: u64,
+    /// Transitions the replay held (all of the actors' warm-up) when the learner asked for its
+    /// first update batch; `None` before.
+    pub trained_from: Option<u64>,
 }
 
 /// The run's end is told this many times, this far apart.
@@ -284,6 +287,7 @@ impl Server {
             stream_gaps: st.streams.values().map(|s| s.gaps.get()).sum(),
             remote_overflowed: m.overflowed.get(),
             acl_denied: m.denied.get(),
+            trained_from: st.limiter.trained_from(),
         }
     }
 
@@ -590,8 +594,8 @@ impl State {
         let Some(req) = self.pending.front_mut() else {
             return Ok(false);
         };
-        let n = req.batch_size as usize;
-        if self.replay.is_empty() || !self.limiter.can_sample(n as u64) {
+        let (n, draw) = (req.batch_size as usize, req.draw);
+        if self.replay.is_empty() || !self.limiter.can_sample(n as u64, draw) {
             return Ok(false);
         }
         let seq = req.seq;
@@ -600,7 +604,13 @@ impl State {
             self.pending.pop_front();
         }
         self.replay.sample(n, &mut self.rng, &mut self.sample)?;
-        self.limiter.sampled(n as u64);
+        if draw == Draw::Update && self.limiter.trained_from().is_none() {
+            tracing::info!(
+                warm_up = self.replay.inserted(),
+                "the learner's first update: the warm-up is over"
+            );
+        }
+        self.limiter.sampled(n as u64, draw);
         let reply = SampleReplyRef {
             seq,
             inserted: self.replay.inserted(),

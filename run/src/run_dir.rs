@@ -5,6 +5,7 @@ use crate::TrainConfig;
 use apex_learner::{ConfigError, TrainError};
 use apex_proto::RunSpec;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -28,6 +29,10 @@ pub enum RunError {
     Exists(String),
     #[error("the run has {0} env steps already; pass --steps beyond that to extend it")]
     Done(u64),
+    #[error(
+        "the run has used {0:.0} s of its time limit already; pass a longer --time to extend it"
+    )]
+    OutOfTime(f64),
     /// A process of a distributed run failed; `log` is the end of its log.
     #[error("{what}:\n{log}")]
     Process { what: String, log: String },
@@ -74,11 +79,13 @@ pub fn default_dir(cfg: &TrainConfig) -> PathBuf {
     PathBuf::from("runs").join(format!("{}-{}-s{}-{secs}", l.env_id, l.algo.name(), l.seed))
 }
 
-/// The config of the run in `run_dir` for `--resume`, with `total_steps` extended and written
-/// back, and the env steps its checkpoint has; refused when the run is already that long.
+/// The config of the run in `run_dir` for `--resume`, with `total_steps` and `time_limit`
+/// extended and written back, and the env steps its checkpoint has; refused when the run is
+/// already that long.
 pub fn resumable(
     run_dir: &Path,
     total_steps: Option<usize>,
+    time_limit: Option<Duration>,
 ) -> Result<(TrainConfig, u64), RunError> {
     let checkpoint = apex_learner::checkpoint::find(run_dir)
         .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
@@ -87,9 +94,15 @@ pub fn resumable(
     if let Some(steps) = total_steps {
         cfg.learner.total_steps = steps;
     }
+    if time_limit.is_some() {
+        cfg.learner.time_limit = time_limit;
+    }
     cfg.validate()?;
     if state.env_steps >= cfg.learner.total_steps as u64 {
         return Err(RunError::Done(state.env_steps));
+    }
+    if (cfg.learner.time_limit).is_some_and(|t| state.wall_s >= t.as_secs_f64()) {
+        return Err(RunError::OutOfTime(state.wall_s));
     }
     write_config(&cfg, run_dir)?;
     Ok((cfg, state.env_steps))

@@ -52,6 +52,12 @@ pub struct BenchArgs {
     /// Actor and critic width U.
     #[arg(long, default_value_t = 256)]
     units: usize,
+    /// Update, infer: BatchNorm in OFENet's layers, as the MuJoCo preset (the peer's `bn`).
+    #[arg(long)]
+    bn: bool,
+    /// Update, infer: actor and critics as MLP-DenseNets, as the presets (the peer's `dense`).
+    #[arg(long)]
+    dense: bool,
     /// Timed repetitions; each prints one RESULT line.
     #[arg(long, default_value_t = 5)]
     reps: usize,

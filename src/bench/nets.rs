@@ -17,12 +17,17 @@ const ACT: usize = 6;
 const BATCH: usize = 256;
 const INFER_BATCH: usize = 32;
 
-/// The peer's exact networks: OFENet 8×30 Swish DenseNet without BatchNorm, SAC actor and
-/// critics as 2×U ReLU MLPs, Adam 3e-4 everywhere.
-fn peer_config(units: usize) -> LearnerConfig {
-    let mlp = TorsoConfig {
-        arch: Arch::Mlp,
-        units,
+/// The peer's exact networks: OFENet 8×30 Swish DenseNet (BatchNorm in every layer with
+/// `--bn`), SAC actor and critics as 2×U ReLU MLPs (MLP-DenseNets with `--dense`), Adam 3e-4
+/// everywhere.
+fn peer_config(args: &BenchArgs) -> LearnerConfig {
+    let torso = TorsoConfig {
+        arch: if args.dense {
+            Arch::Densenet
+        } else {
+            Arch::Mlp
+        },
+        units: args.units,
         layers: 2,
         activation: Activation::Relu,
         batch_norm: false,
@@ -33,12 +38,12 @@ fn peer_config(units: usize) -> LearnerConfig {
             layers: 8,
             total_units: 240,
             activation: Activation::Swish,
-            batch_norm: false,
+            batch_norm: args.bn,
             target_dims: Vec::new(),
             target_tau: None,
         },
-        actor: mlp.clone(),
-        critic: mlp,
+        actor: torso.clone(),
+        critic: torso,
         ..LearnerConfig::default()
     }
 }
@@ -47,13 +52,24 @@ fn normal(rng: &mut StdRng, n: usize) -> Vec<f32> {
     (0..n).map(|_| StandardNormal.sample(rng)).collect()
 }
 
-fn agent(units: usize) -> Result<Agent> {
-    let cfg = peer_config(units);
+fn agent(args: &BenchArgs) -> Result<Agent> {
+    let cfg = peer_config(args);
     Ok(Agent::new(&cfg, OBS, ACT, apex_nets::device(cfg.device)?))
 }
 
+/// `apex`, `apex-bn`, `apex-dense` or `apex-bn-dense`, as the peer names the same networks.
+fn name(args: &BenchArgs) -> String {
+    let mut name = "apex".to_string();
+    for (on, flag) in [(args.bn, "-bn"), (args.dense, "-dense")] {
+        if on {
+            name.push_str(flag);
+        }
+    }
+    name
+}
+
 pub fn update(args: &BenchArgs) -> Result<()> {
-    let mut agent = agent(args.units)?;
+    let mut agent = agent(args)?;
     let mut rng = StdRng::seed_from_u64(0);
     let batch = Batch {
         n: BATCH,
@@ -75,13 +91,17 @@ pub fn update(args: &BenchArgs) -> Result<()> {
             loss = agent.update(&batch).critic_loss;
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / args.steps as f64;
-        println!("RESULT apex update {} {ms:.4} loss={loss:.4}", args.units);
+        println!(
+            "RESULT {} update {} {ms:.4} loss={loss:.4}",
+            name(args),
+            args.units
+        );
     }
     Ok(())
 }
 
 pub fn infer(args: &BenchArgs) -> Result<()> {
-    let agent = agent(args.units)?;
+    let agent = agent(args)?;
     let mut rng = StdRng::seed_from_u64(0);
     let policy = agent.policy();
     let obs = normal(&mut rng, INFER_BATCH * OBS);
@@ -98,7 +118,7 @@ pub fn infer(args: &BenchArgs) -> Result<()> {
             std::hint::black_box(act(&mut rng));
         }
         let us = t.elapsed().as_secs_f64() * 1e6 / args.steps as f64;
-        println!("RESULT apex infer {} {us:.3}", args.units);
+        println!("RESULT {} infer {} {us:.3}", name(args), args.units);
     }
     Ok(())
 }

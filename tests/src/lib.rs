@@ -326,7 +326,7 @@ pub fn actor_hello(run: u64, id: u32, spec_hash: u64) -> Vec<u8> {
 }
 
 /// An `apex-replay` for Pendulum-v1 on its own in `dir` (run id `id`; a capacity of 1000 and
-/// no warm-up), with `extra` appended to its `config.toml`; returns it and its metrics address.
+/// no warm-up: no learner samples it), with `extra` appended to its `config.toml`; returns it and its metrics address.
 pub fn start_replay(dir: &Path, id: &str, extra: &str) -> (Child, std::net::SocketAddr) {
     let spec = apex_envs::make("Pendulum-v1")
         .expect("Pendulum-v1")
@@ -334,8 +334,9 @@ pub fn start_replay(dir: &Path, id: &str, extra: &str) -> (Child, std::net::Sock
         .clone();
     let spec = serde_json::to_string(&spec).expect("a spec serialises");
     std::fs::write(dir.join("spec.json"), spec).expect("write spec.json");
-    let config =
-        format!("seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\n{extra}");
+    let config = format!(
+        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\nhold_warm_up = false\n{extra}"
+    );
     std::fs::write(dir.join("config.toml"), config).expect("write config.toml");
     let server = Child::spawn(
         Command::new(bin("apex-replay"))

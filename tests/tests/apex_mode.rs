@@ -227,3 +227,65 @@ fn a_run_whose_replay_was_killed_resumes_distributed() {
     let log = std::fs::read_to_string(run.join("logs/replay.log")).unwrap();
     assert!(log.contains("no replay snapshot to resume from"), "{log}");
 }
+
+#[test]
+fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time_limit() {
+    // Two env steps per sampled transition: the actors collect far more than the learner
+    // trains on, as in the thesis' Ape-X runs. OFENet pre-trains on the 1000 warm-up steps.
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let cfg = dir.path().join("ahead.toml");
+    let (min_size, actors, envs, flush_rows) = (1000, 2, 4, 64);
+    // An actor flushes once a step of its envs brings it to `flush_rows`.
+    let flush = flush_rows + envs - 1;
+    std::fs::write(
+        &cfg,
+        format!(
+            "random_steps = {min_size}\n[actors]\nenvs_per_actor = {envs}\nflush_rows = {flush_rows}\n\
+             [rate_limiter]\nmin_size = {min_size}\nsamples_per_insert = 0.5\ntolerance = 4096.0\n"
+        ),
+    )
+    .unwrap();
+    let limit = 25.0;
+    let args = [
+        "train",
+        "--actors",
+        &actors.to_string(),
+        "--steps",
+        "100000000",
+        "--time",
+        "25s",
+        "--quiet",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+    ];
+    let out = apex(&args, Duration::from_secs(300));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["ended"], "time", "{summary}");
+    let wall = summary["wall_s"].as_f64().unwrap();
+    assert!(
+        (limit..limit + 30.0).contains(&wall),
+        "ended after {wall} s of a {limit} s limit"
+    );
+    assert!(run.join("checkpoint/model.safetensors").exists());
+    let stats = read_json(&run, "replay-stats.json");
+    // While OFENet pre-trained, the replay took the warm-up and no more random steps.
+    let warm_up = stats["trained_from"].as_u64().expect("training started");
+    assert!(
+        (min_size..=min_size + actors * flush).contains(&warm_up),
+        "{warm_up} random transitions when the first policy was published: {stats}"
+    );
+    // Then the actors ran ahead of the learner at the configured ratio (within its tolerance).
+    let taken = stats["transitions_received"].as_u64().unwrap() - warm_up;
+    let sampled = (summary["grad_steps"].as_u64().unwrap()) * 128;
+    assert!(
+        taken as f64 >= 1.5 * sampled as f64,
+        "{taken} transitions taken for {sampled} sampled: {stats}"
+    );
+    eprintln!(
+        "ahead: warm-up {warm_up}, then {taken} transitions for {sampled} sampled; {wall:.1} s"
+    );
+}

@@ -166,6 +166,7 @@ fn bad_batches_are_rejected_counted_and_never_sampled() {
         seq: 7,
         batch_size: 8,
         batches: 3,
+        draw: apex_proto::Draw::Update,
     }
     .encode(run.hash(), &mut buf);
     requests.send(&buf).unwrap();

@@ -34,6 +34,44 @@ impl<B: DenseBackend> Backward<B, 3> for DenseStep {
 }
 
 #[derive(Debug)]
+struct DenseBnStep;
+
+impl<B: DenseBackend> Backward<B, 5> for DenseBnStep {
+    /// `x`, `W`, what σ' needs, `ẑ`, `γ`, the batch statistics, σ.
+    type State = (
+        FloatTensor<B>,
+        FloatTensor<B>,
+        FloatTensor<B>,
+        FloatTensor<B>,
+        FloatTensor<B>,
+        FloatTensor<B>,
+        Act,
+    );
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, w, kept, zhat, gamma, stats, act) = ops.state;
+        let [node_x, node_w, node_b, node_gamma, node_beta] = ops.parents;
+        let dy = grads.consume::<B>(&ops.node);
+        let (dz, dgamma, dbeta) = B::dense_bn_grad(kept, zhat, gamma, stats, dy, act);
+        if let Some(node) = node_gamma {
+            grads.register::<B>(node.id, dgamma);
+        }
+        if let Some(node) = node_beta {
+            grads.register::<B>(node.id, dbeta);
+        }
+        if let Some(node) = node_w {
+            grads.register::<B>(node.id, B::dense_grad_weight(x, dz.clone()));
+        }
+        if let Some(node) = node_b {
+            grads.register::<B>(node.id, B::dense_grad_bias(dz.clone()));
+        }
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, B::dense_grad_input(dz, w));
+        }
+    }
+}
+
+#[derive(Debug)]
 struct ActStep;
 
 impl<B: DenseBackend> Backward<B, 1> for ActStep {
@@ -50,7 +88,8 @@ impl<B: DenseBackend> Backward<B, 1> for ActStep {
     }
 }
 
-/// Differentiable [`DenseBackend::dense`] and [`DenseBackend::dense_activate`]; the helpers are not differentiated again (their
+/// Differentiable [`DenseBackend::dense`], [`DenseBackend::dense_activate`] and
+/// [`DenseBackend::dense_bn`] (its `y`); the helpers are not differentiated again (their
 /// outputs are untracked).
 impl<B: DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
     fn dense(
@@ -97,6 +136,64 @@ impl<B: DenseBackend, C: CheckpointStrategy> DenseBackend for Autodiff<B, C> {
             }
             OpsKind::UnTracked(prep) => prep.finish(B::dense_activate(z, act)),
         }
+    }
+
+    fn dense_bn(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        act: Act,
+        epsilon: f64,
+    ) -> (
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+    ) {
+        let parents = [x.node(), w.node(), b.node(), gamma.node(), beta.node()];
+        let prep = DenseBnStep.prepare::<C>(parents).compute_bound().stateful();
+        let (x, w, b) = (x.into_primitive(), w.into_primitive(), b.into_primitive());
+        let (gamma, beta) = (gamma.into_primitive(), beta.into_primitive());
+        let (y, kept, zhat, stats) =
+            B::dense_bn(x.clone(), w.clone(), b, gamma.clone(), beta, act, epsilon);
+        let y = match prep {
+            OpsKind::Tracked(prep) => prep.finish(
+                (x, w, kept.clone(), zhat.clone(), gamma, stats.clone(), act),
+                y,
+            ),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        (
+            y,
+            untracked::<B, C>(kept),
+            untracked::<B, C>(zhat),
+            untracked::<B, C>(stats),
+        )
+    }
+
+    fn dense_bn_grad(
+        kept: FloatTensor<Self>,
+        zhat: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        stats: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        act: Act,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (dz, dgamma, dbeta) = B::dense_bn_grad(
+            kept.into_primitive(),
+            zhat.into_primitive(),
+            gamma.into_primitive(),
+            stats.into_primitive(),
+            dy.into_primitive(),
+            act,
+        );
+        (
+            untracked::<B, C>(dz),
+            untracked::<B, C>(dgamma),
+            untracked::<B, C>(dbeta),
+        )
     }
 
     fn dense_act_grad(

@@ -3,6 +3,7 @@
 use super::DenseBackend;
 use super::act::Act;
 use super::matmul::*;
+use super::norm;
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::tensor::TensorData;
@@ -30,6 +31,60 @@ impl DenseBackend for Flex {
         let mut y = values(&z).to_vec();
         act.apply(&mut y);
         from_vec(y, dims2(&z))
+    }
+
+    fn dense_bn(
+        x: FlexTensor,
+        w: FlexTensor,
+        b: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        act: Act,
+        epsilon: f64,
+    ) -> (FlexTensor, FlexTensor, FlexTensor, FlexTensor) {
+        let mut zhat = Self::dense(x, w, b, Act::Identity);
+        let shape = dims2(&zhat);
+        let (gamma, beta) = (packed(gamma), packed(beta));
+        assert!(
+            values(&gamma).len() == shape[1] && values(&beta).len() == shape[1],
+            "dense_bn: {} features, γ {}, β {}",
+            shape[1],
+            values(&gamma).len(),
+            values(&beta).len()
+        );
+        let stats = norm::normalize(zhat.storage_mut::<f32>(), shape[1], epsilon);
+        let mut y = norm::affine(values(&zhat), values(&gamma), values(&beta));
+        let kept = act
+            .keeps_pre_activation()
+            .then(|| from_vec(y.clone(), shape));
+        act.apply(&mut y);
+        let y = from_vec(y, shape);
+        let stats = [stats.mean, stats.var, stats.inv_std].concat();
+        let kept = kept.unwrap_or_else(|| y.clone());
+        (y, kept, zhat, from_vec(stats, [3, shape[1]]))
+    }
+
+    fn dense_bn_grad(
+        kept: FlexTensor,
+        zhat: FlexTensor,
+        gamma: FlexTensor,
+        stats: FlexTensor,
+        dy: FlexTensor,
+        act: Act,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let mut du = packed(Self::dense_act_grad(kept, dy, act));
+        let (zhat, gamma, stats) = (packed(zhat), packed(gamma), packed(stats));
+        let o = values(&gamma).len();
+        assert_eq!(dims2(&du), dims2(&zhat), "dense_bn: gradient shape");
+        let inv_std = &values(&stats)[2 * o..3 * o];
+        let [dgamma, dbeta] = norm::backward(
+            du.storage_mut::<f32>(),
+            values(&zhat),
+            values(&gamma),
+            inv_std,
+        );
+        let vector = |v: Vec<f32>| FlexTensor::from_data(TensorData::new(v, [o]));
+        (du, vector(dgamma), vector(dbeta))
     }
 
     fn dense_act_grad(kept: FlexTensor, dy: FlexTensor, act: Act) -> FlexTensor {

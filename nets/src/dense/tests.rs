@@ -95,6 +95,78 @@ fn activation_alone_matches_burns_forward_and_backward() {
     }
 }
 
+/// Train-mode `dense_bn` equals burn's `Linear` + `BatchNorm` + σ: the output, the gradients of
+/// the input, W, b, γ and β, and the running statistics after the step; and in eval mode
+/// (running statistics) the torso's folded layer gives the stock layers' values.
+#[test]
+fn batch_norm_layer_matches_burns_linear_batch_norm_and_activation() {
+    use burn::nn::BatchNormConfig;
+    let dev = Device::flex().autodiff();
+    for act in [Activation::Relu, Activation::Swish, Activation::Tanh] {
+        for track_x in [true, false] {
+            let layer = LinearConfig::new(7, 5).init(&dev);
+            // γ ≠ 1 and β ≠ 0, as leaves (both layers' backward passes reach them).
+            let nudge = |t: Tensor<1>| {
+                let r = Tensor::random(t.dims(), Distribution::Normal(0.0, 0.5), &dev);
+                (t + r).detach().require_grad()
+            };
+            let mut fused_bn = BatchNormConfig::new(5).init(&dev);
+            fused_bn.gamma = fused_bn.gamma.map(nudge);
+            fused_bn.beta = fused_bn.beta.map(nudge);
+            let stock_bn = fused_bn.clone();
+            // Far from zero mean and unit variance, so the normalisation matters.
+            let x0 = Tensor::<2>::random([32, 7], Distribution::Normal(1.5, 3.0), &dev);
+            let x = if track_x { x0.require_grad() } else { x0 };
+            let probe = Tensor::<2>::random([32, 5], Distribution::Normal(0.0, 1.0), &dev);
+            let (fused, mean, var) = dense_bn(x.clone(), &layer, &fused_bn, act);
+            let stock = act.apply(stock_bn.forward(layer.forward(x.clone())));
+            let what = format!("{act:?} x:{track_x}");
+            close(
+                crate::to_vec(fused.clone()),
+                crate::to_vec(stock.clone()),
+                &what,
+            );
+            let z = layer.forward(x.clone()).without_autodiff();
+            close(
+                crate::to_vec(mean),
+                crate::to_vec(z.clone().mean_dim(0).flatten::<1>(0, 1)),
+                "mean",
+            );
+            close(
+                crate::to_vec(var),
+                crate::to_vec(z.var_bias(0).flatten::<1>(0, 1)),
+                "var",
+            );
+            let g_fused = (fused * probe.clone()).sum().backward();
+            let g_stock = (stock * probe).sum().backward();
+            let grad2 = |t: &Tensor<2>, g| t.grad(g).map(crate::to_vec);
+            let grad1 = |t: &Tensor<1>, g| t.grad(g).map(crate::to_vec);
+            let (w, b) = (layer.weight.val(), layer.bias.as_ref().expect("bias").val());
+            let grads = [
+                ("dx", grad2(&x, &g_fused), grad2(&x, &g_stock)),
+                ("dW", grad2(&w, &g_fused), grad2(&w, &g_stock)),
+                ("db", grad1(&b, &g_fused), grad1(&b, &g_stock)),
+                (
+                    "dγ",
+                    grad1(&fused_bn.gamma.val(), &g_fused),
+                    grad1(&stock_bn.gamma.val(), &g_stock),
+                ),
+                (
+                    "dβ",
+                    grad1(&fused_bn.beta.val(), &g_fused),
+                    grad1(&stock_bn.beta.val(), &g_stock),
+                ),
+            ];
+            for (name, f, s) in grads {
+                assert_eq!(f.is_some(), s.is_some(), "{what} {name} presence");
+                if let (Some(f), Some(s)) = (f, s) {
+                    close(f, s, &format!("{what} {name}"));
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn large_layers_split_over_threads_give_the_serial_result() {
     let dev = Device::flex();

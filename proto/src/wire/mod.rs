@@ -42,8 +42,9 @@ pub const MAGIC: [u8; 4] = *b"APXW";
 /// [`Progress`] is new. 3: [`RunInfo`], [`Stop`] and [`Ack`] are new (actors on other hosts),
 /// a [`TransitionBatch`] names its stream. 4: a [`Heartbeat`] reports its link (round trip,
 /// bytes, spool, reconnects), an [`Ack`] echoes the heartbeat's clock, a [`Hello`] names its
-/// host; [`ActorEvent`] is new.
-pub const VERSION: u16 = 4;
+/// host; [`ActorEvent`] is new. 5: a [`SampleRequest`] says what the batch is for (its
+/// [`crate::Draw`]).
+pub const VERSION: u16 = 5;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.

@@ -1,13 +1,14 @@
 use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
-use crate::{Batch, PrioritizedBatch};
+use crate::{Batch, Draw, PrioritizedBatch};
 
-/// Learner → replay: "send me `batches` minibatches of `batch_size`". Body: batch_size u32,
-/// batches u32.
+/// Learner → replay: "send me `batches` minibatches of `batch_size`, for `draw`". Body:
+/// batch_size u32, batches u32, draw u8 (0 pre-training, 1 update).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SampleRequest {
     pub seq: u64,
     pub batch_size: u32,
     pub batches: u32,
+    pub draw: Draw,
 }
 
 /// Most minibatches one request may ask for.
@@ -24,6 +25,10 @@ impl SampleRequest {
         let mut w = start(buf, &header);
         w.u32(self.batch_size);
         w.u32(self.batches);
+        w.u8(match self.draw {
+            Draw::Pretrain => 0,
+            Draw::Update => 1,
+        });
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
@@ -36,11 +41,22 @@ impl SampleRequest {
                 value: batches as u64,
             });
         }
+        let draw = match r.u8("draw")? {
+            0 => Draw::Pretrain,
+            1 => Draw::Update,
+            other => {
+                return Err(WireError::Insane {
+                    field: "draw",
+                    value: other as u64,
+                });
+            }
+        };
         r.finish()?;
         Ok(Self {
             seq: h.seq,
             batch_size,
             batches,
+            draw,
         })
     }
 }

@@ -108,6 +108,7 @@ fn every_message_round_trips() {
         seq: 4,
         batch_size: 256,
         batches: 2,
+        draw: crate::Draw::Update,
     };
     q.encode(RUN, &mut buf);
     assert_eq!(SampleRequest::decode(&buf, RUN).unwrap(), q);
