@@ -272,6 +272,12 @@ fn print_summary(s: &TrainSummary) {
         s.best_eval_return.map_or("-".into(), |r| format!("{r:.1}")),
         s.run_dir.display()
     );
+    if s.write_failures > 0 {
+        eprintln!(
+            "warning: {} periodic checkpoints or metrics lines could not be written (see the log); the final checkpoint was",
+            s.write_failures
+        );
+    }
 }
 
 fn train(args: TrainArgs) -> Result<()> {

@@ -98,8 +98,11 @@ pub enum ActorError {
     Refused(String),
 }
 
-/// How long a stopping actor waits for the replay to acknowledge its last batches.
-const SETTLE: Duration = Duration::from_secs(1);
+/// How long a stopping actor waits for the replay to acknowledge its last batches: a replay
+/// that takes them answers within milliseconds (a remote one within a round trip), and one that
+/// holds them back (its rate limiter, once the learner has stopped) will not take them at all;
+/// the whole run's stop has two seconds.
+const SETTLE: Duration = Duration::from_millis(300);
 
 /// How long one join question waits for the replay's answer.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(5);

@@ -81,7 +81,8 @@ fn optim_file(dir: &Path, name: &str) -> PathBuf {
 }
 
 /// Writes a checkpoint of `agent`, `replay` (where this process owns one) and `state` to
-/// `dir`, replacing any there.
+/// `dir`, replacing any there. If a write fails (a full disk, an I/O error), `dir` is left as
+/// it was and the partial copy is removed, so that it does not hold the space a retry needs.
 pub fn save(
     dir: &Path,
     agent: &Agent,
@@ -92,23 +93,41 @@ pub fn save(
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    if let Err(e) = write_new(&tmp, agent, replay, state) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    swap_in(&tmp, dir)
+}
+
+/// A complete checkpoint in `tmp`.
+fn write_new(
+    tmp: &Path,
+    agent: &Agent,
+    replay: Option<&ReplayBuffer>,
+    state: &TrainState,
+) -> Result<(), CheckpointError> {
+    std::fs::create_dir_all(tmp).map_err(io(tmp))?;
     let mut store = SafetensorsStore::from_file(tmp.join("model.safetensors"))
         .metadata("env_id", agent.config().env_id.clone());
     agent
         .nets()
         .save_into(&mut store)
-        .map_err(|e| invalid(&tmp, e))?;
+        .map_err(|e| invalid(tmp, e))?;
     for (name, optim) in OPTIMISERS.iter().zip(agent.optimizers()) {
-        optim.save(&optim_file(&tmp, name))?;
+        optim.save(&optim_file(tmp, name))?;
     }
     if let Some(replay) = replay {
         replay.save(&tmp.join(REPLAY))?;
     }
-    let json = serde_json::to_string_pretty(state).map_err(|e| invalid(&tmp, e))?;
-    std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
-    let cfg = toml::to_string_pretty(agent.config()).map_err(|e| invalid(&tmp, e))?;
-    std::fs::write(tmp.join("config.toml"), cfg).map_err(io(&tmp))?;
+    let json = serde_json::to_string_pretty(state).map_err(|e| invalid(tmp, e))?;
+    std::fs::write(tmp.join("state.json"), json).map_err(io(tmp))?;
+    let cfg = toml::to_string_pretty(agent.config()).map_err(|e| invalid(tmp, e))?;
+    std::fs::write(tmp.join("config.toml"), cfg).map_err(io(tmp))
+}
+
+/// Replaces `dir` by the complete checkpoint in `tmp`.
+fn swap_in(tmp: &Path, dir: &Path) -> Result<(), CheckpointError> {
     // Never a moment without a complete checkpoint on disk: the previous one is kept as
     // `<dir>.old` until the new one is in place.
     let old = previous(dir);
@@ -119,7 +138,7 @@ pub fn save(
         }
         std::fs::rename(dir, &old).map_err(io(dir))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    std::fs::rename(tmp, dir).map_err(io(dir))?;
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(io(&old))?;
     }

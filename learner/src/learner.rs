@@ -116,6 +116,10 @@ pub struct TrainSummary {
     pub best_eval_return: Option<f64>,
     pub last_eval_return: Option<f64>,
     pub wall_s: f64,
+    /// Periodic checkpoints and `metrics.jsonl` lines that could not be written (a full disk,
+    /// an I/O error); training went on past each.
+    #[serde(default)]
+    pub write_failures: u64,
 }
 
 struct LearnerMetrics {
@@ -128,6 +132,7 @@ struct LearnerMetrics {
     q_mean: Gauge,
     eval_return: Gauge,
     srank: Gauge,
+    write_failures: Counter,
 }
 
 impl LearnerMetrics {
@@ -164,6 +169,11 @@ impl LearnerMetrics {
             srank: m.gauge(
                 "apex_learner_srank",
                 "srank_delta of the critic's penultimate features.",
+                &[],
+            ),
+            write_failures: m.counter(
+                "apex_learner_write_failures_total",
+                "Periodic checkpoints and metrics.jsonl lines that could not be written (disk full, I/O error); training goes on, the previous checkpoint stays.",
                 &[],
             ),
         }
@@ -205,6 +215,7 @@ pub struct Learner {
     evaluated_at: Option<u64>,
     /// Training episode returns since the last evaluation record.
     train_returns: Vec<f64>,
+    write_failures: u64,
     started: Instant,
     on_status: Option<StatusFn>,
 }
@@ -228,6 +239,7 @@ impl Learner {
             last_eval: None,
             evaluated_at: None,
             train_returns: Vec::new(),
+            write_failures: 0,
             started: Instant::now(),
             on_status: None,
             agent,
@@ -297,7 +309,10 @@ impl Learner {
                 next_eval = next(env_steps, every);
             }
             if env_steps >= next_ckpt {
-                self.checkpoint(exp)?;
+                // The next point of the schedule tries again; the last good checkpoint stays.
+                if let Err(e) = self.checkpoint(exp) {
+                    self.write_failed("checkpoint", &e);
+                }
                 next_ckpt = next(env_steps, self.cfg.checkpoint_every as u64);
             }
             self.collect_evals(false)?;
@@ -328,6 +343,7 @@ impl Learner {
             best_eval_return: self.state.best_eval_return,
             last_eval_return: self.last_eval,
             wall_s: self.wall_s(),
+            write_failures: self.write_failures,
         };
         let path = self.run_dir.join("summary.json");
         let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
@@ -344,7 +360,8 @@ impl Learner {
         if self.agent.uses_ofenet() {
             let mut last = None;
             for _ in 0..self.cfg.ofenet_pretrain_steps {
-                if self.out_of_time() || !exp.next_batch(Draw::Pretrain, stop)? {
+                // A stop is honoured between any two steps, not only while a batch is awaited.
+                if self.ended(stop).is_some() || !exp.next_batch(Draw::Pretrain, stop)? {
                     return Ok(());
                 }
                 last = self.agent.aux_update(exp.batch());
@@ -438,8 +455,10 @@ impl Learner {
                     self.last_stats.as_ref(),
                 )
             };
-            let path = self.run_dir.join("metrics.jsonl");
-            self.metrics_file.write(&record).map_err(io(&path))?;
+            if let Err(e) = self.metrics_file.write(&record) {
+                let path = self.run_dir.join("metrics.jsonl");
+                self.write_failed("metrics line", &io(&path)(e));
+            }
             self.m.eval_return.set(result.mean);
             self.last_eval = Some(result.mean);
             let best = self
@@ -458,6 +477,13 @@ impl Learner {
             self.report();
         }
         Ok(())
+    }
+
+    /// A write the run goes on without: logged, counted in `/metrics` and in the summary.
+    fn write_failed(&mut self, what: &str, error: &dyn std::fmt::Display) {
+        self.write_failures += 1;
+        self.m.write_failures.inc(1);
+        tracing::warn!(%error, failures = self.write_failures, "{what} not written; training goes on");
     }
 
     /// Writes `checkpoint/`, with a probe of the current policy on the last batch's

@@ -5,7 +5,7 @@ use crate::agent::UpdateStats;
 use apex_envs::EvalResult;
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::Path;
 
 /// One line of `metrics.jsonl`.
@@ -66,21 +66,33 @@ impl Record {
 }
 
 pub struct MetricsWriter {
-    out: BufWriter<File>,
+    out: File,
+    /// Bytes of whole lines in the file.
+    len: u64,
 }
 
 impl MetricsWriter {
     pub fn append(path: &Path) -> std::io::Result<Self> {
-        let file = OpenOptions::new().create(true).append(true).open(path)?;
-        Ok(Self {
-            out: BufWriter::new(file),
-        })
+        let out = OpenOptions::new().create(true).append(true).open(path)?;
+        let len = out.metadata()?.len();
+        Ok(Self { out, len })
     }
 
+    /// Appends one line, or nothing: a write that fails part way (a full disk) is cut back
+    /// off, so the file never holds a broken line for later lines to follow.
     pub fn write(&mut self, record: &Record) -> std::io::Result<()> {
-        serde_json::to_writer(&mut self.out, record)?;
-        self.out.write_all(b"\n")?;
-        self.out.flush()
+        let mut line = serde_json::to_vec(record)?;
+        line.push(b'\n');
+        match self.out.write_all(&line) {
+            Ok(()) => {
+                self.len += line.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                let _ = self.out.set_len(self.len);
+                Err(e)
+            }
+        }
     }
 }
 

@@ -12,6 +12,17 @@ pub enum ReplayError {
     BadPriority { index: usize, value: f32 },
     #[error("cannot sample {want} transitions from a buffer holding {len}")]
     TooFew { want: usize, len: usize },
+    #[error(
+        "a replay of capacity {capacity} needs {} MiB when full ({record} bytes a transition, and the index), more than the {} MiB of memory available: lower the capacity",
+        need >> 20,
+        available >> 20
+    )]
+    TooLarge {
+        capacity: usize,
+        record: u64,
+        need: u64,
+        available: u64,
+    },
     #[error("capacity must be positive")]
     ZeroCapacity,
     #[error("replay config: {key} {reason}")]

@@ -100,7 +100,12 @@ impl PrioritizedReplay {
     ) -> Result<Self, ReplayError> {
         cfg.validate()?;
         Ok(Self {
-            storage: Storage::new(cfg.capacity, obs_dim, act_dim)?,
+            storage: Storage::new(
+                cfg.capacity,
+                obs_dim,
+                act_dim,
+                PriorityTree::bytes(cfg.capacity),
+            )?,
             tree: PriorityTree::new(cfg.capacity),
             max_priority: 1.0,
             inserted: 0,

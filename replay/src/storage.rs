@@ -35,13 +35,31 @@ pub(crate) fn check(field: &'static str, x: &[f32], expected: usize) -> Result<(
 }
 
 impl Storage {
+    /// Refused when `capacity` records and the `index_bytes` the caller keeps beside them would
+    /// not fit in the memory available now: the records grow on demand, so the OOM killer would
+    /// otherwise find out hours into a run, and take the run with it.
     pub(crate) fn new(
         capacity: usize,
         obs_dim: usize,
         act_dim: usize,
+        index_bytes: u64,
     ) -> Result<Self, ReplayError> {
         if capacity == 0 {
             return Err(ReplayError::ZeroCapacity);
+        }
+        let record = (2 * obs_dim as u64 + act_dim as u64 + 2) * 4;
+        let need = (capacity as u64)
+            .saturating_mul(record)
+            .saturating_add(index_bytes);
+        if let Some(available) = available_memory()
+            && need > available
+        {
+            return Err(ReplayError::TooLarge {
+                capacity,
+                record,
+                need,
+                available,
+            });
         }
         Ok(Self {
             capacity,
@@ -158,7 +176,7 @@ impl Storage {
         cols: &Batch,
         head: usize,
     ) -> Result<Self, ReplayError> {
-        let mut s = Self::new(capacity, obs_dim, act_dim)?;
+        let mut s = Self::new(capacity, obs_dim, act_dim, 0)?;
         let terminated: Vec<u8> = cols.done.iter().map(|&x| (x != 0.0) as u8).collect();
         s.push_rows(&Transitions {
             obs: &cols.obs,
@@ -172,6 +190,32 @@ impl Storage {
         s.head = head;
         Ok(s)
     }
+}
+
+/// Bytes of memory this process may still take: Linux's `MemAvailable`, lowered to what is left
+/// of the cgroup's `memory.max` when the process runs under a limit (a container); `None` where
+/// neither is known.
+fn available_memory() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    let read = |name: &str| -> Option<u64> {
+        std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    // cgroup v2 at the root of the process's namespace; "max" (no limit) does not parse.
+    let cgroup =
+        read("memory.max").map(|max| max.saturating_sub(read("memory.current").unwrap_or(0)));
+    Some(cgroup.map_or(kib * 1024, |left| left.min(kib * 1024)))
 }
 
 /// One transition as a one-row batch (tests write rows one at a time).

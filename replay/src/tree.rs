@@ -17,18 +17,30 @@ pub(crate) struct PriorityTree {
     dirty: Vec<usize>,
 }
 
+/// Nodes per level, slots first, up to the root.
+fn level_sizes(capacity: usize) -> Vec<usize> {
+    let mut sizes = vec![capacity.max(1)];
+    while let Some(&n) = sizes.last()
+        && n > 1
+    {
+        sizes.push(n.div_ceil(B));
+    }
+    sizes
+}
+
 impl PriorityTree {
     pub(crate) fn new(capacity: usize) -> Self {
-        let mut sizes = vec![capacity.max(1)];
-        while *sizes.last().unwrap_or(&1) > 1 {
-            let n = sizes[sizes.len() - 1];
-            sizes.push(n.div_ceil(B));
-        }
+        let sizes = level_sizes(capacity);
         Self {
             sum: sizes.iter().map(|&n| vec![0.0; n]).collect(),
             min: sizes.iter().map(|&n| vec![f64::INFINITY; n]).collect(),
             dirty: Vec::new(),
         }
+    }
+
+    /// Memory a tree over `capacity` slots takes (its two f64 trees).
+    pub(crate) fn bytes(capacity: usize) -> u64 {
+        level_sizes(capacity).iter().map(|&n| n as u64 * 16).sum()
     }
 
     pub(crate) fn get(&self, slot: usize) -> f64 {

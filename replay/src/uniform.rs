@@ -10,7 +10,7 @@ pub struct ReplayBuffer {
 impl ReplayBuffer {
     pub fn new(capacity: usize, obs_dim: usize, act_dim: usize) -> Result<Self, ReplayError> {
         Ok(Self {
-            storage: Storage::new(capacity, obs_dim, act_dim)?,
+            storage: Storage::new(capacity, obs_dim, act_dim, 0)?,
         })
     }
 
@@ -158,5 +158,31 @@ mod tests {
             ReplayBuffer::new(0, 1, 1).err(),
             Some(ReplayError::ZeroCapacity)
         );
+    }
+
+    #[test]
+    fn a_capacity_beyond_the_machines_memory_is_refused_with_the_numbers() {
+        // 10^12 HalfCheetah transitions: 168 TB.
+        let err = ReplayBuffer::new(1_000_000_000_000, 17, 6).err();
+        let Some(ReplayError::TooLarge { record, need, .. }) = &err else {
+            panic!("expected TooLarge, got {err:?}");
+        };
+        assert_eq!((*record, *need), (168, 168_000_000_000_000));
+        let msg = err.as_ref().map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            msg.contains("capacity 1000000000000") && msg.contains("MiB"),
+            "{msg}"
+        );
+        // A prioritized replay counts its tree too.
+        let cfg = crate::PrioritizedConfig {
+            capacity: 1 << 40,
+            ..Default::default()
+        };
+        assert!(matches!(
+            crate::PrioritizedReplay::new(cfg, 3, 1),
+            Err(ReplayError::TooLarge { need, .. }) if need > (1u64 << 40) * (36 + 16)
+        ));
+        // What fits is not refused, and costs nothing until it is filled.
+        assert!(ReplayBuffer::new(1_000_000, 17, 6).is_ok());
     }
 }

@@ -58,6 +58,10 @@ pub fn signal(child: &Child, sig: i32) {
 fn log_tail(run_dir: &Path, role: &str) -> String {
     let text = std::fs::read_to_string(run_dir.join("logs").join(format!("{role}.log")))
         .unwrap_or_default();
+    // Under RUST_BACKTRACE an error ends in its stack; the message above it names the problem.
+    let text = text
+        .rsplit_once("\nStack backtrace:")
+        .map_or(text.as_str(), |(message, _)| message);
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(15)..].join("\n")
 }

@@ -164,3 +164,96 @@ fn ctrl_c_ends_a_single_process_run_evaluated_and_checkpointed() {
         "final evaluation at the stop"
     );
 }
+
+/// A tmpfs of `size` on a fresh directory, unmounted when dropped.
+struct Tmpfs(tempfile::TempDir);
+
+impl Tmpfs {
+    fn mount(size: &str) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir.path())
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "mounting a tmpfs needs root (CI runs as root)");
+        Self(dir)
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(self.0.path())
+            .status();
+    }
+}
+
+/// Fills the filesystem of `path` (a file there, written until the disk is full).
+fn fill(path: &Path) {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).unwrap();
+    let chunk = vec![0u8; 1 << 16];
+    while f.write_all(&chunk).and_then(|()| f.sync_all()).is_ok() {}
+}
+
+#[test]
+fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() {
+    let fs = Tmpfs::mount("64m");
+    let (run, filler) = (fs.0.path().join("run"), fs.0.path().join("filler"));
+    // The config and the log live off the tmpfs: only the run directory's disk fills up.
+    let outside = tempfile::tempdir().unwrap();
+    let (cfg, log) = (
+        outside.path().join("run.toml"),
+        outside.path().join("stderr"),
+    );
+    std::fs::write(&cfg, "checkpoint_every = 1500\neval_every = 1000\n").unwrap();
+    let mut child = apex_tests::Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args([
+                "train",
+                "--no-apex",
+                "--quiet",
+                "--steps",
+                "9000",
+                "--config",
+            ])
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    apex_tests::wait_for("the first checkpoint", LIMIT, || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    fill(&filler);
+    apex_tests::wait_for("a checkpoint to fail", LIMIT, || {
+        let text = std::fs::read_to_string(&log).ok()?;
+        text.contains("checkpoint not written").then_some(())
+    });
+    // While the disk is full, the last good checkpoint is in place and loads.
+    assert!(
+        !run.join("checkpoint.tmp").exists(),
+        "the partial copy is removed"
+    );
+    let dir = checkpoint::find(&run).expect("a checkpoint");
+    let restored = checkpoint::restore(&dir).expect("the last good checkpoint loads");
+    assert!(restored.state.env_steps >= 1500 && restored.state.env_steps < 9000);
+    std::fs::remove_file(&filler).unwrap();
+    let status = apex_tests::wait_for("apex to exit", LIMIT, || child.0.try_wait().ok().flatten());
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{status:?}: {err}");
+    assert!(
+        err.contains("checkpoint.tmp"),
+        "the error names the file: {err}"
+    );
+    assert_eq!(state(&run).env_steps, 9000, "trained to the end");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    assert!(summary["write_failures"].as_u64() >= Some(1), "{summary}");
+    // Lines that did not fit were left out whole: every line of metrics.jsonl parses.
+    let records = metrics::read(&run.join("metrics.jsonl")).expect("no broken line");
+    assert!(records.last().is_some_and(|r| r.env_steps == 9000));
+}

@@ -37,6 +37,33 @@ fn bad_flags_and_configs_name_the_problem() {
     fails_with(&["train", "--config", cfg.to_str().unwrap()], "width");
     std::fs::write(&cfg, "gamma = 2.0\n").unwrap();
     fails_with(&["train", "--config", cfg.to_str().unwrap()], "gamma");
+    // A replay that cannot fit in memory, in either mode: refused at start, with the numbers.
+    std::fs::write(&cfg, "replay_capacity = 1000000000000\n").unwrap();
+    let big = cfg.to_str().unwrap();
+    let run2 = dir.path().join("r2");
+    fails_with(
+        &[
+            "train",
+            "--no-apex",
+            "--config",
+            big,
+            "--run-dir",
+            run2.to_str().unwrap(),
+        ],
+        "lower the capacity",
+    );
+    std::fs::write(&cfg, "[prioritized]\ncapacity = 1000000000000\n").unwrap();
+    let run3 = dir.path().join("r3");
+    fails_with(
+        &[
+            "train",
+            "--config",
+            big,
+            "--run-dir",
+            run3.to_str().unwrap(),
+        ],
+        "lower the capacity",
+    );
     fails_with(
         &["train", "--config", "/nonexistent/run.toml"],
         "/nonexistent/run.toml",
