@@ -47,7 +47,7 @@ impl Storage {
         if capacity == 0 {
             return Err(ReplayError::ZeroCapacity);
         }
-        let record = (2 * obs_dim as u64 + act_dim as u64 + 2) * 4;
+        let record = (record_len(obs_dim, act_dim) * size_of::<f32>()) as u64;
         let need = (capacity as u64)
             .saturating_mul(record)
             .saturating_add(index_bytes);
@@ -72,7 +72,7 @@ impl Storage {
     }
 
     fn stride(&self) -> usize {
-        2 * self.obs_dim + self.act_dim + 2
+        record_len(self.obs_dim, self.act_dim)
     }
 
     /// The first column of `rows` with the wrong length for this storage's dims.
@@ -190,6 +190,11 @@ impl Storage {
         s.head = head;
         Ok(s)
     }
+}
+
+/// f32s in one record `[obs | action | reward | next_obs | done]`.
+fn record_len(obs_dim: usize, act_dim: usize) -> usize {
+    2 * obs_dim + act_dim + 2
 }
 
 /// Bytes of memory this process may still take: Linux's `MemAvailable`, lowered to what is left
