@@ -19,6 +19,9 @@ use std::time::{Duration, Instant};
 
 /// How long the learner waits for the replay server to come up.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
+/// Sample requests unanswered this long are sent again: a replay that crashed and came back
+/// from its segments lost them (a throttled one holds them, and drops the repeats).
+const ASK_AGAIN: Duration = Duration::from_secs(2);
 
 /// Opens the learner's services of a run: the client of the replay, the broadcast (to this
 /// host's actors and, when the run listens for them, to other hosts'), and the publisher of
@@ -139,25 +142,31 @@ impl Experience for ReplayClient {
             self.outstanding += 1;
         }
         let start = Instant::now();
+        let mut asked = Instant::now();
         loop {
             let mut got = None;
             self.replies
                 .take_one(|b| got = Some(SampleReply::decode(b, &self.expect)))?;
             match got {
                 Some(Ok(reply)) => {
-                    self.outstanding -= 1;
+                    self.outstanding = self.outstanding.saturating_sub(1);
                     self.take(reply);
                     self.waited.add(start.elapsed());
                     return Ok(true);
                 }
                 Some(Err(e)) => {
                     // The replay is ours; a bad reply is a bug worth a loud line, not a crash.
-                    self.outstanding -= 1;
+                    self.outstanding = self.outstanding.saturating_sub(1);
                     tracing::error!(error = %e, "bad sample reply dropped");
                 }
                 None => {
                     if stop.load(Ordering::Relaxed) {
                         return Ok(false);
+                    }
+                    if asked.elapsed() >= ASK_AGAIN {
+                        // A restarted replay never got them; a live one drops the repeats.
+                        asked = Instant::now();
+                        self.ask_again(draw)?;
                     }
                     self.wake.wait(Duration::from_millis(20))?;
                 }
@@ -200,6 +209,21 @@ impl Experience for ReplayClient {
 }
 
 impl ReplayClient {
+    /// Sends the requests in flight again, under their own numbers.
+    fn ask_again(&mut self, draw: Draw) -> Result<(), TrainError> {
+        for seq in self.seq - self.outstanding as u64..self.seq {
+            SampleRequest {
+                seq,
+                batch_size: self.batch_size as u32,
+                batches: 1,
+                draw,
+            }
+            .encode(self.expect.run, &mut self.buf);
+            self.requests.send(&self.buf)?;
+        }
+        Ok(())
+    }
+
     /// Counts env steps on from `env_steps`, the run's before this learner started.
     pub fn resume_at(&mut self, env_steps: u64) {
         self.resumed_at = env_steps;

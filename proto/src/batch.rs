@@ -89,6 +89,25 @@ pub struct TransitionBuf {
 }
 
 impl TransitionBuf {
+    /// A buffer of these columns, as they are (check them with [`Transitions::mismatch`]).
+    pub fn from_columns(
+        obs: Vec<f32>,
+        action: Vec<f32>,
+        reward: Vec<f32>,
+        next_obs: Vec<f32>,
+        terminated: Vec<u8>,
+        truncated: Vec<u8>,
+    ) -> Self {
+        Self {
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+            truncated,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.reward.len()
     }

@@ -1,13 +1,14 @@
 //! Experience replay: the uniform FIFO buffer of the single-process mode, the prioritized
-//! replay with its rate limiter, and (feature `server`, on by default) the `apex-replay`
-//! server built on them ([`server`]). Without the feature this is a plain library: no
-//! shared memory, no metrics, no process code.
+//! replay with its rate limiter and its MCAP segments on disk ([`segments`]), and (feature
+//! `server`, on by default) the `apex-replay` server built on them ([`server`]). Without the
+//! feature this is a plain library: no shared memory, no process code.
 
 mod error;
 #[cfg(feature = "server")]
 mod links;
 mod prioritized;
 mod rate_limiter;
+pub mod segments;
 #[cfg(feature = "server")]
 pub mod server;
 mod snapshot;
@@ -16,7 +17,9 @@ mod tree;
 mod uniform;
 
 pub use error::ReplayError;
-pub use prioritized::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, UpdateOutcome};
+pub use prioritized::{
+    PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, PriorityState, UpdateOutcome,
+};
 pub use rate_limiter::{RateLimiter, RateLimiterConfig};
 pub use storage::{Batch, Transitions};
 pub use uniform::ReplayBuffer;

@@ -76,7 +76,27 @@ pub struct UpdateOutcome {
     pub stale: usize,
 }
 
-/// The fields a snapshot saves and restores are the crate's (`snapshot.rs`).
+/// The priorities of a replay's rows and the clocks that go with them, as persistence keeps
+/// them beside the rows (`segments.rs`): enough to give recovered rows their priorities back.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PriorityState {
+    /// Key of the oldest row held; `scaled[i]` is the `p^α` of key `first_key + i`.
+    pub first_key: u64,
+    pub scaled: Vec<f32>,
+    pub max_priority: f64,
+    pub sampled_batches: u64,
+}
+
+/// How the rows of one store get their priorities.
+enum Priorities<'a> {
+    /// The largest seen so far.
+    Max,
+    /// Raw |TD errors|.
+    Raw(&'a [f32]),
+    /// `p^α` as the tree holds it, or `None` for the largest seen.
+    Scaled(&'a [Option<f32>]),
+}
+
 pub struct PrioritizedReplay {
     pub(crate) cfg: PrioritizedConfig,
     pub(crate) storage: Storage,
@@ -84,7 +104,10 @@ pub struct PrioritizedReplay {
     pub(crate) tree: PriorityTree,
     /// Largest raw priority seen (1 before any): new transitions without one get it.
     pub(crate) max_priority: f64,
+    /// The next key.
     pub(crate) inserted: u64,
+    /// The key of slot 0's first row: 0, or where a recovered replay's oldest row was.
+    key_base: u64,
     /// β's annealing clock.
     pub(crate) sampled_batches: u64,
     // Scratch for the batched descent.
@@ -109,6 +132,7 @@ impl PrioritizedReplay {
             tree: PriorityTree::new(cfg.capacity),
             max_priority: 1.0,
             inserted: 0,
+            key_base: 0,
             sampled_batches: 0,
             targets: Vec::new(),
             slots: Vec::new(),
@@ -124,9 +148,75 @@ impl PrioritizedReplay {
         self.storage.len == 0
     }
 
-    /// Transitions inserted since creation (evicted ones included).
+    /// Transitions inserted since creation (evicted ones included); the next key.
     pub fn inserted(&self) -> u64 {
         self.inserted
+    }
+
+    /// An empty replay whose keys continue at `first_key`, with `state`'s clocks: what
+    /// recovery refills with [`PrioritizedReplay::restore`].
+    pub fn resumed(
+        cfg: PrioritizedConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        first_key: u64,
+        state: Option<&PriorityState>,
+    ) -> Result<Self, ReplayError> {
+        let mut r = Self::new(cfg, obs_dim, act_dim)?;
+        (r.inserted, r.key_base) = (first_key, first_key);
+        if let Some(s) = state {
+            r.max_priority = s.max_priority;
+            r.sampled_batches = s.sampled_batches;
+        }
+        Ok(r)
+    }
+
+    /// Stores recovered rows (checked: they come from disk) at the priorities `state` kept for
+    /// their keys, else at their `initial` ones, else at the largest.
+    pub fn restore(
+        &mut self,
+        rows: &Transitions,
+        initial: Option<&[f32]>,
+        state: Option<&PriorityState>,
+    ) -> Result<u64, ReplayError> {
+        self.storage.check_rows(rows)?;
+        self.check_priorities(rows, initial)?;
+        for (i, &v) in initial.unwrap_or(&[]).iter().enumerate() {
+            Self::check_priority(i, v)?;
+        }
+        let first = self.inserted;
+        let scaled: Vec<Option<f32>> = (0..rows.len())
+            .map(|i| {
+                let key = first + i as u64;
+                let kept = state.and_then(|s| {
+                    let at = key.checked_sub(s.first_key)?;
+                    s.scaled.get(at as usize).copied()
+                });
+                let raw = initial.map(|p| p[i] as f64);
+                kept.filter(|p| p.is_finite() && *p > 0.0)
+                    .or_else(|| raw.map(|p| self.scaled(p) as f32))
+            })
+            .collect();
+        Ok(self.store(rows, Priorities::Scaled(&scaled)))
+    }
+
+    /// The priorities of the rows held, oldest first, and the clocks.
+    pub fn priority_state(&self) -> PriorityState {
+        let n = self.storage.len as u64;
+        let first_key = self.inserted - n;
+        PriorityState {
+            first_key,
+            scaled: (first_key..self.inserted)
+                .map(|k| self.tree.get(self.slot(k)) as f32)
+                .collect(),
+            max_priority: self.max_priority,
+            sampled_batches: self.sampled_batches,
+        }
+    }
+
+    /// The slot of a key held.
+    pub(crate) fn slot(&self, key: u64) -> usize {
+        ((key - self.key_base) % self.cfg.capacity as u64) as usize
     }
 
     /// β after `sampled_batches` draws: linear from `beta` to 1.
@@ -168,7 +258,7 @@ impl PrioritizedReplay {
         for (i, &v) in priorities.unwrap_or(&[]).iter().enumerate() {
             Self::check_priority(i, v)?;
         }
-        Ok(self.store(rows, priorities))
+        Ok(self.store(rows, priorities.map_or(Priorities::Max, Priorities::Raw)))
     }
 
     /// Stores a transition batch as the wire decoder validated it (finite values, 0/1 flags,
@@ -178,7 +268,8 @@ impl PrioritizedReplay {
         let b = view.batch();
         self.storage.check_shape(&b.rows)?;
         self.check_priorities(&b.rows, b.priority)?;
-        Ok(self.store(&b.rows, b.priority))
+        let p = b.priority.map_or(Priorities::Max, Priorities::Raw);
+        Ok(self.store(&b.rows, p))
     }
 
     fn check_priorities(
@@ -197,7 +288,7 @@ impl PrioritizedReplay {
     }
 
     /// Stores rows of a checked shape and value; returns the key of the first.
-    fn store(&mut self, rows: &Transitions, priorities: Option<&[f32]>) -> u64 {
+    fn store(&mut self, rows: &Transitions, priorities: Priorities) -> u64 {
         let (n, d, a) = (rows.len(), self.storage.obs_dim, self.storage.act_dim);
         let first = self.inserted;
         // The ring wraps at most once per `capacity` rows: copy in chunks that do not wrap.
@@ -206,19 +297,19 @@ impl PrioritizedReplay {
             let start = self.storage.head;
             let m = (n - done).min(self.storage.capacity - start);
             self.storage.push_rows(&rows.slice(done, done + m, d, a));
-            match priorities {
-                Some(p) => {
-                    let scaled: Vec<f64> = p[done..done + m]
-                        .iter()
-                        .map(|&x| self.scaled(x as f64))
-                        .collect();
-                    self.tree.set_range(start, scaled.into_iter());
-                }
-                None => {
-                    let v = self.scaled(self.max_priority - self.cfg.eps);
-                    self.tree.set_range(start, std::iter::repeat_n(v, m));
-                }
-            }
+            let largest = self.scaled(self.max_priority - self.cfg.eps);
+            let scaled: Vec<f64> = match priorities {
+                Priorities::Raw(p) => p[done..done + m]
+                    .iter()
+                    .map(|&x| self.scaled(x as f64))
+                    .collect(),
+                Priorities::Scaled(p) => p[done..done + m]
+                    .iter()
+                    .map(|x| x.map_or(largest, f64::from))
+                    .collect(),
+                Priorities::Max => vec![largest; m],
+            };
+            self.tree.set_range(start, scaled.into_iter());
             done += m;
         }
         self.inserted += n as u64;
@@ -252,13 +343,12 @@ impl PrioritizedReplay {
                 .iter()
                 .map(|&s| ((self.tree.get(s) / p_min) as f32).powf(-beta as f32)),
         );
-        // Slot s holds the newest key congruent to s modulo the capacity.
-        let (cap, head) = (self.cfg.capacity as u64, self.inserted);
+        // Slot s holds the newest key whose offset from the base is congruent to s.
+        let (cap, newest, base) = (self.cfg.capacity as u64, self.inserted - 1, self.key_base);
         out.keys.clear();
         out.keys.extend(self.slots.iter().map(|&s| {
             let s = s as u64;
-            let newest = head - 1;
-            newest - (newest + cap - s) % cap
+            newest - ((newest - base) % cap + cap - s) % cap
         }));
         self.storage.gather_prefetched(&self.slots, &mut out.batch);
         out.beta = beta;
@@ -284,14 +374,13 @@ impl PrioritizedReplay {
         for (i, &p) in priorities.iter().enumerate() {
             Self::check_priority(i, p)?;
         }
-        let cap = self.cfg.capacity as u64;
         let mut slots = std::mem::take(&mut self.slots);
         let mut values = std::mem::take(&mut self.targets);
         slots.clear();
         values.clear();
         for (&key, &p) in keys.iter().zip(priorities) {
-            if key < self.inserted && self.inserted - key <= cap {
-                slots.push((key % cap) as usize);
+            if key < self.inserted && self.inserted - key <= self.storage.len as u64 {
+                slots.push(self.slot(key));
                 values.push(self.scaled(p as f64));
             }
         }

@@ -11,11 +11,13 @@
 //! transitions with it, until it says hello with the run's spec.
 
 use crate::links::Links;
+use crate::segments::{
+    self, PersistConfig, PersistStats, RecoveryReport, SegmentError, SegmentMeta,
+};
 use crate::{
     PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, RateLimiter, RateLimiterConfig,
     ReplayError,
 };
-use apex_proto::FileError;
 use apex_proto::wire::{
     Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, RunInfo, SampleReplyRef,
     SampleRequest, Stop, TransitionBatch, WireError,
@@ -37,12 +39,13 @@ use std::time::{Duration, Instant};
 const ACK_EVERY: Duration = Duration::from_secs(1);
 
 /// The replay server's part of the run config (`[prioritized]`, `[rate_limiter]`,
-/// `[transport]` of `config.toml`).
+/// `[persistence]`, `[transport]` of `config.toml`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServerConfig {
     pub prioritized: PrioritizedConfig,
     pub rate_limiter: RateLimiterConfig,
+    pub persistence: PersistConfig,
     pub transport: TransportConfig,
 }
 
@@ -53,7 +56,11 @@ pub enum ServerError {
     #[error(transparent)]
     Replay(#[from] ReplayError),
     #[error(transparent)]
-    Snapshot(#[from] FileError),
+    Segments(#[from] SegmentError),
+    #[error(
+        "{0} holds the segments of an earlier replay: continue that run with `apex train --resume`, or remove them"
+    )]
+    Leftover(String),
 }
 
 /// What the server has done, written to `<run-dir>/replay-stats.json` when it stops.
@@ -82,6 +89,13 @@ pub struct ServerStats {
     /// Transitions the replay held (all of the actors' warm-up) when the learner asked for its
     /// first update batch; `None` before.
     pub trained_from: Option<u64>,
+    /// What the segment writer did (`None`: persistence off).
+    pub persistence: Option<PersistStats>,
+    /// What this replay recovered from the segments at start (`None`: it started empty).
+    pub recovery: Option<RecoveryReport>,
+    /// Batches actors had sent to the replay before it restarted that its segments lacked (its
+    /// last flush interval): acknowledged then, so never sent again.
+    pub lost_at_restart: u64,
 }
 
 /// The run's end is told this many times, this far apart.
@@ -188,6 +202,9 @@ struct State {
     /// Each actor's link as its heartbeats tell it, and the learner's step clock.
     links: Links,
     rejected: u64,
+    persist: Option<segments::Persist>,
+    recovery: Option<RecoveryReport>,
+    lost_at_restart: Counter,
     m: ServerMetrics,
 }
 
@@ -197,22 +214,60 @@ pub struct Server {
 }
 
 impl Server {
-    /// Opens the run's services for the replay role, starting from `snapshot` (a file of
-    /// [`Server::save`]) when given. Receivers exist before this returns, so a sender that
-    /// waits for its receiver loses nothing afterwards.
+    /// Opens the run's services for the replay role; with `resume`, the replay is rebuilt from
+    /// the segments in `<run-dir>/replay/` first. Receivers exist before this returns, so a
+    /// sender that waits for its receiver loses nothing afterwards.
     pub fn new(
         run: &RunId,
         cfg: &ServerConfig,
         run_dir: &RunDir,
         seed: u64,
         metrics: &Metrics,
-        snapshot: Option<&Path>,
+        resume: bool,
     ) -> Result<Self, ServerError> {
         let spec = &run_dir.spec;
         let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
-        let replay = match snapshot {
-            Some(path) => PrioritizedReplay::load(path, cfg.prioritized.clone(), obs_dim, act_dim)?,
-            None => PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?,
+        let dir = run_dir.path.join(segments::DIR);
+        let meta = SegmentMeta {
+            obs_dim,
+            act_dim,
+            env: spec.env_id.clone(),
+            spec_hash: spec.hash(),
+        };
+        if !resume && segments::exists(&dir) {
+            return Err(ServerError::Leftover(dir.display().to_string()));
+        }
+        let recovered = match resume {
+            true => segments::recover(&dir, &cfg.prioritized, &meta)?,
+            false => None,
+        };
+        if let Some(r) = &recovered {
+            report_recovery(&r.report, &dir);
+        } else if resume {
+            tracing::warn!(dir = %dir.display(), "no replay segments to resume from: starting empty");
+        }
+        let persist = match cfg.persistence.enabled {
+            true => Some(segments::Persist::start(
+                &dir,
+                &cfg.persistence,
+                &cfg.prioritized,
+                meta,
+                recovered.as_ref(),
+                metrics,
+            )?),
+            false => None,
+        };
+        let lost_at_restart = metrics.counter(
+            "apex_replay_lost_at_restart_total",
+            "Batches actors sent before the replay restarted that its segments lacked (the last flush interval before the crash).",
+            &[],
+        );
+        let (replay, streams, recovery) = match recovered {
+            Some(r) => (r.replay, r.streams, Some(r.report)),
+            None => {
+                let r = PrioritizedReplay::new(cfg.prioritized.clone(), obs_dim, act_dim)?;
+                (r, Vec::new(), None)
+            }
         };
         let mut limiter = RateLimiter::new(cfg.rate_limiter.clone())?;
         // A resumed replay continues on its target ratio, not from an empty history.
@@ -257,7 +312,10 @@ impl Server {
             spec_hash: spec.hash(),
             refused: HashSet::new(),
             hellos: HashSet::new(),
-            streams: HashMap::new(),
+            streams: streams
+                .into_iter()
+                .map(|(actor, stream, seq)| (actor, Stream::recovered(metrics, actor, stream, seq)))
+                .collect(),
             overflowed: 0,
             denied: 0,
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
@@ -266,6 +324,9 @@ impl Server {
             buf: Vec::new(),
             links: Links::new(metrics),
             rejected: 0,
+            persist,
+            recovery,
+            lost_at_restart,
             m: ServerMetrics::new(metrics),
         };
         Ok(Self { io, state })
@@ -288,12 +349,22 @@ impl Server {
             remote_overflowed: m.overflowed.get(),
             acl_denied: m.denied.get(),
             trained_from: st.limiter.trained_from(),
+            persistence: st.persist.as_ref().map(segments::Persist::stats),
+            recovery: st.recovery.clone(),
+            lost_at_restart: st.lost_at_restart.get(),
         }
     }
 
-    /// Writes the replay (rows, priorities, keys) to `path`, whole or not at all.
-    pub fn save(&self, path: &Path) -> Result<(), FileError> {
-        self.state.replay.save(path)
+    /// Writes the priorities, closes the open segment and waits for the disk; the stats then.
+    pub fn close(mut self) -> ServerStats {
+        if let Some(p) = self.state.persist.take() {
+            let state = self.state.replay.priority_state();
+            let stats = p.close(state);
+            let mut s = self.stats();
+            s.persistence = Some(stats);
+            return s;
+        }
+        self.stats()
     }
 
     /// Serves until `stop` is set, then tells the actors the run is over.
@@ -338,9 +409,31 @@ impl Server {
         io.requests.drain(|b| st.request(b))?;
         io.control.drain(|b| st.control(b))?;
         while st.serve_one(&io.replies)? {}
+        if let Some(p) = st.persist.as_mut().filter(|p| p.priorities_due()) {
+            p.priorities(st.replay.priority_state());
+        }
         st.m.size.set(st.replay.len() as f64);
         st.m.samples_per_insert.set(st.limiter.samples_per_insert());
         Ok(())
+    }
+}
+
+/// One line of what recovery found; a warning when it could not read everything.
+fn report_recovery(r: &RecoveryReport, dir: &Path) {
+    tracing::info!(
+        dir = %dir.display(),
+        segments = r.segments,
+        restored = r.rows_restored,
+        priorities = r.priorities_restored,
+        "replay recovered from its segments"
+    );
+    if r.rows_before_gap > 0 || !r.damaged.is_empty() {
+        tracing::warn!(
+            before_gap = r.rows_before_gap,
+            unreadable_bytes = r.unreadable_bytes,
+            damaged = ?r.damaged,
+            "part of the replay's segments could not be restored"
+        );
     }
 }
 
@@ -379,6 +472,9 @@ struct Stream {
     next: u64,
     /// One past the highest batch number that arrived.
     seen: u64,
+    /// Rebuilt from the segments after a restart, no batch taken since: the actor's next batch
+    /// may be past `next` (what it sent in the last flush interval is gone, and acknowledged).
+    recovered: bool,
     ack_due: bool,
     last_ack: Instant,
     gaps: Counter,
@@ -393,6 +489,7 @@ impl Stream {
             id,
             next: 0,
             seen: 0,
+            recovered: false,
             ack_due: false,
             last_ack: Instant::now(),
             gaps: m.counter(
@@ -408,19 +505,34 @@ impl Stream {
         }
     }
 
+    /// The stream of `actor` whose newest batch in the segments is `seq`. Its `seen` is one
+    /// ahead, so its acks ask the actor to send again all it has not had acknowledged.
+    fn recovered(m: &Metrics, actor: u32, id: u32, seq: u64) -> Self {
+        let mut s = Self::new(m, actor, id);
+        (s.next, s.seen, s.recovered) = (seq + 1, seq + 2, true);
+        s
+    }
+
     /// Goes over to stream `id` if it is another one (the actor restarted).
     fn follow(&mut self, id: u32) {
         if id != self.id {
             self.id = id;
             self.next = 0;
             self.seen = 0;
+            self.recovered = false;
         }
         self.ack_due = true;
     }
 
-    /// Whether batch `seq` of stream `id` is the next one (it is then taken).
-    fn takes(&mut self, id: u32, seq: u64) -> bool {
+    /// Whether batch `seq` of stream `id` is the next one (it is then taken). The first batch
+    /// of a recovered stream is taken wherever it is; the batches it skips are returned in
+    /// `lost`.
+    fn takes(&mut self, id: u32, seq: u64, lost: &Counter) -> bool {
         self.follow(id);
+        if std::mem::take(&mut self.recovered) && seq > self.next {
+            lost.inc(seq - self.next);
+            self.next = seq;
+        }
         self.seen = self.seen.max(seq + 1);
         if seq < self.next {
             self.duplicates.inc(1);
@@ -483,7 +595,8 @@ impl State {
         };
         let b = batch.batch();
         self.links.received(b.actor, bytes.len());
-        if !self.stream(b.actor, b.stream).takes(b.stream, b.seq) {
+        let lost = self.lost_at_restart.clone();
+        if !self.stream(b.actor, b.stream).takes(b.stream, b.seq, &lost) {
             return;
         }
         if !self.refused.is_empty() && self.refused.contains(&b.actor) {
@@ -496,7 +609,10 @@ impl State {
         }
         let before = self.replay.len() as u64;
         match self.replay.insert_view(&batch) {
-            Ok(_) => {
+            Ok(first_key) => {
+                if let Some(p) = &mut self.persist {
+                    p.append(first_key, &b);
+                }
                 let n = batch.len() as u64;
                 self.limiter.inserted(n);
                 self.m.batches.inc(1);
@@ -533,6 +649,9 @@ impl State {
                     value: self.pending.len() as u64,
                 },
             ),
+            // Asked again by a learner still waiting (it cannot tell a slow replay from one
+            // that restarted): held already.
+            Ok(r) if self.pending.iter().any(|p| p.seq == r.seq) => {}
             Ok(r) => self.pending.push_back(r),
             Err(e) => self.reject(Service::SampleRequest, &e),
         }

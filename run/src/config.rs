@@ -13,6 +13,7 @@ use apex_learner::config::invalid;
 use apex_learner::{ConfigError, LearnerConfig};
 use apex_process::MetricsConfig;
 use apex_proto::{Algo, Mode};
+use apex_replay::segments::PersistConfig;
 use apex_replay::{PrioritizedConfig, RateLimiter, RateLimiterConfig};
 use apex_transport::TransportConfig;
 use serde::{Deserialize, Serialize};
@@ -41,6 +42,8 @@ pub struct TrainConfig {
     /// replay serves nothing before it holds that many warm-up transitions), and
     /// `samples_per_insert = batch_size × updates_per_step` keeps the single-process ratio.
     pub rate_limiter: RateLimiterConfig,
+    /// Distributed mode: the replay's segments on disk (what survives a crash of the replay).
+    pub persistence: PersistConfig,
     /// Distributed mode: limits of the shared-memory services.
     pub transport: TransportConfig,
     /// Distributed mode: the ports of each process's Prometheus `/metrics`.
@@ -59,6 +62,7 @@ impl Default for TrainConfig {
             actors: ActorsConfig::default(),
             prioritized: PrioritizedConfig::default(),
             rate_limiter: RateLimiterConfig::default(),
+            persistence: PersistConfig::default(),
             transport: TransportConfig::default(),
             metrics: MetricsConfig::default(),
         }
@@ -78,6 +82,7 @@ const APEX_ONLY: &[&str] = &[
     "actors",
     "prioritized",
     "rate_limiter",
+    "persistence",
     "transport",
     "metrics",
     "publish_weights_every",
@@ -253,6 +258,9 @@ impl TrainConfig {
             .map_err(|e| invalid("prioritized", e.to_string()))?;
         RateLimiter::new(self.rate_limiter.clone())
             .map_err(|e| invalid("rate_limiter", e.to_string()))?;
+        self.persistence
+            .validate()
+            .map_err(|e| invalid("persistence", e.to_string()))?;
         let rl = &self.rate_limiter;
         let burst = (self.actors.flush_rows as f64 * rl.samples_per_insert)
             .max(self.learner.batch_size as f64);

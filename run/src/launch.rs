@@ -22,8 +22,14 @@ use std::time::{Duration, Instant};
 
 /// How long a process gets to exit after SIGTERM before it is killed.
 const GRACE: Duration = Duration::from_secs(30);
-/// Most restarts of actors in one run before the launcher gives up.
+/// Most restarts of one process (the replay, an actor) in one run before the launcher gives up.
 const MAX_RESTARTS: u64 = 100;
+
+/// The wait before the `n`th restart of a process: 0.2 s, doubling, at most 5 s, so a crash
+/// loop neither spins nor leaves a run waiting long after one crash.
+fn backoff(n: u64) -> Duration {
+    Duration::from_millis(200 << n.saturating_sub(1).min(5)).min(Duration::from_secs(5))
+}
 
 struct Proc {
     role: String,
@@ -289,6 +295,7 @@ fn supervise(
     }
 
     let mut restarts = vec![0u64; cfg.actors.count];
+    let mut replay_restarts = 0u64;
     // The learner's progress messages, for the display.
     let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher")?;
     let progress = link.receiver(Service::Progress)?;
@@ -303,8 +310,16 @@ fn supervise(
             break Some(status);
         }
         if let Some(status) = l.find("replay").and_then(exited) {
-            let what = format!("the replay server exited ({status})");
-            return Err(failed(&run_dir, "replay", what));
+            replay_restarts += 1;
+            if replay_restarts > MAX_RESTARTS {
+                let what = format!("the replay server crashed {MAX_RESTARTS} times ({status})");
+                return Err(failed(&run_dir, "replay", what));
+            }
+            // Rebuilt from its segments; the learner and the actors wait for it meanwhile.
+            tracing::warn!(%status, restart = replay_restarts, "the replay server exited: restarting it from its segments");
+            std::thread::sleep(backoff(replay_restarts));
+            l.procs.retain(|p| p.role != "replay");
+            l.spawn("apex-replay", "replay", &["--resume".to_string()])?;
         }
         for (i, count) in restarts.iter_mut().enumerate() {
             let role = format!("actor-{i}");
@@ -317,6 +332,7 @@ fn supervise(
                 return Err(failed(&run_dir, &role, what));
             }
             tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it");
+            std::thread::sleep(backoff(*count));
             l.procs.retain(|p| p.role != role);
             l.spawn("apex-actor", &role, &actor_args(i, *count))?;
         }
@@ -348,8 +364,12 @@ fn supervise(
         return Err(failed(&run_dir, "learner", what));
     }
     let restarted: u64 = restarts.iter().sum();
-    if restarted > 0 {
-        tracing::info!(restarts = restarted, "actors were restarted during the run");
+    if restarted + replay_restarts > 0 {
+        tracing::info!(
+            actors = restarted,
+            replay = replay_restarts,
+            "processes were restarted during the run"
+        );
     }
     let path = run_dir.join("summary.json");
     let text = std::fs::read_to_string(&path).map_err(io(&path))?;

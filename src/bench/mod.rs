@@ -76,6 +76,9 @@ pub struct BenchArgs {
     /// Batches each actor sends (ingest).
     #[arg(long, default_value_t = 2000)]
     batches: usize,
+    /// Ingest: the replay keeps no segments on disk (`[persistence] enabled = false`).
+    #[arg(long)]
+    no_persist: bool,
     /// Snapshot size (broadcast).
     #[arg(long, default_value_t = 20_000_000)]
     bytes: usize,

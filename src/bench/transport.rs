@@ -171,7 +171,14 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         return produce(&RunId::new(id)?, args);
     }
     // Nothing samples: this is the actors → replay path alone.
-    let setup = Setup::new(args, "[prioritized]\ncapacity = 1000000\n")?;
+    let persist = match args.no_persist {
+        true => "[persistence]\nenabled = false\n",
+        false => "",
+    };
+    let setup = Setup::new(
+        args,
+        &format!("[prioritized]\ncapacity = 1000000\n{persist}"),
+    )?;
     for rep in 0..args.reps {
         let run = run_id(&format!("ingest{rep}"))?;
         let (replay, addr) = setup.replay(&run)?;
@@ -229,15 +236,30 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         until(&|n| n >= total)?;
         let secs = t0.elapsed().as_secs_f64();
         let rate = (total - first) / secs;
+        let segments = setup.dir.path().join(apex_replay::segments::DIR);
+        // After the writer's last flush (a second at most).
+        std::thread::sleep(Duration::from_millis(1500));
+        let disk: u64 = std::fs::read_dir(&segments)
+            .map(|d| {
+                d.flatten()
+                    .filter_map(|e| e.metadata().ok())
+                    .map(|m| m.len())
+                    .sum()
+            })
+            .unwrap_or(0);
         println!(
-            "RESULT apex ingest{} {} {:.3} actors={} Mtransitions/s",
+            "RESULT apex ingest{}{} {} {:.3} actors={} Mtransitions/s disk={:.1} B/transition",
             args.remote
                 .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
+            if args.no_persist { "-nopersist" } else { "" },
             args.rows,
             rate / 1e6,
-            args.actors
+            args.actors,
+            disk as f64 / total
         );
+        drop(kids);
         let _ = std::fs::remove_dir_all(setup.dir.path().join("endpoints"));
+        let _ = std::fs::remove_dir_all(&segments);
     }
     Ok(())
 }

@@ -183,13 +183,21 @@ fn pid_of(run: &str, bin: &str) -> Option<u32> {
     })
 }
 
+/// Transitions the run's replay has taken, from its `/metrics`.
+fn replay_received(run: &std::path::Path) -> Option<f64> {
+    let page = fetch(endpoint(run, "replay")?, "/metrics").ok()?;
+    scrape_value(&page, "apex_replay_transitions_received_total")
+}
+
 #[test]
-fn a_run_whose_replay_was_killed_resumes_distributed() {
+fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reaches_its_target() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();
     let cfg = dir.path().join("run.toml");
-    std::fs::write(&cfg, "checkpoint_every = 1000\n").unwrap();
+    let flush_every_s = 0.5;
+    let toml = format!("checkpoint_every = 1000\n[persistence]\nflush_every_s = {flush_every_s}\n");
+    std::fs::write(&cfg, toml).unwrap();
     let mut launcher = Child::spawn(
         Command::new(apex_bin())
             .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
@@ -200,32 +208,57 @@ fn a_run_whose_replay_was_killed_resumes_distributed() {
     wait_for("a periodic checkpoint", Duration::from_secs(300), || {
         run.join("checkpoint/state.json").exists().then_some(())
     });
+    let at = read_json(&run, "checkpoint/state.json");
     let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
+    // The replay's intake over the last second before the kill: what one flush interval holds.
+    let before = replay_received(&run).expect("the replay's metrics");
+    std::thread::sleep(Duration::from_secs(1));
+    let taken = replay_received(&run).expect("the replay's metrics");
     let killed = Command::new("kill")
         .args(["-9", &replay.to_string()])
         .status()
         .unwrap();
     assert!(killed.success());
-    let status = wait_for("the launcher to give up", Duration::from_secs(60), || {
+    // The launcher restarts it from its segments; the learner and the actors wait for it, and
+    // the run goes on to its end and its target.
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
         launcher.0.try_wait().ok().flatten()
     });
-    assert!(!status.success(), "a dead replay ends the run: {status:?}");
-    assert!(!run.join("replay.safetensors").exists());
-    let at = read_json(&run, "checkpoint/state.json");
-    let steps = at["env_steps"].as_u64().unwrap() + 1500;
-    resume(&run_s, steps);
-    // Resumed as the run it was: the learner process continued the grad-step counter, the
-    // replay started empty (and said so), and no single-process replay appeared.
+    assert!(status.success(), "{status:?}");
     let summary = read_json(&run, "summary.json");
     assert!(
         summary["grad_steps"].as_u64() > at["grad_steps"].as_u64(),
         "{summary}"
     );
+    let best = summary["best_eval_return"].as_f64().unwrap();
+    assert!(
+        best >= TARGET,
+        "best eval return {best} < {TARGET}: {summary}"
+    );
     assert!(!run.join("checkpoint/replay.safetensors").exists());
     let stats = read_json(&run, "replay-stats.json");
-    assert_eq!(stats["size"], stats["transitions_received"], "{stats}");
-    let log = std::fs::read_to_string(run.join("logs/replay.log")).unwrap();
-    assert!(log.contains("no replay snapshot to resume from"), "{log}");
+    let recovery = &stats["recovery"];
+    let restored = recovery["rows_restored"].as_f64().unwrap();
+    let rate = taken - before;
+    let lost = taken - restored;
+    eprintln!(
+        "taken by the kill ≥ {taken}, restored {restored}, lost {lost} (intake {rate}/s, flush every {flush_every_s} s); {stats}"
+    );
+    // Rows taken after the last scrape may be restored too (lost < 0); never more than a
+    // flush interval's intake and the scrape-to-kill moment are missing.
+    assert!(lost <= rate * (flush_every_s + 0.5) + 256.0, "{stats}");
+    // At most the chunk being written when the replay died, in its newest segment, is cut off.
+    let damaged = recovery["damaged"].as_array().unwrap();
+    assert!(restored > 0.0 && damaged.len() <= 1, "{stats}");
+    assert_eq!(recovery["rows_before_gap"], 0, "{stats}");
+    assert_eq!(
+        stats["size"].as_f64().unwrap(),
+        restored + stats["transitions_received"].as_f64().unwrap(),
+        "{stats}"
+    );
+    let persisted = &stats["persistence"];
+    assert_eq!(persisted["not_persisted"], 0, "{stats}");
+    assert_eq!(persisted["write_failures"], 0, "{stats}");
 }
 
 #[test]

@@ -1,8 +1,8 @@
 //! `apex-replay --run-dir DIR`: the prioritized replay server of a run, on its own.
-//! Reads `DIR/config.toml` (`[prioritized]`, `[rate_limiter]`, `[transport]`, `[metrics]`,
-//! `seed`) and `DIR/spec.json`; serves until SIGINT/SIGTERM, then writes its data to
-//! `DIR/replay.safetensors` (loaded again with `--resume`; without one it starts empty, and
-//! says so) and `DIR/replay-stats.json`.
+//! Reads `DIR/config.toml` (`[prioritized]`, `[rate_limiter]`, `[persistence]`, `[transport]`,
+//! `[metrics]`, `seed`) and `DIR/spec.json`; appends every transition it takes to the segments
+//! in `DIR/replay/` as it goes (read back with `--resume`, also after a crash), serves until
+//! SIGINT/SIGTERM, then closes its last segment and writes `DIR/replay-stats.json`.
 
 use anyhow::{Context, Result};
 use apex_process::{self as process, RunArgs};
@@ -16,7 +16,8 @@ use clap::Parser;
 struct Args {
     #[command(flatten)]
     run: RunArgs,
-    /// Start from DIR/replay.safetensors, the snapshot the last run wrote when it stopped.
+    /// Rebuild the replay from the segments in DIR/replay/ (written as it ran, so also after
+    /// a crash) instead of starting empty.
     #[arg(long)]
     resume: bool,
 }
@@ -29,27 +30,14 @@ fn main() -> Result<()> {
     let cfg = ServerConfig {
         prioritized: run.section("prioritized")?,
         rate_limiter: run.section("rate_limiter")?,
+        persistence: run.section("persistence")?,
         transport: run.section("transport")?,
     };
     let seed = run.integer("seed", 0)?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
-    let snapshot = args.run_dir.join("replay.safetensors");
-    // A replay killed before it could write its snapshot has nothing to resume from: say so,
-    // and serve what the actors send from now on.
-    let from = match (resume, snapshot.exists()) {
-        (true, true) => Some(snapshot.as_path()),
-        (true, false) => {
-            tracing::warn!(
-                snapshot = %snapshot.display(),
-                "no replay snapshot to resume from (the last replay did not stop cleanly): starting empty"
-            );
-            None
-        }
-        (false, _) => None,
-    };
-    let mut server = Server::new(&run_id, &cfg, &run, seed, &metrics, from)
+    let mut server = Server::new(&run_id, &cfg, &run, seed, &metrics, resume)
         .context("starting the replay server")?;
     args.serve(&metrics, &run.section("metrics")?, "replay")?;
     tracing::info!(
@@ -60,10 +48,7 @@ fn main() -> Result<()> {
         "replay serving"
     );
     server.run(&stop)?;
-    server
-        .save(&snapshot)
-        .with_context(|| format!("writing {}", snapshot.display()))?;
-    let stats = server.stats();
+    let stats = server.close();
     let path = args.run_dir.join("replay-stats.json");
     std::fs::write(&path, serde_json::to_string_pretty(&stats)?)
         .with_context(|| format!("writing {}", path.display()))?;

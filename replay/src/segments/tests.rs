@@ -1,0 +1,279 @@
+use super::*;
+use crate::PrioritizedBatch;
+use proptest::prelude::*;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+const D: usize = 3;
+const A: usize = 2;
+
+fn meta() -> SegmentMeta {
+    SegmentMeta {
+        obs_dim: D,
+        act_dim: A,
+        env: "Test-v0".into(),
+        spec_hash: 0xfeed,
+    }
+}
+
+fn cfg(capacity: usize) -> PrioritizedConfig {
+    PrioritizedConfig {
+        capacity,
+        ..PrioritizedConfig::default()
+    }
+}
+
+fn persist_cfg() -> PersistConfig {
+    PersistConfig {
+        segment_rows: 40,
+        flush_every_s: 0.02,
+        ..PersistConfig::default()
+    }
+}
+
+/// Batch `i` of `n` rows: values that name the batch and row, so any misplaced row shows.
+fn columns(i: u64, n: usize) -> OwnedRecord {
+    let x = |k: usize, j: usize| (i * 1000) as f32 + (j * 10 + k) as f32 * 0.5;
+    let col = |w: usize, k: usize, sign: f32| -> Vec<f32> {
+        (0..n * w).map(|j| sign * x(k, j)).collect()
+    };
+    let (obs, action, reward, next_obs) = (
+        col(D, 0, 1.0),
+        col(A, 1, -1.0),
+        col(1, 2, 1.0),
+        col(D, 3, 1.0),
+    );
+    let terminated: Vec<u8> = (0..n).map(|j| (j % 5 == 0) as u8).collect();
+    let truncated: Vec<u8> = (0..n).map(|j| (j % 7 == 0) as u8).collect();
+    let rows = TransitionBuf::from_columns(obs, action, reward, next_obs, terminated, truncated);
+    OwnedRecord {
+        first_key: 0,
+        seq: i,
+        actor: (i % 2) as u32,
+        stream: 7,
+        rows,
+        priority: i
+            .is_multiple_of(3)
+            .then(|| (0..n).map(|j| 0.1 + j as f32).collect()),
+    }
+}
+
+/// Inserts `batches` batches of 7 rows into `reference` and through `persist`.
+fn feed(reference: &mut PrioritizedReplay, persist: &mut Persist, batches: u64) {
+    for i in 0..batches {
+        let c = columns(i, 7);
+        let b = c.record().batch;
+        let key = reference.insert_batch(&b.rows, b.priority).unwrap();
+        persist.append(key, &b);
+    }
+}
+
+fn start(dir: &Path, capacity: usize, recovered: Option<&Recovered>) -> Persist {
+    let m = Metrics::new();
+    Persist::start(dir, &persist_cfg(), &cfg(capacity), meta(), recovered, &m).unwrap()
+}
+
+fn same_rows(a: &PrioritizedReplay, b: &PrioritizedReplay) {
+    assert_eq!((a.len(), a.inserted()), (b.len(), b.inserted()));
+    same_keys_as(a, b);
+}
+
+/// The rows `r` holds are the reference's rows of the same keys, bit for bit.
+fn same_keys_as(r: &PrioritizedReplay, reference: &PrioritizedReplay) {
+    let first = r.inserted() - r.len() as u64;
+    let (mut a, mut b) = (crate::Batch::default(), crate::Batch::default());
+    let keys: Vec<u64> = (first..r.inserted()).collect();
+    r.storage.gather(keys.iter().map(|&k| r.slot(k)), &mut a);
+    reference
+        .storage
+        .gather(keys.iter().map(|&k| reference.slot(k)), &mut b);
+    assert_eq!(a, b);
+}
+
+#[test]
+fn a_closed_replay_comes_back_bit_for_bit_with_its_priorities() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
+    let mut p = start(dir.path(), 100, None);
+    feed(&mut reference, &mut p, 30);
+    reference
+        .update_priorities(&[200, 205], &[9.0, 0.5])
+        .unwrap();
+    let stats = p.close(reference.priority_state());
+    assert_eq!(
+        (stats.persisted, stats.not_persisted, stats.write_failures),
+        (210, 0, 0)
+    );
+    // 210 rows at 40 a segment, capacity 100: the segments wholly before key 110 are gone.
+    let left = list(dir.path()).unwrap();
+    assert!(left.iter().all(|(k, _)| *k >= 70), "{left:?}");
+    let back = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
+    same_rows(&back.replay, &reference);
+    assert_eq!(back.replay.priority_state(), reference.priority_state());
+    assert_eq!(
+        (back.report.rows_restored, back.report.priorities_restored),
+        (100, 100)
+    );
+    assert!(back.report.damaged.is_empty(), "{:?}", back.report.damaged);
+    assert_eq!(back.streams, vec![(0, 7, 28), (1, 7, 29)]);
+    // Sampled keys name the rows the reference holds under them.
+    let mut back = back.replay;
+    let (mut x, mut y) = (PrioritizedBatch::default(), crate::Batch::default());
+    back.sample(32, &mut StdRng::seed_from_u64(3), &mut x)
+        .unwrap();
+    let slots = x.keys.iter().map(|&k| reference.slot(k));
+    reference
+        .storage
+        .gather(slots.collect::<Vec<_>>().into_iter(), &mut y);
+    assert_eq!(x.batch, y);
+}
+
+#[test]
+fn a_killed_writer_loses_only_what_it_had_not_flushed() {
+    let dir = tempfile::tempdir().unwrap();
+    let crashed = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
+    let mut p = start(dir.path(), 1000, None);
+    feed(&mut reference, &mut p, 10);
+    std::thread::sleep(Duration::from_millis(200));
+    // The files as a kill -9 leaves them: the open segment has no summary.
+    let flushed = p.stats().persisted;
+    for (_, f) in list(dir.path()).unwrap() {
+        std::fs::copy(&f, crashed.path().join(f.file_name().unwrap())).unwrap();
+    }
+    drop(p);
+    assert_eq!(flushed, 70);
+    let back = recover(crashed.path(), &cfg(1000), &meta())
+        .unwrap()
+        .unwrap();
+    same_rows(&back.replay, &reference);
+    assert!(back.report.damaged.is_empty(), "{:?}", back.report.damaged);
+
+    // Going on from the recovered segments: new rows follow, old segments stay readable.
+    let mut p = start(crashed.path(), 1000, Some(&back));
+    let mut again = back.replay;
+    feed(&mut again, &mut p, 3);
+    p.close(again.priority_state());
+    let twice = recover(crashed.path(), &cfg(1000), &meta())
+        .unwrap()
+        .unwrap();
+    same_rows(&twice.replay, &again);
+}
+
+#[test]
+fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
+    let mut p = start(dir.path(), 1000, None);
+    // Flushed a batch at a time: many small chunks.
+    for _ in 0..6 {
+        feed(&mut reference, &mut p, 1);
+        std::thread::sleep(Duration::from_millis(40));
+    }
+    p.close(reference.priority_state());
+    let files = list(dir.path()).unwrap();
+    let bytes = std::fs::read(&files[0].1).unwrap();
+    let bad = tempfile::tempdir().unwrap();
+    let path = bad.path().join(files[0].1.file_name().unwrap());
+    let mut restored = Vec::new();
+    for cut in (0..bytes.len()).step_by(bytes.len() / 23 + 1) {
+        std::fs::write(&path, &bytes[..cut]).unwrap();
+        let back = recover(bad.path(), &cfg(1000), &meta()).unwrap().unwrap();
+        let r = &back.report;
+        assert!(
+            r.rows_restored <= 42 && r.rows_restored.is_multiple_of(7),
+            "{r:?}"
+        );
+        // Past the file's magic and header, any cut is reported.
+        if r.rows_restored < 42 && cut > 64 {
+            assert!(
+                !r.damaged.is_empty() && r.unreadable_bytes > 0,
+                "cut at {cut}: {r:?}"
+            );
+        }
+        restored.push(r.rows_restored);
+    }
+    assert!(restored.windows(2).all(|w| w[0] <= w[1]), "{restored:?}");
+    assert!(restored.iter().any(|&n| n > 0 && n < 42), "{restored:?}");
+    // A flipped byte in the middle fails that chunk's CRC: the chunks before it stay.
+    let mut flipped = bytes.clone();
+    let mid = bytes.len() / 2;
+    flipped[mid] ^= 0x40;
+    std::fs::write(&path, &flipped).unwrap();
+    let back = recover(bad.path(), &cfg(1000), &meta()).unwrap().unwrap();
+    assert!(back.report.rows_restored < 42, "{:?}", back.report);
+    assert!(!back.report.damaged.is_empty());
+}
+
+#[test]
+fn segments_of_another_env_are_refused_naming_both() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
+    let mut p = start(dir.path(), 100, None);
+    feed(&mut reference, &mut p, 2);
+    p.close(reference.priority_state());
+    let other = SegmentMeta {
+        spec_hash: 1,
+        ..meta()
+    };
+    let err = recover(dir.path(), &cfg(100), &other).err().unwrap();
+    assert!(
+        err.to_string().contains("spec hash 000000000000feed"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("segment-"), "{err}");
+}
+
+#[test]
+fn a_gap_in_the_keys_keeps_the_newest_rows_and_counts_the_others() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
+    let mut p = start(dir.path(), 1000, None);
+    feed(&mut reference, &mut p, 15);
+    p.close(reference.priority_state());
+    // The middle segment lost (as after a failed write).
+    let files = list(dir.path()).unwrap();
+    assert_eq!(files.len(), 3, "{files:?}");
+    std::fs::remove_file(&files[1].1).unwrap();
+    let back = recover(dir.path(), &cfg(1000), &meta()).unwrap().unwrap();
+    let r = &back.report;
+    assert_eq!(
+        (r.rows_read, r.rows_before_gap, r.rows_restored),
+        (63, 42, 21),
+        "{r:?}"
+    );
+    assert_eq!(back.replay.inserted(), 105);
+    same_keys_as(&back.replay, &reference);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(512))]
+
+    #[test]
+    fn any_bytes_decode_to_a_record_or_an_error(data in proptest::collection::vec(any::<u8>(), 0..400)) {
+        let _ = OwnedRecord::decode(&data, D, A);
+    }
+
+    #[test]
+    fn records_round_trip(n in 1usize..20, seq in any::<u64>(), key in any::<u64>()) {
+        let mut c = columns(seq % 1000, n);
+        c.first_key = key;
+        let mut buf = Vec::new();
+        c.record().encode(&mut buf);
+        prop_assert_eq!(OwnedRecord::decode(&buf, D, A), Ok(c.clone()));
+        // Any flipped byte decodes to the same length or is refused; never a panic.
+        for i in (0..buf.len()).step_by(7) {
+            let mut bad = buf.clone();
+            bad[i] ^= 0xff;
+            let _ = OwnedRecord::decode(&bad, D, A);
+        }
+    }
+
+    #[test]
+    fn any_file_is_read_or_refused(data in proptest::collection::vec(any::<u8>(), 0..600)) {
+        let mut file = mcap::MAGIC.to_vec();
+        file.extend_from_slice(&data);
+        let _ = read_segment(Path::new("fuzz.mcap"), &file, &meta());
+        let _ = read_segment(Path::new("fuzz.mcap"), &data, &meta());
+    }
+}
