@@ -128,8 +128,11 @@ pub struct LearnerConfig {
     pub eval_episodes: usize,
     /// δ of the effective rank `srank_δ` of the critic's penultimate features.
     pub srank_delta: f64,
-    /// Env steps between checkpoints; 0 = only at the end.
+    /// Env steps between checkpoints; 0 = none by steps.
     pub checkpoint_every: usize,
+    /// Seconds between checkpoints (whichever schedule comes first); 0 = none by time. On by
+    /// default: a learner that crashes is restarted from its newest checkpoint.
+    pub checkpoint_every_s: f64,
     pub lr: LearningRates,
     pub ofenet: OfenetConfig,
     pub actor: TorsoConfig,
@@ -166,6 +169,7 @@ impl Default for LearnerConfig {
             eval_episodes: 10,
             srank_delta: 0.01,
             checkpoint_every: 0,
+            checkpoint_every_s: 300.0,
             lr: LearningRates::default(),
             ofenet: OfenetConfig::default(),
             actor: TorsoConfig::default(),
@@ -255,6 +259,12 @@ impl LearnerConfig {
         }
         if self.time_limit.is_some_and(|t| t.is_zero()) {
             return Err(invalid("time_limit", "must be positive"));
+        }
+        if !(self.checkpoint_every_s.is_finite() && self.checkpoint_every_s >= 0.0) {
+            return Err(invalid(
+                "checkpoint_every_s",
+                "must be a number of seconds ≥ 0",
+            ));
         }
         if self.use_ofenet {
             if self.ofenet.layers == 0 {

@@ -11,7 +11,8 @@
 //!    raised: one batch → one OFENet +
 //!    one RL update → its new priorities back to the experience → the policy to the sink every
 //!    `publish_weights_every` updates; an evaluation every `eval_every` env steps (on the
-//!    evaluator thread), a checkpoint every `checkpoint_every`;
+//!    evaluator thread), a checkpoint every `checkpoint_every` env steps or
+//!    `checkpoint_every_s` seconds, whichever comes first;
 //! 3. a final publish, evaluation and checkpoint, and `summary.json`.
 //!
 //! A run directory holds `config.toml`, `spec.json`, `metrics.jsonl` (one [`Record`] per
@@ -29,7 +30,7 @@ use apex_telemetry::{Counter, Gauge, Metrics};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -120,6 +121,17 @@ pub struct TrainSummary {
     /// an I/O error); training went on past each.
     #[serde(default)]
     pub write_failures: u64,
+    /// Distributed runs: the processes the launcher restarted after they crashed.
+    #[serde(default)]
+    pub restarts: Restarts,
+}
+
+/// Restarts of a distributed run's processes, by role.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Restarts {
+    pub replay: u64,
+    pub learner: u64,
+    pub actors: u64,
 }
 
 struct LearnerMetrics {
@@ -282,6 +294,9 @@ impl Learner {
         };
         let mut next_eval = next(self.state.env_steps, every);
         let mut next_ckpt = next(self.state.env_steps, self.cfg.checkpoint_every as u64);
+        let every_s = (self.cfg.checkpoint_every_s > 0.0)
+            .then(|| Duration::from_secs_f64(self.cfg.checkpoint_every_s));
+        let mut last_ckpt = Instant::now();
         let mut end = End::Steps;
         while self.sync(exp) < total {
             if let Some(e) = self.ended(stop) {
@@ -308,12 +323,13 @@ impl Learner {
                 self.submit_eval(exp);
                 next_eval = next(env_steps, every);
             }
-            if env_steps >= next_ckpt {
+            if env_steps >= next_ckpt || every_s.is_some_and(|t| last_ckpt.elapsed() >= t) {
                 // The next point of the schedule tries again; the last good checkpoint stays.
                 if let Err(e) = self.checkpoint(exp) {
                     self.write_failed("checkpoint", &e);
                 }
                 next_ckpt = next(env_steps, self.cfg.checkpoint_every as u64);
+                last_ckpt = Instant::now();
             }
             self.collect_evals(false)?;
             self.report();
@@ -344,6 +360,7 @@ impl Learner {
             last_eval_return: self.last_eval,
             wall_s: self.wall_s(),
             write_failures: self.write_failures,
+            restarts: Restarts::default(),
         };
         let path = self.run_dir.join("summary.json");
         let json = serde_json::to_string_pretty(&summary).unwrap_or_default();

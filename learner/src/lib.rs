@@ -28,4 +28,4 @@ mod tests;
 
 pub use agent::{Agent, UpdateStats};
 pub use config::{ConfigError, LearnerConfig};
-pub use learner::{End, Experience, Learner, TrainError, TrainSummary, WeightSink};
+pub use learner::{End, Experience, Learner, Restarts, TrainError, TrainSummary, WeightSink};

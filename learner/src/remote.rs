@@ -209,7 +209,8 @@ impl Experience for ReplayClient {
 }
 
 impl ReplayClient {
-    /// Sends the requests in flight again, under their own numbers.
+    /// Sends the requests in flight again, under their own numbers, where there is room: a
+    /// stopped replay's full queue holds them already.
     fn ask_again(&mut self, draw: Draw) -> Result<(), TrainError> {
         for seq in self.seq - self.outstanding as u64..self.seq {
             SampleRequest {
@@ -219,7 +220,7 @@ impl ReplayClient {
                 draw,
             }
             .encode(self.expect.run, &mut self.buf);
-            self.requests.send(&self.buf)?;
+            self.requests.offer(&self.buf)?;
         }
         Ok(())
     }

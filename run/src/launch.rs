@@ -10,7 +10,7 @@
 
 use crate::TrainConfig;
 use crate::run_dir::{self, RunError, io};
-use apex_learner::TrainSummary;
+use apex_learner::{Restarts, TrainSummary};
 use apex_process as process;
 use apex_proto::wire::{ActorChange, ActorEvent, Progress, hostname};
 use apex_proto::{RunId, Service};
@@ -22,8 +22,11 @@ use std::time::{Duration, Instant};
 
 /// How long a process gets to exit after SIGTERM before it is killed.
 const GRACE: Duration = Duration::from_secs(30);
-/// Most restarts of one process (the replay, an actor) in one run before the launcher gives up.
+/// Most restarts of one actor in one run before the launcher gives up.
 const MAX_RESTARTS: u64 = 100;
+/// Most restarts of the replay or the learner: fewer, as one that cannot start (a bad file, a
+/// full disk) fails the same way each time.
+const MAX_CORE_RESTARTS: u64 = 10;
 
 /// The wait before the `n`th restart of a process: 0.2 s, doubling, at most 5 s, so a crash
 /// loop neither spins nor leaves a run waiting long after one crash.
@@ -87,6 +90,28 @@ struct Launcher {
 }
 
 impl Launcher {
+    /// Starts `role` again after its `n`th exit (`status`), or gives up past `limit`.
+    #[allow(clippy::too_many_arguments)]
+    fn restart(
+        &mut self,
+        bin: &str,
+        role: &str,
+        n: u64,
+        limit: u64,
+        status: ExitStatus,
+        args: &[String],
+        how: &str,
+    ) -> Result<()> {
+        if n > limit {
+            let what = format!("{role} exited {limit} times (last: {status})");
+            return Err(failed(&self.run_dir, role, what));
+        }
+        tracing::warn!(%role, %status, restart = n, "{role} exited: restarting it {how}");
+        std::thread::sleep(backoff(n));
+        self.procs.retain(|p| p.role != role);
+        self.spawn(bin, role, args)
+    }
+
     fn spawn(&mut self, bin: &str, role: &str, extra: &[String]) -> Result<()> {
         let logs = self.run_dir.join("logs");
         std::fs::create_dir_all(&logs).map_err(io(&logs))?;
@@ -295,7 +320,7 @@ fn supervise(
     }
 
     let mut restarts = vec![0u64; cfg.actors.count];
-    let mut replay_restarts = 0u64;
+    let mut n = Restarts::default();
     // The learner's progress messages, for the display.
     let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher")?;
     let progress = link.receiver(Service::Progress)?;
@@ -307,19 +332,40 @@ fn supervise(
             break None;
         }
         if let Some(status) = l.find("learner").and_then(exited) {
-            break Some(status);
+            // Done (its steps or its time), or stopped: its final checkpoint is written.
+            if status.success() {
+                break Some(status);
+            }
+            n.learner += 1;
+            let from_checkpoint = apex_learner::checkpoint::find(&run_dir).is_some();
+            let (args, how) = match from_checkpoint {
+                true => (vec!["--resume".to_string()], "from its newest checkpoint"),
+                false => (vec![], "from scratch (no checkpoint yet)"),
+            };
+            l.restart(
+                "apex-learner",
+                "learner",
+                n.learner,
+                MAX_CORE_RESTARTS,
+                status,
+                &args,
+                how,
+            )?;
         }
         if let Some(status) = l.find("replay").and_then(exited) {
-            replay_restarts += 1;
-            if replay_restarts > MAX_RESTARTS {
-                let what = format!("the replay server crashed {MAX_RESTARTS} times ({status})");
-                return Err(failed(&run_dir, "replay", what));
-            }
-            // Rebuilt from its segments; the learner and the actors wait for it meanwhile.
-            tracing::warn!(%status, restart = replay_restarts, "the replay server exited: restarting it from its segments");
-            std::thread::sleep(backoff(replay_restarts));
-            l.procs.retain(|p| p.role != "replay");
-            l.spawn("apex-replay", "replay", &["--resume".to_string()])?;
+            n.replay += 1;
+            // The learner and the actors wait for it meanwhile.
+            let args = ["--resume".to_string()];
+            let how = "from its segments";
+            l.restart(
+                "apex-replay",
+                "replay",
+                n.replay,
+                MAX_CORE_RESTARTS,
+                status,
+                &args,
+                how,
+            )?;
         }
         for (i, count) in restarts.iter_mut().enumerate() {
             let role = format!("actor-{i}");
@@ -327,14 +373,8 @@ fn supervise(
                 continue;
             };
             *count += 1;
-            if *count > MAX_RESTARTS {
-                let what = format!("{role} crashed {MAX_RESTARTS} times");
-                return Err(failed(&run_dir, &role, what));
-            }
-            tracing::warn!(%role, %status, restart = *count, "actor exited: restarting it");
-            std::thread::sleep(backoff(*count));
-            l.procs.retain(|p| p.role != role);
-            l.spawn("apex-actor", &role, &actor_args(i, *count))?;
+            let args = actor_args(i, *count);
+            l.restart("apex-actor", &role, *count, MAX_RESTARTS, status, &args, "")?;
         }
         let drained = actors.drain(|b| match ActorEvent::decode(b, l.run_id.hash()) {
             Ok(e) => report(&e, &here),
@@ -363,16 +403,16 @@ fn supervise(
         let what = format!("the learner exited ({status})");
         return Err(failed(&run_dir, "learner", what));
     }
-    let restarted: u64 = restarts.iter().sum();
-    if restarted + replay_restarts > 0 {
-        tracing::info!(
-            actors = restarted,
-            replay = replay_restarts,
-            "processes were restarted during the run"
-        );
+    n.actors = restarts.iter().sum();
+    if n != Restarts::default() {
+        tracing::info!(?n, "processes were restarted during the run");
     }
     let path = run_dir.join("summary.json");
     let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    serde_json::from_str(&text)
-        .map_err(|e| failed(&run_dir, "learner", format!("{}: {e}", path.display())))
+    let mut summary: TrainSummary = serde_json::from_str(&text)
+        .map_err(|e| failed(&run_dir, "learner", format!("{}: {e}", path.display())))?;
+    summary.restarts = n;
+    let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
+    apex_proto::write_atomic(&path, json).map_err(io(&path))?;
+    Ok(summary)
 }

@@ -5,6 +5,7 @@
 mod envs;
 mod nets;
 mod replay;
+mod segments;
 mod transport;
 
 use anyhow::Result;
@@ -20,6 +21,8 @@ pub enum What {
     Replay,
     /// Actor processes → apex-replay over shared memory, batches of --rows transitions.
     Ingest,
+    /// A full 1M-transition replay written to its MCAP segments, then rebuilt from them.
+    Recover,
     /// One --bytes weight snapshot to --actors subscriber processes.
     Broadcast,
     /// Steps per second of one --env on one core: random actions, auto-reset.
@@ -113,6 +116,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         What::Infer => nets::infer(&args),
         What::Replay => replay::run(&args),
         What::Ingest => transport::ingest(&args),
+        What::Recover => segments::recover(&args),
         What::Broadcast => transport::broadcast(&args),
         What::Envs => envs::run(&args),
     }

@@ -88,11 +88,7 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
     };
     let victim = mine(pids_with_args(&actor0));
     assert_eq!(victim.len(), 1, "one actor 0: {victim:?}");
-    let killed = Command::new("kill")
-        .args(["-9", &victim[0].to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    signal(victim[0], "-9");
     let replacement = wait_for("a restarted actor 0", Duration::from_secs(60), || {
         let pids = mine(pids_with_args(&actor0));
         pids.iter().any(|p| *p != victim[0]).then_some(pids)
@@ -112,11 +108,7 @@ fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();
     let mut launcher = start_run(&run, 200.0);
-    let sent = Command::new("kill")
-        .args(["-INT", &launcher.0.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success());
+    signal(launcher.0.id(), "-INT");
     let status = wait_for("the run to stop", Duration::from_secs(120), || {
         launcher.0.try_wait().ok().flatten()
     });
@@ -189,16 +181,17 @@ fn replay_received(run: &std::path::Path) -> Option<f64> {
     scrape_value(&page, "apex_replay_transitions_received_total")
 }
 
-#[test]
-fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reaches_its_target() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
+/// Starts `apex train --actors 2` in `dir/run` with a checkpoint every 1000 env steps and
+/// `extra` config, and returns once the first is written.
+fn start_checkpointed_run(
+    dir: &std::path::Path,
+    extra: &str,
+) -> (Child, std::path::PathBuf, String) {
+    let run = dir.join("run");
     let run_s = run.to_str().unwrap().to_string();
-    let cfg = dir.path().join("run.toml");
-    let flush_every_s = 0.5;
-    let toml = format!("checkpoint_every = 1000\n[persistence]\nflush_every_s = {flush_every_s}\n");
-    std::fs::write(&cfg, toml).unwrap();
-    let mut launcher = Child::spawn(
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, format!("checkpoint_every = 1000\n{extra}")).unwrap();
+    let launcher = Child::spawn(
         Command::new(apex_bin())
             .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
             .arg("--config")
@@ -208,23 +201,33 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     wait_for("a periodic checkpoint", Duration::from_secs(300), || {
         run.join("checkpoint/state.json").exists().then_some(())
     });
+    (launcher, run, run_s)
+}
+
+/// Waits for the run to end, which it must do successfully.
+fn finishes(launcher: &mut Child) {
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{status:?}");
+}
+
+#[test]
+fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reaches_its_target() {
+    let dir = tempfile::tempdir().unwrap();
+    let flush_every_s = 0.5;
+    let extra = format!("[persistence]\nflush_every_s = {flush_every_s}\n");
+    let (mut launcher, run, run_s) = start_checkpointed_run(dir.path(), &extra);
     let at = read_json(&run, "checkpoint/state.json");
     let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
     // The replay's intake over the last second before the kill: what one flush interval holds.
     let before = replay_received(&run).expect("the replay's metrics");
     std::thread::sleep(Duration::from_secs(1));
     let taken = replay_received(&run).expect("the replay's metrics");
-    let killed = Command::new("kill")
-        .args(["-9", &replay.to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    signal(replay, "-9");
     // The launcher restarts it from its segments; the learner and the actors wait for it, and
     // the run goes on to its end and its target.
-    let status = wait_for("the run to finish", Duration::from_secs(600), || {
-        launcher.0.try_wait().ok().flatten()
-    });
-    assert!(status.success(), "{status:?}");
+    finishes(&mut launcher);
     let summary = read_json(&run, "summary.json");
     assert!(
         summary["grad_steps"].as_u64() > at["grad_steps"].as_u64(),
@@ -259,6 +262,97 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     let persisted = &stats["persistence"];
     assert_eq!(persisted["not_persisted"], 0, "{stats}");
     assert_eq!(persisted["write_failures"], 0, "{stats}");
+}
+
+/// Resident memory of process `pid`, in bytes (`None` once it is gone).
+fn rss(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib * 1024)
+}
+
+fn signal(pid: u32, sig: &str) {
+    let sent = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill {sig} {pid}");
+}
+
+#[test]
+fn a_replay_stopped_for_ten_seconds_holds_the_run_back_within_bounds_and_it_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let mut launcher = start_run(&run, 200.0);
+    let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
+    let pids = pids_with_args(&["--run-dir", run_s.as_str()]);
+    assert_eq!(
+        pids.len(),
+        5,
+        "launcher, replay, learner, two actors: {pids:?}"
+    );
+    signal(replay, "-STOP");
+    let before: Vec<u64> = pids.iter().map(|&p| rss(p).unwrap()).collect();
+    std::thread::sleep(Duration::from_secs(10));
+    // Everyone waits: nobody died, nobody's memory grew beyond its bounded queues.
+    let after: Vec<Option<u64>> = pids.iter().map(|&p| rss(p)).collect();
+    signal(replay, "-CONT");
+    for ((pid, b), a) in pids.iter().zip(&before).zip(&after) {
+        let a = a.unwrap_or_else(|| panic!("process {pid} died while the replay was stopped"));
+        eprintln!(
+            "pid {pid}: {} MiB → {} MiB while the replay was stopped",
+            b >> 20,
+            a >> 20
+        );
+        assert!(a < b + (64 << 20), "pid {pid} grew from {b} to {a} bytes");
+    }
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{status:?}");
+    let summary = read_json(&run, "summary.json");
+    let none = serde_json::json!({"replay": 0, "learner": 0, "actors": 0});
+    assert_eq!(summary["restarts"], none, "{summary}");
+    // Counts agree: every transition sent is in the replay, once.
+    check_run(&run, 2);
+}
+
+#[test]
+fn a_learner_killed_with_sigkill_is_restarted_from_its_checkpoint_and_the_run_reaches_its_target() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut launcher, run, run_s) = start_checkpointed_run(dir.path(), "");
+    let learner = pid_of(&run_s, "apex-learner").expect("the run's learner");
+    let at = read_json(&run, "checkpoint/state.json");
+    signal(learner, "-9");
+    finishes(&mut launcher);
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["restarts"]["learner"], 1, "{summary}");
+    let best = summary["best_eval_return"].as_f64().unwrap();
+    assert!(
+        best >= TARGET,
+        "best eval return {best} < {TARGET}: {summary}"
+    );
+    // The restarted learner's grad-step counter went on from the checkpoint, not from 0.
+    let from = at["grad_steps"].as_u64().unwrap();
+    let records = apex_learner::metrics::read(&run.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = records.iter().map(|r| r.grad_steps).collect();
+    let restart = steps
+        .windows(2)
+        .position(|w| w[1] < w[0])
+        .map_or(0, |i| i + 1);
+    assert!(
+        steps[restart..].iter().all(|&g| g >= from),
+        "{steps:?} after a checkpoint at {from}"
+    );
+    assert!(summary["grad_steps"].as_u64().unwrap() > from, "{summary}");
 }
 
 #[test]

@@ -252,20 +252,7 @@ impl Sender {
     pub fn send(&self, bytes: &[u8]) -> Result<usize, TransportError> {
         let start = Instant::now();
         loop {
-            let sample = self.publisher.loan_slice_uninit(bytes.len()).map_err(|e| {
-                ipc_err(format!(
-                    "loan {} bytes on {}",
-                    bytes.len(),
-                    self.service.name()
-                ))(&e)
-            })?;
-            let delivered = sample
-                .write_from_slice(bytes)
-                .send()
-                .map_err(|e| ipc_err(format!("send on {}", self.service.name()))(&e))?;
-            if let Some(n) = &self.notifier {
-                n.notify().map_err(|e| ipc_err("notify")(&e))?;
-            }
+            let delivered = self.offer(bytes)?;
             if delivered > 0 || self.overwrite {
                 return Ok(delivered);
             }
@@ -277,6 +264,26 @@ impl Sender {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
+    }
+
+    /// Sends one message once, and wakes its receiver; returns how many receivers took it
+    /// (0: none is there, or its queue is full).
+    pub fn offer(&self, bytes: &[u8]) -> Result<usize, TransportError> {
+        let sample = self.publisher.loan_slice_uninit(bytes.len()).map_err(|e| {
+            ipc_err(format!(
+                "loan {} bytes on {}",
+                bytes.len(),
+                self.service.name()
+            ))(&e)
+        })?;
+        let delivered = sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| ipc_err(format!("send on {}", self.service.name()))(&e))?;
+        if let Some(n) = &self.notifier {
+            n.notify().map_err(|e| ipc_err("notify")(&e))?;
+        }
+        Ok(delivered)
     }
 }
 

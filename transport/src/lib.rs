@@ -356,6 +356,18 @@ impl Sender {
         }
         Ok(())
     }
+
+    /// Sends once, without waiting for a receiver or for room in its queue: for a message
+    /// that is only worth sending if it can go now (a repeat). Over zenoh, as [`Sender::send`].
+    pub fn offer(&self, bytes: &[u8]) -> Result<(), TransportError> {
+        if let Some(s) = &self.net {
+            s.send(bytes)?;
+        }
+        if let Some(s) = &self.ipc {
+            s.offer(bytes)?;
+        }
+        Ok(())
+    }
 }
 
 pub struct Receiver {

@@ -300,4 +300,6 @@ fn dim(got: u16, expected: usize, field: &'static str) -> Result<usize, WireErro
 }
 
 #[cfg(test)]
+mod fuzz;
+#[cfg(test)]
 pub(crate) mod tests;
