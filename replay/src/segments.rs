@@ -504,6 +504,11 @@ pub fn recover(
 /// The records of the segment at `path`, in order, and where reading stopped short: (bytes
 /// not read, why). A segment of another env spec is an error.
 pub fn read(path: &Path, meta: &SegmentMeta) -> Result<SegmentRead, SegmentError> {
+    // A device or a pipe under a segment's name would be read forever.
+    let info = std::fs::metadata(path).map_err(io(path))?;
+    if !info.is_file() {
+        return Ok((Vec::new(), Some((0, "not a regular file".into()))));
+    }
     let bytes = std::fs::read(path).map_err(io(path))?;
     read_segment(path, &bytes, meta)
 }
@@ -944,7 +949,13 @@ impl Writer {
                 return Ok(());
             }
             self.retry_at = None;
-            self.open = Some(self.create(first_key)?);
+            match self.create(first_key) {
+                Ok(o) => self.open = Some(o),
+                Err(e) => {
+                    self.m.not_persisted.inc(rows);
+                    return Err(e);
+                }
+            }
         }
         let Some(o) = self.open.as_mut() else {
             return Ok(());

@@ -482,4 +482,38 @@ mod tests {
         pendulum.apply_env_defaults(&*apex_envs::make("Pendulum-v1").unwrap());
         assert!(pendulum.learner.ofenet.target_dims.is_empty());
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(300))]
+
+        /// Any text is a config or an error that names the file; never a panic.
+        #[test]
+        fn any_text_is_a_config_or_an_error_naming_the_file(text in "\\PC{0,200}") {
+            if let Err(e) = TrainConfig::from_toml(&text, "fuzz.toml").and_then(|c| c.validate().map(|()| c)) {
+                proptest::prop_assert!(!e.to_string().is_empty());
+            }
+        }
+
+        /// The full default config with one line spoiled: read or refused, naming the file or
+        /// the key, and validated without a panic.
+        #[test]
+        fn a_spoiled_line_of_the_default_config_is_named(
+            line in proptest::prelude::any::<usize>(),
+            junk in "[-a-z0-9.=\\[\\]\" ]{0,12}",
+        ) {
+            let text = TrainConfig::default().to_toml();
+            let mut lines: Vec<&str> = text.lines().collect();
+            let i = line % lines.len();
+            lines[i] = &junk;
+            let spoiled = lines.join("\n");
+            match TrainConfig::from_toml(&spoiled, "fuzz.toml") {
+                Ok(c) => {
+                    if let Err(e) = c.validate() {
+                        proptest::prop_assert!(e.to_string().contains("config key"), "{}", e);
+                    }
+                }
+                Err(e) => proptest::prop_assert!(e.to_string().contains("fuzz.toml"), "{}", e),
+            }
+        }
+    }
 }

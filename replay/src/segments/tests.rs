@@ -277,3 +277,34 @@ proptest! {
         let _ = read_segment(Path::new("fuzz.mcap"), &data, &meta());
     }
 }
+
+#[test]
+fn a_failing_disk_loses_only_what_it_refused_and_writing_starts_again() {
+    let dir = tempfile::tempdir().unwrap();
+    // The first segment's file is a disk that is always full.
+    std::os::unix::fs::symlink("/dev/full", dir.path().join(segment_name(0))).unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
+    let m = Metrics::new();
+    let mut p = Persist::start(dir.path(), &persist_cfg(), &cfg(1000), meta(), None, &m).unwrap();
+    feed(&mut reference, &mut p, 3);
+    std::thread::sleep(Duration::from_millis(300));
+    let failed = p.stats();
+    assert!(
+        failed.write_failures >= 1 && failed.not_persisted == 21,
+        "{failed:?}"
+    );
+    // Past the pause, the next batches go to a new segment.
+    std::thread::sleep(RETRY_AFTER);
+    feed(&mut reference, &mut p, 2);
+    let stats = p.close(reference.priority_state());
+    assert_eq!(
+        (stats.persisted, stats.not_persisted),
+        (14, 21),
+        "{stats:?}"
+    );
+    let back = recover(dir.path(), &cfg(1000), &meta()).unwrap().unwrap();
+    let r = &back.report;
+    assert_eq!((r.rows_restored, r.damaged.len()), (14, 1), "{r:?}");
+    assert!(r.damaged[0].contains("not a regular file"), "{r:?}");
+    same_keys_as(&back.replay, &reference);
+}
