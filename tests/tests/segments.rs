@@ -1,5 +1,6 @@
 //! The replay's segments read outside apex: the README's Python snippet (Python's `mcap` reader
-//! and NumPy, from the tests' venv) gets back every value the replay wrote.
+//! and NumPy, from the tests' venv) gets back every value the replay wrote, also from a segment a
+//! crash cut short (up to its last whole chunk, as apex reads it).
 
 use apex_proto::TransitionBuf;
 use apex_replay::segments::{self, Persist, PersistConfig, SegmentMeta};
@@ -37,8 +38,10 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
         spec_hash: 42,
     };
     let cfg = PrioritizedConfig::default();
+    // Many chunks: a flush after each batch.
     let persist = PersistConfig {
         segment_rows: 50,
+        flush_every_s: 0.01,
         ..PersistConfig::default()
     };
     let seg_dir = dir.path().join(segments::DIR);
@@ -70,9 +73,24 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
             priority,
         };
         p.append(key, &batch);
+        std::thread::sleep(std::time::Duration::from_millis(30));
     }
     p.close(replay.priority_state());
 
+    // Closed segments, and the newest cut in half as a crash leaves it: both readers agree.
+    let rows = same_in_python_and_apex(dir.path(), &meta);
+    assert_eq!(rows, 9 * 13);
+    let files = segments::list(&seg_dir).unwrap();
+    let (_, last) = files.last().unwrap();
+    let bytes = std::fs::read(last).unwrap();
+    std::fs::write(last, &bytes[..bytes.len() / 2]).unwrap();
+    let cut = same_in_python_and_apex(dir.path(), &meta);
+    assert!(cut > 0 && cut < rows, "{cut} of {rows} rows before the cut");
+}
+
+/// Reads the segments of `run_dir` with the README's Python and with apex, asserts the two
+/// agree bit for bit, and returns the rows.
+fn same_in_python_and_apex(run_dir: &Path, meta: &SegmentMeta) -> usize {
     let script = format!(
         "{}\nimport json, sys\nr = read_replay(sys.argv[1])\nprint(json.dumps({{k: v.tolist() for k, v in r.items()}}))\n",
         snippet()
@@ -80,7 +98,7 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
     let out = Command::new(python())
         .arg("-c")
         .arg(&script)
-        .arg(dir.path())
+        .arg(run_dir)
         .output()
         .expect("the tests' python (scripts/setup-mujoco --venv)");
     assert!(
@@ -89,8 +107,6 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
         String::from_utf8_lossy(&out.stderr)
     );
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-
-    // What apex itself reads from the same files.
     let mut want: Vec<(&str, Vec<f64>)> = [
         "key",
         "obs",
@@ -103,11 +119,10 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
     .iter()
     .map(|k| (*k, Vec::new()))
     .collect();
-    let files = segments::list(&seg_dir).unwrap();
+    let files = segments::list(&run_dir.join(segments::DIR)).unwrap();
     assert!(files.len() >= 2, "{files:?}");
     for (_, path) in files {
-        let (records, damage) = segments::read(&path, &meta).unwrap();
-        assert!(damage.is_none(), "{damage:?}");
+        let (records, _) = segments::read(&path, meta).unwrap();
         for rec in &records {
             let r = rec.record();
             let keys = (0..r.len()).map(|i| (r.first_key + i as u64) as f64);
@@ -125,9 +140,13 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
             want[6].1.extend(r.rows.truncated.iter().map(|&v| v as f64));
         }
     }
-    assert_eq!(want[0].1.len(), 9 * 13);
+    let rows = want[0].1.len();
     for (name, values) in want {
-        let flat: Vec<f64> = flatten(&got[name]);
+        let flat: Vec<f64> = if rows == 0 {
+            Vec::new()
+        } else {
+            flatten(&got[name])
+        };
         assert_eq!(flat.len(), values.len(), "{name}");
         for (i, (g, w)) in flat.iter().zip(&values).enumerate() {
             // Every value is an f32: JSON's decimal text comes back to the same f32 bits.
@@ -138,6 +157,7 @@ fn the_readmes_python_reader_gets_back_every_value_the_replay_wrote() {
             );
         }
     }
+    rows
 }
 
 fn flatten(v: &serde_json::Value) -> Vec<f64> {
