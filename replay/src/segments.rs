@@ -414,8 +414,8 @@ pub struct Recovered {
     /// Each actor's newest batch: (actor, stream, seq).
     pub streams: Vec<(u32, u32, u64)>,
     pub report: RecoveryReport,
-    /// The segments as the writer goes on with them: (end key, path).
-    segments: Vec<(u64, PathBuf)>,
+    /// The segments as the writer goes on with them: (rows, end key, path).
+    segments: Vec<(u64, u64, PathBuf)>,
 }
 
 /// Rebuilds the replay of `cfg` from the segments in `dir` (see the module docs); `None` when
@@ -457,7 +457,7 @@ pub fn recover(
             report.unreadable_bytes += bytes;
             report.damaged.push(format!("{}: {why}", path.display()));
         }
-        segments.push((end, path.clone()));
+        segments.push((end.saturating_sub(*first), end, path.clone()));
     }
     let state = match read_priorities(&dir.join(PRIORITIES), cfg) {
         Ok(s) => s,
@@ -653,8 +653,9 @@ pub struct PersistStats {
     /// Rows taken but never written: the queue to the disk was full, or a write failed.
     pub not_persisted: u64,
     pub write_failures: u64,
-    /// Bytes of the segments kept now, and per row flushed.
+    /// Bytes of the segments kept now, the rows they hold, and the bytes per row.
     pub disk_bytes: u64,
+    pub rows_on_disk: u64,
     pub bytes_per_row: f64,
 }
 
@@ -703,6 +704,7 @@ pub struct Persist {
     buf: Vec<u8>,
     m: Arc<PersistMetrics>,
     disk: Arc<AtomicU64>,
+    rows_on_disk: Arc<AtomicU64>,
 }
 
 impl Persist {
@@ -722,11 +724,13 @@ impl Persist {
         let (give_back, spare) = mpsc::channel();
         let queued = Arc::new(AtomicU64::new(0));
         let disk = Arc::new(AtomicU64::new(0));
+        let rows_on_disk = Arc::new(AtomicU64::new(0));
         let closed: VecDeque<Closed> = recovered
             .map(|r| r.segments.to_vec())
             .unwrap_or_default()
             .into_iter()
-            .map(|(end_key, path)| Closed {
+            .map(|(rows, end_key, path)| Closed {
+                rows,
                 bytes: std::fs::metadata(&path).map_or(0, |m| m.len()),
                 end_key,
                 path,
@@ -744,6 +748,7 @@ impl Persist {
             retry_at: None,
             queued: queued.clone(),
             disk: disk.clone(),
+            rows_on_disk: rows_on_disk.clone(),
             m: m.clone(),
             give_back,
         };
@@ -763,6 +768,7 @@ impl Persist {
             buf: Vec::new(),
             m,
             disk,
+            rows_on_disk,
         })
     }
 
@@ -833,12 +839,14 @@ impl Persist {
     pub fn stats(&self) -> PersistStats {
         let persisted = self.m.persisted.get();
         let disk_bytes = self.disk.load(Ordering::Relaxed);
+        let rows_on_disk = self.rows_on_disk.load(Ordering::Relaxed);
         PersistStats {
             persisted,
             not_persisted: self.m.not_persisted.get(),
             write_failures: self.m.failures.get(),
             disk_bytes,
-            bytes_per_row: disk_bytes as f64 / persisted.max(1) as f64,
+            rows_on_disk,
+            bytes_per_row: disk_bytes as f64 / rows_on_disk.max(1) as f64,
         }
     }
 }
@@ -854,6 +862,7 @@ impl Drop for Persist {
 
 #[derive(Clone)]
 struct Closed {
+    rows: u64,
     end_key: u64,
     bytes: u64,
     path: PathBuf,
@@ -887,6 +896,7 @@ struct Writer {
     retry_at: Option<Instant>,
     queued: Arc<AtomicU64>,
     disk: Arc<AtomicU64>,
+    rows_on_disk: Arc<AtomicU64>,
     m: Arc<PersistMetrics>,
     give_back: mpsc::Sender<Vec<u8>>,
 }
@@ -1027,6 +1037,7 @@ impl Writer {
             return Ok(());
         };
         let closed = Closed {
+            rows: o.rows,
             end_key: o.end_key,
             bytes: 0,
             path: o.path.clone(),
@@ -1053,13 +1064,14 @@ impl Writer {
         for c in self.closed.iter_mut().filter(|c| c.bytes == 0) {
             c.bytes = std::fs::metadata(&c.path).map_or(0, |m| m.len());
         }
-        let open = self
-            .open
-            .as_ref()
+        let open = self.open.as_ref();
+        let open_bytes = open
             .and_then(|o| std::fs::metadata(&o.path).ok())
             .map_or(0, |m| m.len());
-        let total = self.closed.iter().map(|c| c.bytes).sum::<u64>() + open;
+        let total = self.closed.iter().map(|c| c.bytes).sum::<u64>() + open_bytes;
+        let rows = self.closed.iter().map(|c| c.rows).sum::<u64>() + open.map_or(0, |o| o.rows);
         self.disk.store(total, Ordering::Relaxed);
+        self.rows_on_disk.store(rows, Ordering::Relaxed);
         self.m.disk.set(total as f64);
     }
 
@@ -1070,6 +1082,7 @@ impl Writer {
         if let Some(o) = self.open.take() {
             self.m.not_persisted.inc(o.unflushed);
             self.closed.push_back(Closed {
+                rows: o.rows,
                 end_key: o.end_key,
                 bytes: 0,
                 path: o.path,

@@ -9,6 +9,11 @@
 //! message is decoded and validated first; a bad one is counted under its reason and dropped,
 //! and the server carries on. An actor whose hello names another env spec is refused, and its
 //! transitions with it, until it says hello with the run's spec.
+//!
+//! Every batch taken is also handed to the segment writer ([`crate::segments`]), so a server
+//! started again with `resume` (after a crash too) comes back with its data and each actor's
+//! place in its stream; what the crash took is counted, and the actors send again what they
+//! still hold.
 
 use crate::links::Links;
 use crate::segments::{

@@ -104,7 +104,8 @@ fn a_closed_replay_comes_back_bit_for_bit_with_its_priorities() {
         (stats.persisted, stats.not_persisted, stats.write_failures),
         (210, 0, 0)
     );
-    // 210 rows at 40 a segment, capacity 100: the segments wholly before key 110 are gone.
+    // 210 rows at 42 a segment, capacity 100: the segments wholly before key 110 are gone.
+    assert_eq!(stats.rows_on_disk, 126, "{stats:?}");
     let left = list(dir.path()).unwrap();
     assert!(left.iter().all(|(k, _)| *k >= 70), "{left:?}");
     let back = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
