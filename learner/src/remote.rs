@@ -130,13 +130,7 @@ impl Experience for ReplayClient {
     /// replay counts only updates against its replay ratio).
     fn next_batch(&mut self, draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
         while self.outstanding < self.prefetch {
-            SampleRequest {
-                seq: self.seq,
-                batch_size: self.batch_size as u32,
-                batches: 1,
-                draw,
-            }
-            .encode(self.expect.run, &mut self.buf);
+            self.encode_request(self.seq, draw);
             self.requests.send(&self.buf)?;
             self.seq += 1;
             self.outstanding += 1;
@@ -213,16 +207,21 @@ impl ReplayClient {
     /// stopped replay's full queue holds them already.
     fn ask_again(&mut self, draw: Draw) -> Result<(), TrainError> {
         for seq in self.seq - self.outstanding as u64..self.seq {
-            SampleRequest {
-                seq,
-                batch_size: self.batch_size as u32,
-                batches: 1,
-                draw,
-            }
-            .encode(self.expect.run, &mut self.buf);
+            self.encode_request(seq, draw);
             self.requests.offer(&self.buf)?;
         }
         Ok(())
+    }
+
+    /// Request `seq` for one batch, encoded into `buf`.
+    fn encode_request(&mut self, seq: u64, draw: Draw) {
+        SampleRequest {
+            seq,
+            batch_size: self.batch_size as u32,
+            batches: 1,
+            draw,
+        }
+        .encode(self.expect.run, &mut self.buf);
     }
 
     /// Counts env steps on from `env_steps`, the run's before this learner started.

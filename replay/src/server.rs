@@ -529,26 +529,27 @@ impl Stream {
         self.ack_due = true;
     }
 
-    /// Whether batch `seq` of stream `id` is the next one (it is then taken). The first batch
-    /// of a recovered stream is taken wherever it is; the batches it skips are returned in
-    /// `lost`.
-    fn takes(&mut self, id: u32, seq: u64, lost: &Counter) -> bool {
+    /// Whether batch `seq` of stream `id` is the next one (it is then taken): `Some` of the
+    /// batches it skipped, which only the first batch of a recovered stream may do (it is
+    /// taken wherever it is).
+    fn takes(&mut self, id: u32, seq: u64) -> Option<u64> {
         self.follow(id);
+        let mut skipped = 0;
         if std::mem::take(&mut self.recovered) && seq > self.next {
-            lost.inc(seq - self.next);
+            skipped = seq - self.next;
             self.next = seq;
         }
         self.seen = self.seen.max(seq + 1);
         if seq < self.next {
             self.duplicates.inc(1);
-            return false;
+            return None;
         }
         if seq > self.next {
             self.gaps.inc(1);
-            return false;
+            return None;
         }
         self.next += 1;
-        true
+        Some(skipped)
     }
 }
 
@@ -600,9 +601,10 @@ impl State {
         };
         let b = batch.batch();
         self.links.received(b.actor, bytes.len());
-        let lost = self.lost_at_restart.clone();
-        if !self.stream(b.actor, b.stream).takes(b.stream, b.seq, &lost) {
-            return;
+        match self.stream(b.actor, b.stream).takes(b.stream, b.seq) {
+            None => return,
+            Some(0) => {}
+            Some(lost) => self.lost_at_restart.inc(lost),
         }
         if !self.refused.is_empty() && self.refused.contains(&b.actor) {
             let e = WireError::OtherSpec {
