@@ -121,7 +121,12 @@ pub enum Codec {
 impl Codec {
     fn options(self, o: WriteOptions) -> WriteOptions {
         match self {
-            Codec::Zstd => o.compression(Some(Compression::Zstd)).compression_level(1),
+            // On the writer thread itself: zstd's workers would copy every chunk once more and
+            // take cores from the actors for no gain at 4 MiB chunks.
+            Codec::Zstd => o
+                .compression(Some(Compression::Zstd))
+                .compression_level(1)
+                .compression_threads(0),
             Codec::Lz4 => o.compression(Some(Compression::Lz4)),
             Codec::None => o.compression(None),
         }

@@ -224,7 +224,7 @@ pub fn run(
 }
 
 /// Continues the distributed run in `run_dir` at `env_steps` (the config and count
-/// [`run_dir::resumable`] read): the learner from its checkpoint, the replay from its snapshot.
+/// [`run_dir::resumable`] read): the learner from its checkpoint, the replay from its segments.
 pub fn resume(
     cfg: &TrainConfig,
     run_dir: &Path,
@@ -284,7 +284,12 @@ fn supervise(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    l.spawn("apex-learner", "learner", resume)?;
+    // A run killed before its first checkpoint: its replay resumes, its learner starts afresh.
+    let learner_resume = match apex_learner::checkpoint::find(&run_dir) {
+        Some(_) => resume,
+        None => &[],
+    };
+    l.spawn("apex-learner", "learner", learner_resume)?;
     // A resumed run's actors must not replay the first session's seeds.
     let first_incarnation = resumed_at.unwrap_or(0);
     let actor_args = |i: usize, restarts: u64| {

@@ -2,8 +2,9 @@
 //! continues the run the way it ran) and `spec.json`, the two files every process reads.
 
 use crate::TrainConfig;
+use apex_learner::checkpoint::TrainState;
 use apex_learner::{ConfigError, TrainError};
-use apex_proto::RunSpec;
+use apex_proto::{Mode, RunSpec};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -24,9 +25,9 @@ pub enum RunError {
         source: std::io::Error,
     },
     #[error(
-        "{0} holds a checkpoint already: continue it with `apex train --resume {0}`, or use another --run-dir"
+        "{0} holds an earlier run ({1}): continue it with `apex train --resume {0}`, or use another --run-dir"
     )]
-    Exists(String),
+    Exists(String, &'static str),
     #[error("the run has {0} env steps already; pass --steps beyond that to extend it")]
     Done(u64),
     #[error(
@@ -46,7 +47,8 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
 }
 
 /// Validates `cfg` against its env, fills in the env's defaults and writes the run's files
-/// into `run_dir` (created; a directory with a checkpoint is refused). Returns the env spec.
+/// into `run_dir` (created; a directory with a checkpoint or replay segments is refused).
+/// Returns the env spec.
 pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<RunSpec, RunError> {
     cfg.validate()?;
     let env = apex_envs::make(&cfg.learner.env_id)?;
@@ -54,8 +56,8 @@ pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<RunSpec, RunError
     let spec = env.spec().clone();
     cfg.learner.validate_for(&spec)?;
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
-    if apex_learner::checkpoint::find(run_dir).is_some() {
-        return Err(RunError::Exists(run_dir.display().to_string()));
+    if let Some(what) = earlier_run(run_dir) {
+        return Err(RunError::Exists(run_dir.display().to_string(), what));
     }
     write_config(cfg, run_dir)?;
     let path = run_dir.join("spec.json");
@@ -79,18 +81,32 @@ pub fn default_dir(cfg: &TrainConfig) -> PathBuf {
     PathBuf::from("runs").join(format!("{}-{}-s{}-{secs}", l.env_id, l.algo.name(), l.seed))
 }
 
+/// What of an earlier run `run_dir` holds, if anything.
+fn earlier_run(run_dir: &Path) -> Option<&'static str> {
+    if apex_learner::checkpoint::find(run_dir).is_some() {
+        Some("a checkpoint")
+    } else if apex_replay::segments::exists(&run_dir.join(apex_replay::segments::DIR)) {
+        Some("replay segments")
+    } else {
+        None
+    }
+}
+
 /// The config of the run in `run_dir` for `--resume`, with `total_steps` and `time_limit`
 /// extended and written back, and the env steps its checkpoint has; refused when the run is
-/// already that long.
+/// already that long. A distributed run killed before its first checkpoint resumes too, at
+/// step 0, when its replay left segments: the learner starts afresh on the data they hold.
 pub fn resumable(
     run_dir: &Path,
     total_steps: Option<usize>,
     time_limit: Option<Duration>,
 ) -> Result<(TrainConfig, u64), RunError> {
-    let checkpoint = apex_learner::checkpoint::find(run_dir)
-        .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
     let mut cfg = TrainConfig::from_run_dir(run_dir)?;
-    let state = apex_learner::checkpoint::read_state(&checkpoint).map_err(TrainError::from)?;
+    let state = match apex_learner::checkpoint::find(run_dir) {
+        Some(c) => apex_learner::checkpoint::read_state(&c).map_err(TrainError::from)?,
+        None if cfg.mode == Mode::Apex && earlier_run(run_dir).is_some() => TrainState::default(),
+        None => return Err(TrainError::NoCheckpoint(run_dir.display().to_string()).into()),
+    };
     if let Some(steps) = total_steps {
         cfg.learner.total_steps = steps;
     }
@@ -106,4 +122,58 @@ pub fn resumable(
     }
     write_config(&cfg, run_dir)?;
     Ok((cfg, state.env_steps))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pendulum(mode: Mode) -> TrainConfig {
+        let mut cfg = TrainConfig::preset("Pendulum-v1").unwrap();
+        cfg.mode = mode;
+        cfg
+    }
+
+    /// A segment as a killed replay leaves it (only its name counts here).
+    fn leave_segment(run: &Path) {
+        let dir = run.join(apex_replay::segments::DIR);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("segment-00000000000000000000.mcap"), b"").unwrap();
+    }
+
+    #[test]
+    fn a_distributed_run_killed_before_its_first_checkpoint_resumes_from_its_segments() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        create(&mut pendulum(Mode::Apex), &run).unwrap();
+        // Nothing written by any process yet: nothing to resume.
+        let err = resumable(&run, None, None).unwrap_err();
+        assert!(
+            matches!(err, RunError::Train(TrainError::NoCheckpoint(_))),
+            "{err}"
+        );
+        leave_segment(&run);
+        let (cfg, at) = resumable(&run, Some(5000), None).unwrap();
+        assert_eq!((at, cfg.learner.total_steps), (0, 5000));
+        // A new run there would be refused by its replay: refused here first, with the way on.
+        let err = create(&mut pendulum(Mode::Apex), &run).unwrap_err();
+        assert!(
+            matches!(err, RunError::Exists(_, "replay segments")),
+            "{err}"
+        );
+        assert!(err.to_string().contains("--resume"), "{err}");
+    }
+
+    #[test]
+    fn a_single_process_run_resumes_only_from_a_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        create(&mut pendulum(Mode::Single), &run).unwrap();
+        leave_segment(&run);
+        let err = resumable(&run, None, None).unwrap_err();
+        assert!(
+            matches!(err, RunError::Train(TrainError::NoCheckpoint(_))),
+            "{err}"
+        );
+    }
 }

@@ -82,6 +82,9 @@ pub struct BenchArgs {
     /// Ingest: the replay keeps no segments on disk (`[persistence] enabled = false`).
     #[arg(long)]
     no_persist: bool,
+    /// Ingest, recover: how the segments' chunks are compressed (`[persistence] compression`).
+    #[arg(long, value_parser = ["zstd", "lz4", "none"], default_value = "zstd")]
+    compression: String,
     /// Snapshot size (broadcast).
     #[arg(long, default_value_t = 20_000_000)]
     bytes: usize,

@@ -62,7 +62,8 @@ pub fn recover(args: &BenchArgs) -> Result<()> {
     for _ in 0..args.reps {
         let dir = tempfile::tempdir()?;
         let path = dir.path().join(segments::DIR);
-        let persist = PersistConfig::default();
+        let persist: PersistConfig =
+            toml::from_str(&format!("compression = \"{}\"", args.compression))?;
         let mut p = Persist::start(&path, &persist, &cfg, meta.clone(), None, &Metrics::new())?;
         let mut replay = PrioritizedReplay::new(cfg.clone(), OBS, ACT)?;
         let t = Instant::now();
@@ -94,7 +95,8 @@ pub fn recover(args: &BenchArgs) -> Result<()> {
             "restored {restored} of {CAPACITY}"
         );
         println!(
-            "RESULT apex recover {CAPACITY} {secs:.3} s; written at {:.2} M transitions/s, disk={:.1} B/transition ({:.1} B raw)",
+            "RESULT apex recover {CAPACITY} {secs:.3} s; {} written at {:.2} M transitions/s, disk={:.1} B/transition ({:.1} B raw)",
+            args.compression,
             CAPACITY as f64 / write / 1e6,
             disk as f64 / CAPACITY as f64,
             (4 * (2 * OBS + ACT + 1) + 2) as f64 + 32.0 / BATCH as f64,

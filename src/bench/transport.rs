@@ -172,8 +172,8 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
     }
     // Nothing samples: this is the actors → replay path alone.
     let persist = match args.no_persist {
-        true => "[persistence]\nenabled = false\n",
-        false => "",
+        true => "[persistence]\nenabled = false\n".to_string(),
+        false => format!("[persistence]\ncompression = \"{}\"\n", args.compression),
     };
     let setup = Setup::new(
         args,
@@ -183,12 +183,13 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         let run = run_id(&format!("ingest{rep}"))?;
         let (replay, addr) = setup.replay(&run)?;
         let mut kids = Kids(vec![replay]);
-        let received = || -> f64 {
+        let metric = |name: &str| -> f64 {
             fetch(addr, "/metrics")
                 .ok()
-                .and_then(|p| scrape_value(&p, "apex_replay_transitions_received_total"))
+                .and_then(|p| scrape_value(&p, name))
                 .unwrap_or(0.0)
         };
+        let received = || metric("apex_replay_transitions_received_total");
         for _ in 0..args.actors {
             kids.0.push(
                 Command::new(sibling("apex")?)
@@ -247,11 +248,18 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                     .sum()
             })
             .unwrap_or(0);
+        // Taken while the writer's queue was full: in memory only, so not part of the figure's
+        // promise (0 unless the disk fell behind).
+        let not_persisted = metric("apex_replay_not_persisted_total");
         println!(
-            "RESULT apex ingest{}{} {} {:.3} actors={} Mtransitions/s disk={:.1} B/transition",
+            "RESULT apex ingest{}{} {} {:.3} actors={} Mtransitions/s disk={:.1} B/transition not_persisted={not_persisted}",
             args.remote
                 .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
-            if args.no_persist { "-nopersist" } else { "" },
+            match (args.no_persist, args.compression.as_str()) {
+                (true, _) => "-nopersist".to_string(),
+                (false, "zstd") => String::new(),
+                (false, c) => format!("-{c}"),
+            },
             args.rows,
             rate / 1e6,
             args.actors,

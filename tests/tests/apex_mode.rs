@@ -264,6 +264,52 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     assert_eq!(persisted["write_failures"], 0, "{stats}");
 }
 
+#[test]
+fn a_run_killed_whole_before_its_first_checkpoint_resumes_from_its_segments() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let cfg = dir.path().join("run.toml");
+    std::fs::write(&cfg, "[persistence]\nflush_every_s = 0.5\n").unwrap();
+    let _launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
+            .arg("--config")
+            .arg(&cfg)
+            .env("RUST_LOG", "warn"),
+    );
+    wait_for("rows on disk", Duration::from_secs(120), || {
+        let page = fetch(endpoint(&run, "replay")?, "/metrics").ok()?;
+        (scrape_value(&page, "apex_replay_persisted_total")? >= 1000.0).then_some(())
+    });
+    // A power cut: every process at once, long before the first periodic checkpoint.
+    for pid in pids_with_args(&["--run-dir", run_s.as_str()]) {
+        let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+    }
+    wait_for(
+        "the run's processes to die",
+        Duration::from_secs(10),
+        || {
+            pids_with_args(&["--run-dir", run_s.as_str()])
+                .is_empty()
+                .then_some(())
+        },
+    );
+    assert!(apex_learner::checkpoint::find(&run).is_none());
+    // The replay comes back with its rows, the learner starts afresh on them.
+    resume(&run_s, 3000);
+    let summary = read_json(&run, "summary.json");
+    assert!(summary["env_steps"].as_u64().unwrap() >= 3000, "{summary}");
+    let stats = read_json(&run, "replay-stats.json");
+    let restored = stats["recovery"]["rows_restored"].as_u64().unwrap();
+    assert!(restored >= 1000, "{stats}");
+    assert_eq!(
+        stats["size"].as_u64().unwrap(),
+        restored + stats["transitions_received"].as_u64().unwrap(),
+        "{stats}"
+    );
+}
+
 /// Resident memory of process `pid`, in bytes (`None` once it is gone).
 fn rss(pid: u32) -> Option<u64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;

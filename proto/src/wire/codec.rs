@@ -120,10 +120,11 @@ impl<'a> Reader<'a> {
                     .collect(),
             ),
         };
-        match v.iter().position(|x| !x.is_finite()) {
-            Some(index) => Err(WireError::NotFinite { field, index }),
-            None => Ok(v),
+        if all_finite(&v) {
+            return Ok(v);
         }
+        let index = v.iter().position(|x| !x.is_finite()).unwrap_or_default();
+        Err(WireError::NotFinite { field, index })
     }
 
     pub(crate) fn u64s(&mut self, n: usize, field: &'static str) -> Result<Vec<u64>, WireError> {
@@ -162,4 +163,11 @@ impl<'a> Reader<'a> {
             })
         }
     }
+}
+
+/// Whether every value is finite (its exponent bits are not all set), as a branch-free
+/// reduction the compiler vectorizes: the replay checks every float of every batch it takes.
+fn all_finite(v: &[f32]) -> bool {
+    v.chunks(4096)
+        .all(|c| c.iter().fold(0, |m, x| m.max(x.to_bits() & 0x7fff_ffff)) < 0x7f80_0000)
 }

@@ -268,6 +268,22 @@ fn nan_and_bad_flags_are_refused() {
             index: 5
         }
     );
+    // Either infinity, anywhere in a column longer than the checker's chunks.
+    for (bad, index) in [
+        (f32::INFINITY, 0),
+        (f32::NEG_INFINITY, 4097),
+        (f32::NAN, 4999),
+    ] {
+        let mut b = batch(2000, false);
+        b.obs[index] = bad;
+        assert_eq!(
+            TransitionBatch::view(&encoded(&b), &EXPECT).unwrap_err(),
+            WireError::NotFinite {
+                field: "obs",
+                index
+            }
+        );
+    }
     let mut b = batch(4, true);
     b.priority.as_mut().unwrap()[2] = -1.0;
     assert_eq!(
