@@ -60,7 +60,19 @@ pub enum TrainError {
     RunDir(#[from] apex_proto::RunDirError),
     #[error("weights: {0}")]
     Weights(String),
+    #[error(
+        "the final checkpoint was not written ({0}): the newest periodic checkpoint stays, and the training since it is lost"
+    )]
+    FinalCheckpoint(Box<TrainError>),
 }
+
+/// The learner process's exit status when it trained to its end but could not write its final
+/// checkpoint: the launcher ends the run rather than restart it into the same full disk.
+pub const EXIT_FINAL_CHECKPOINT: u8 = 3;
+
+/// How long the end of a run keeps trying to write its final checkpoint (a full disk may be
+/// freed meanwhile); a stopped run tries for a second only, so that the stop stays prompt.
+const FINAL_RETRY: Duration = Duration::from_secs(30);
 
 pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |source| TrainError::Io {
@@ -350,7 +362,7 @@ impl Learner {
             self.submit_eval(exp);
         }
         self.collect_evals(true)?;
-        self.checkpoint(exp)?;
+        self.final_checkpoint(exp, end)?;
         let summary = TrainSummary {
             run_dir: self.run_dir.clone(),
             ended: end,
@@ -501,6 +513,28 @@ impl Learner {
         self.write_failures += 1;
         self.m.write_failures.inc(1);
         tracing::warn!(%error, failures = self.write_failures, "{what} not written; training goes on");
+    }
+
+    /// The end's checkpoint, tried again with backoff for [`FINAL_RETRY`].
+    fn final_checkpoint(&mut self, exp: &mut dyn Experience, end: End) -> Result<(), TrainError> {
+        let limit = match end {
+            End::Stopped => Duration::from_secs(1),
+            End::Steps | End::Time => FINAL_RETRY,
+        };
+        let (start, mut wait) = (Instant::now(), Duration::from_millis(250));
+        loop {
+            match self.checkpoint(exp) {
+                Ok(()) => return Ok(()),
+                Err(e) if start.elapsed() + wait < limit => {
+                    self.write_failures += 1;
+                    self.m.write_failures.inc(1);
+                    tracing::warn!(error = %e, retry_in = ?wait, "final checkpoint not written");
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(Duration::from_secs(5));
+                }
+                Err(e) => return Err(TrainError::FinalCheckpoint(Box::new(e))),
+            }
+        }
     }
 
     /// Writes `checkpoint/`, with a probe of the current policy on the last batch's

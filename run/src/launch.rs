@@ -10,6 +10,7 @@
 
 use crate::TrainConfig;
 use crate::run_dir::{self, RunError, io};
+use apex_learner::learner::EXIT_FINAL_CHECKPOINT;
 use apex_learner::{Restarts, TrainSummary};
 use apex_process as process;
 use apex_proto::wire::{ActorChange, ActorEvent, Progress, hostname};
@@ -76,6 +77,10 @@ fn log_tail(run_dir: &Path, role: &str) -> String {
 }
 
 /// The error of a process that failed, with the end of its log.
+fn final_checkpoint_failed(status: ExitStatus) -> bool {
+    status.code() == Some(EXIT_FINAL_CHECKPOINT.into())
+}
+
 fn failed(run_dir: &Path, role: &str, what: String) -> RunError {
     RunError::Process {
         what,
@@ -338,7 +343,9 @@ fn supervise(
         }
         if let Some(status) = l.find("learner").and_then(exited) {
             // Done (its steps or its time), or stopped: its final checkpoint is written.
-            if status.success() {
+            // Not restarted when it trained to its end but its final checkpoint failed: it
+            // would train again into the same full disk.
+            if status.success() || final_checkpoint_failed(status) {
                 break Some(status);
             }
             n.learner += 1;
@@ -405,7 +412,12 @@ fn supervise(
     if let Some(status) = learner_status
         && !status.success()
     {
-        let what = format!("the learner exited ({status})");
+        let what = match final_checkpoint_failed(status) {
+            true => {
+                "the learner trained to its end but could not write its final checkpoint".into()
+            }
+            false => format!("the learner exited ({status})"),
+        };
         return Err(failed(&run_dir, "learner", what));
     }
     n.actors = restarts.iter().sum();

@@ -187,10 +187,19 @@ fn start_checkpointed_run(
     dir: &std::path::Path,
     extra: &str,
 ) -> (Child, std::path::PathBuf, String) {
+    let (launcher, run, run_s) = launch_with(dir, &format!("checkpoint_every = 1000\n{extra}"));
+    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    (launcher, run, run_s)
+}
+
+/// `apex train --actors 2` in `dir/run` with `config` as its `--config` file.
+fn launch_with(dir: &std::path::Path, config: &str) -> (Child, std::path::PathBuf, String) {
     let run = dir.join("run");
     let run_s = run.to_str().unwrap().to_string();
     let cfg = dir.join("run.toml");
-    std::fs::write(&cfg, format!("checkpoint_every = 1000\n{extra}")).unwrap();
+    std::fs::write(&cfg, config).unwrap();
     let launcher = Child::spawn(
         Command::new(apex_bin())
             .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
@@ -198,9 +207,6 @@ fn start_checkpointed_run(
             .arg(&cfg)
             .env("RUST_LOG", "warn"),
     );
-    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
-        run.join("checkpoint/state.json").exists().then_some(())
-    });
     (launcher, run, run_s)
 }
 
@@ -267,17 +273,7 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
 #[test]
 fn a_run_killed_whole_before_its_first_checkpoint_resumes_from_its_segments() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let run_s = run.to_str().unwrap().to_string();
-    let cfg = dir.path().join("run.toml");
-    std::fs::write(&cfg, "[persistence]\nflush_every_s = 0.5\n").unwrap();
-    let _launcher = Child::spawn(
-        Command::new(apex_bin())
-            .args(["train", "--actors", "2", "--quiet", "--run-dir", &run_s])
-            .arg("--config")
-            .arg(&cfg)
-            .env("RUST_LOG", "warn"),
-    );
+    let (_launcher, run, run_s) = launch_with(dir.path(), "[persistence]\nflush_every_s = 0.5\n");
     wait_for("rows on disk", Duration::from_secs(120), || {
         let page = fetch(endpoint(&run, "replay")?, "/metrics").ok()?;
         (scrape_value(&page, "apex_replay_persisted_total")? >= 1000.0).then_some(())

@@ -197,25 +197,26 @@ fn fill(path: &Path) {
     while f.write_all(&chunk).and_then(|()| f.sync_all()).is_ok() {}
 }
 
-#[test]
-fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() {
-    let fs = Tmpfs::mount("64m");
+/// `apex train --no-apex --steps STEPS` on a run directory in `fs`, checkpointing every 1500 env
+/// steps, its stderr in `outside/stderr`; returns once the first checkpoint is written, with the
+/// run directory and the filler file that fills `fs`.
+fn train_on_tmpfs(
+    fs: &Tmpfs,
+    outside: &Path,
+    steps: &str,
+) -> (apex_tests::Child, std::path::PathBuf, std::path::PathBuf) {
     let (run, filler) = (fs.0.path().join("run"), fs.0.path().join("filler"));
     // The config and the log live off the tmpfs: only the run directory's disk fills up.
-    let outside = tempfile::tempdir().unwrap();
-    let (cfg, log) = (
-        outside.path().join("run.toml"),
-        outside.path().join("stderr"),
-    );
+    let (cfg, log) = (outside.join("run.toml"), outside.join("stderr"));
     std::fs::write(&cfg, "checkpoint_every = 1500\neval_every = 1000\n").unwrap();
-    let mut child = apex_tests::Child::spawn(
+    let child = apex_tests::Child::spawn(
         std::process::Command::new(apex_tests::apex_bin())
             .args([
                 "train",
                 "--no-apex",
                 "--quiet",
                 "--steps",
-                "9000",
+                steps,
                 "--config",
             ])
             .arg(&cfg)
@@ -228,6 +229,15 @@ fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() 
     apex_tests::wait_for("the first checkpoint", LIMIT, || {
         run.join("checkpoint/state.json").exists().then_some(())
     });
+    (child, run, filler)
+}
+
+#[test]
+fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() {
+    let fs = Tmpfs::mount("64m");
+    let outside = tempfile::tempdir().unwrap();
+    let log = outside.path().join("stderr");
+    let (mut child, run, filler) = train_on_tmpfs(&fs, outside.path(), "9000");
     fill(&filler);
     apex_tests::wait_for("a checkpoint to fail", LIMIT, || {
         let text = std::fs::read_to_string(&log).ok()?;
@@ -256,4 +266,31 @@ fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() 
     // Lines that did not fit were left out whole: every line of metrics.jsonl parses.
     let records = metrics::read(&run.join("metrics.jsonl")).expect("no broken line");
     assert!(records.last().is_some_and(|r| r.env_steps == 9000));
+}
+
+#[test]
+fn a_final_checkpoint_onto_a_disk_that_stays_full_fails_clearly_and_the_last_good_one_loads() {
+    let fs = Tmpfs::mount("64m");
+    let outside = tempfile::tempdir().unwrap();
+    let (mut child, run, filler) = train_on_tmpfs(&fs, outside.path(), "3000");
+    fill(&filler);
+    let status = apex_tests::wait_for("apex to exit", LIMIT, || child.0.try_wait().ok().flatten());
+    let err = std::fs::read_to_string(outside.path().join("stderr")).unwrap();
+    assert!(!status.success(), "{err}");
+    assert!(
+        err.contains("final checkpoint was not written") && err.contains("checkpoint.tmp"),
+        "the error says what and where: {err}"
+    );
+    // Tried again before giving up (the disk might have been freed).
+    assert!(
+        err.matches("final checkpoint not written").count() >= 2,
+        "{err}"
+    );
+    assert!(
+        !run.join("checkpoint.tmp").exists(),
+        "the partial copy is removed"
+    );
+    let dir = checkpoint::find(&run).expect("a checkpoint");
+    let restored = checkpoint::restore(&dir).expect("the last good checkpoint loads");
+    assert!((1500..3000).contains(&restored.state.env_steps));
 }

@@ -5,11 +5,13 @@
 
 use anyhow::{Context, Result};
 use apex_learner::checkpoint::{self, TrainState};
+use apex_learner::learner::EXIT_FINAL_CHECKPOINT;
 use apex_learner::{Agent, Learner, LearnerConfig, TrainError};
 use apex_process::{self as process, RunArgs};
 use apex_proto::RunDir;
 use apex_telemetry::Metrics;
 use clap::Parser;
+use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
 #[command(version, about = "The learner process of an apex run")]
@@ -21,9 +23,21 @@ struct Args {
     resume: bool,
 }
 
-fn main() -> Result<()> {
+fn main() -> ExitCode {
     process::init_logging();
-    let Args { run: args, resume } = Args::parse();
+    match learn(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:?}");
+            match e.downcast_ref::<TrainError>() {
+                Some(TrainError::FinalCheckpoint(_)) => ExitCode::from(EXIT_FINAL_CHECKPOINT),
+                _ => ExitCode::FAILURE,
+            }
+        }
+    }
+}
+
+fn learn(Args { run: args, resume }: Args) -> Result<()> {
     let run_id = args.run_id()?;
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
