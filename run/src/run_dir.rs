@@ -101,11 +101,17 @@ pub fn resumable(
     total_steps: Option<usize>,
     time_limit: Option<Duration>,
 ) -> Result<(TrainConfig, u64), RunError> {
+    let no_checkpoint = || TrainError::NoCheckpoint(run_dir.display().to_string());
+    let checkpoint = apex_learner::checkpoint::find(run_dir);
+    // Nothing of a run there (not even its config): say what `--resume` looks for.
+    if earlier_run(run_dir).is_none() {
+        return Err(no_checkpoint().into());
+    }
     let mut cfg = TrainConfig::from_run_dir(run_dir)?;
-    let state = match apex_learner::checkpoint::find(run_dir) {
+    let state = match checkpoint {
         Some(c) => apex_learner::checkpoint::read_state(&c).map_err(TrainError::from)?,
-        None if cfg.mode == Mode::Apex && earlier_run(run_dir).is_some() => TrainState::default(),
-        None => return Err(TrainError::NoCheckpoint(run_dir.display().to_string()).into()),
+        None if cfg.mode == Mode::Apex => TrainState::default(),
+        None => return Err(no_checkpoint().into()),
     };
     if let Some(steps) = total_steps {
         cfg.learner.total_steps = steps;
