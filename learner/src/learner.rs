@@ -510,9 +510,13 @@ impl Learner {
 
     /// A write the run goes on without: logged, counted in `/metrics` and in the summary.
     fn write_failed(&mut self, what: &str, error: &dyn std::fmt::Display) {
+        self.count_write_failure();
+        tracing::warn!(%error, failures = self.write_failures, "{what} not written; training goes on");
+    }
+
+    fn count_write_failure(&mut self) {
         self.write_failures += 1;
         self.m.write_failures.inc(1);
-        tracing::warn!(%error, failures = self.write_failures, "{what} not written; training goes on");
     }
 
     /// The end's checkpoint, tried again with backoff for [`FINAL_RETRY`].
@@ -526,8 +530,7 @@ impl Learner {
             match self.checkpoint(exp) {
                 Ok(()) => return Ok(()),
                 Err(e) if start.elapsed() + wait < limit => {
-                    self.write_failures += 1;
-                    self.m.write_failures.inc(1);
+                    self.count_write_failure();
                     tracing::warn!(error = %e, retry_in = ?wait, "final checkpoint not written");
                     std::thread::sleep(wait);
                     wait = (wait * 2).min(Duration::from_secs(5));

@@ -76,11 +76,21 @@ fn log_tail(run_dir: &Path, role: &str) -> String {
     lines[lines.len().saturating_sub(15)..].join("\n")
 }
 
-/// The error of a process that failed, with the end of its log.
+/// The learner's arguments and how it starts: from the run's newest checkpoint, or afresh
+/// when there is none yet (a new run, or one killed before its first).
+fn learner_start(run_dir: &Path) -> (Vec<String>, &'static str) {
+    match apex_learner::checkpoint::find(run_dir) {
+        Some(_) => (vec!["--resume".to_string()], "from its newest checkpoint"),
+        None => (vec![], "from scratch (no checkpoint yet)"),
+    }
+}
+
+/// Whether the learner trained to its end but could not write its final checkpoint.
 fn final_checkpoint_failed(status: ExitStatus) -> bool {
     status.code() == Some(EXIT_FINAL_CHECKPOINT.into())
 }
 
+/// The error of a process that failed, with the end of its log.
 fn failed(run_dir: &Path, role: &str, what: String) -> RunError {
     RunError::Process {
         what,
@@ -290,11 +300,7 @@ fn supervise(
         std::thread::sleep(Duration::from_millis(20));
     }
     // A run killed before its first checkpoint: its replay resumes, its learner starts afresh.
-    let learner_resume = match apex_learner::checkpoint::find(&run_dir) {
-        Some(_) => resume,
-        None => &[],
-    };
-    l.spawn("apex-learner", "learner", learner_resume)?;
+    l.spawn("apex-learner", "learner", &learner_start(&run_dir).0)?;
     // A resumed run's actors must not replay the first session's seeds.
     let first_incarnation = resumed_at.unwrap_or(0);
     let actor_args = |i: usize, restarts: u64| {
@@ -349,11 +355,7 @@ fn supervise(
                 break Some(status);
             }
             n.learner += 1;
-            let from_checkpoint = apex_learner::checkpoint::find(&run_dir).is_some();
-            let (args, how) = match from_checkpoint {
-                true => (vec!["--resume".to_string()], "from its newest checkpoint"),
-                false => (vec![], "from scratch (no checkpoint yet)"),
-            };
+            let (args, how) = learner_start(&run_dir);
             l.restart(
                 "apex-learner",
                 "learner",

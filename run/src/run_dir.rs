@@ -85,11 +85,15 @@ pub fn default_dir(cfg: &TrainConfig) -> PathBuf {
 fn earlier_run(run_dir: &Path) -> Option<&'static str> {
     if apex_learner::checkpoint::find(run_dir).is_some() {
         Some("a checkpoint")
-    } else if apex_replay::segments::exists(&run_dir.join(apex_replay::segments::DIR)) {
+    } else if has_segments(run_dir) {
         Some("replay segments")
     } else {
         None
     }
+}
+
+fn has_segments(run_dir: &Path) -> bool {
+    apex_replay::segments::exists(&run_dir.join(apex_replay::segments::DIR))
 }
 
 /// The config of the run in `run_dir` for `--resume`, with `total_steps` and `time_limit`
@@ -104,7 +108,7 @@ pub fn resumable(
     let no_checkpoint = || TrainError::NoCheckpoint(run_dir.display().to_string());
     let checkpoint = apex_learner::checkpoint::find(run_dir);
     // Nothing of a run there (not even its config): say what `--resume` looks for.
-    if earlier_run(run_dir).is_none() {
+    if checkpoint.is_none() && !has_segments(run_dir) {
         return Err(no_checkpoint().into());
     }
     let mut cfg = TrainConfig::from_run_dir(run_dir)?;
