@@ -1,5 +1,6 @@
-//! The `apex` command's library side: the benchmarks (`apex bench`) and the learning curves
-//! (`apex plot`).
+//! The `apex` command's library side: its command line, the benchmarks (`apex bench`) and the
+//! learning curves (`apex plot`).
 
 pub mod bench;
+pub mod cli;
 pub mod plot;

@@ -144,6 +144,8 @@ mod tests {
             match e.make() {
                 Ok(env) => {
                     let s = env.spec();
+                    // What spec.json will hold must be readable back by every process.
+                    s.validate().unwrap_or_else(|err| panic!("{}: {err}", e.id));
                     assert_eq!(
                         (
                             s.env_id.as_str(),

@@ -191,6 +191,10 @@ impl Adam {
             if s.m.len() != s.v.len() {
                 return Err(f.invalid(format!("moments of parameter {id} differ in length")));
             }
+            // A negative second moment is a NaN step (Adam divides by its square root).
+            if s.v.iter().any(|&v| v < 0.0) {
+                return Err(f.invalid(format!("parameter {id} has a negative second moment")));
+            }
             moments.insert(key, s);
         }
         Ok(Self { cfg, moments })

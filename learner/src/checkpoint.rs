@@ -240,6 +240,24 @@ pub fn load(
         .exists()
         .then(|| ReplayBuffer::load(&replay_file, obs_dim, act_dim))
         .transpose()?;
+    let (p, state_file) = (&state.probe, dir.join("state.json"));
+    let rows = p.obs.len() / obs_dim.max(1);
+    if p.obs.len() % obs_dim.max(1) != 0 || p.actions.len() != rows * act_dim {
+        return Err(invalid(
+            &state_file,
+            format!(
+                "the probe's {} observation and {} action values are not whole rows of {obs_dim} and {act_dim}",
+                p.obs.len(),
+                p.actions.len()
+            ),
+        ));
+    }
+    if !p.obs.iter().all(|x| x.is_finite()) {
+        return Err(invalid(
+            &state_file,
+            "the probe's observations are not finite",
+        ));
+    }
     if !state.probe.obs.is_empty() {
         let actions = agent.policy().act(&state.probe.obs, None);
         if actions != state.probe.actions {

@@ -218,7 +218,10 @@ impl LearnerConfig {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-        cfg.validate()?;
+        cfg.validate().map_err(|e| ConfigError::Parse {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
         Ok(cfg)
     }
 

@@ -181,3 +181,58 @@ fn a_concurrent_update_is_the_rl_step_on_the_features_from_before_the_aux_step()
     assert_eq!(params(&concurrent.rl.critic), params(&ordered.rl.critic));
     assert_eq!(params(&concurrent.rl.actor), params(&ordered.rl.actor));
 }
+
+#[test]
+fn a_damaged_checkpoint_file_is_refused_naming_it_or_restores_the_saved_policy() {
+    use crate::checkpoint::{Probe, TrainState, config, load, save};
+    use crate::features::tests::pendulum_replay;
+    use proptest::prelude::*;
+    let (agent, batch) = agent_and_batch(Algo::Sac);
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let obs = batch.obs[..8 * 3].to_vec();
+    let actions = agent.policy().act(&obs, None);
+    let state = TrainState {
+        probe: Probe { obs, actions },
+        ..Default::default()
+    };
+    save(&ckpt, &agent, Some(&pendulum_replay(20)), &state).unwrap();
+    let mut files: Vec<_> = std::fs::read_dir(&ckpt)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 8, "{files:?}");
+    let originals: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    // Each case loads the whole checkpoint: a few dozen cover every file's header and body.
+    let mut runner =
+        proptest::test_runner::TestRunner::new(proptest::test_runner::Config::with_cases(80));
+    let damage = (0..files.len(), any::<usize>(), any::<u8>(), 0..3u8);
+    runner
+        .run(&damage, |(f, at, byte, how)| {
+            let mut bytes = originals[f].clone();
+            // Headers come first: half the cases damage the first 200 bytes.
+            let i = (if at % 2 == 0 { at % 200 } else { at }) % bytes.len();
+            match how {
+                0 => bytes[i] = byte,
+                1 => bytes.truncate(i),
+                _ => bytes.insert(i, byte),
+            }
+            std::fs::write(&files[f], &bytes).unwrap();
+            let loaded = config(&ckpt).and_then(|cfg| load(&ckpt, &cfg, 3, 1, Device::flex()));
+            std::fs::write(&files[f], &originals[f]).unwrap();
+            let name = files[f].file_name().unwrap().to_string_lossy();
+            match loaded {
+                Ok(r) => prop_assert_eq!(
+                    r.agent.policy().act(&state.probe.obs, None),
+                    state.probe.actions.clone()
+                ),
+                Err(e) => {
+                    let e = e.to_string();
+                    prop_assert!(e.contains(&*name) || e.contains("probe"), "{name}: {e}");
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
+}

@@ -19,6 +19,6 @@ pub use batch::{Batch, PrioritizedBatch, TransitionBuf, Transitions};
 pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};
 pub use space::{BoxSpace, SpaceError};
-pub use spec::RunSpec;
+pub use spec::{RunSpec, SpecError};
 pub use tensor_file::FileError;
 pub use vocab::{Algo, Draw, Mode, fnv1a};

@@ -54,6 +54,7 @@ impl RunDir {
             .parse::<toml::Table>()
             .map_err(|e| invalid("config.toml", &e))?;
         let spec: RunSpec = serde_json::from_str(spec).map_err(|e| invalid("spec.json", &e))?;
+        spec.validate().map_err(|e| invalid("spec.json", &e))?;
         Ok(Self {
             path: path.to_path_buf(),
             config,

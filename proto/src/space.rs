@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 /// (MuJoCo observations are unbounded); JSON has no infinity, so files spell those `"inf"` and
 /// `"-inf"`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BoxSpace {
     #[serde(with = "bounds")]
     pub low: Vec<f32>,

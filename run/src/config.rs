@@ -253,6 +253,14 @@ impl TrainConfig {
                 return Err(invalid(key, "must be positive"));
             }
         }
+        for (key, v) in [
+            ("actors.noise_base", self.actors.noise_base),
+            ("actors.noise_alpha", self.actors.noise_alpha),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(key, "must be a non-negative number"));
+            }
+        }
         self.prioritized
             .validate()
             .map_err(|e| invalid("prioritized", e.to_string()))?;
@@ -273,8 +281,8 @@ impl TrainConfig {
             ));
         }
         self.transport
-            .check_endpoints()
-            .map_err(|e| invalid("transport.listen", e))?;
+            .validate()
+            .map_err(|(key, e)| invalid(key, e))?;
         if self.transport.max_actors < self.actors.count {
             return Err(invalid(
                 "transport.max_actors",
@@ -481,6 +489,50 @@ mod tests {
         let mut pendulum = TrainConfig::preset("Pendulum-v1").unwrap();
         pendulum.apply_env_defaults(&*apex_envs::make("Pendulum-v1").unwrap());
         assert!(pendulum.learner.ofenet.target_dims.is_empty());
+    }
+
+    /// Dotted paths of every float in `t`.
+    fn float_keys(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+        for (k, v) in t {
+            match v {
+                toml::Value::Float(_) => out.push(format!("{prefix}{k}")),
+                toml::Value::Table(sub) => float_keys(sub, &format!("{prefix}{k}."), out),
+                _ => {}
+            }
+        }
+    }
+
+    fn set(t: &mut toml::Table, key: &str, v: toml::Value) {
+        match key.split_once('.') {
+            None => {
+                t.insert(key.into(), v);
+            }
+            Some((head, rest)) => match t.get_mut(head) {
+                Some(toml::Value::Table(sub)) => set(sub, rest, v),
+                _ => unreachable!("{key} is a path of the table"),
+            },
+        }
+    }
+
+    #[test]
+    fn no_float_key_takes_nan_or_an_infinity() {
+        let base = toml::Table::try_from(TrainConfig::default()).unwrap();
+        let mut keys = Vec::new();
+        float_keys(&base, "", &mut keys);
+        assert!(keys.len() > 15, "{keys:?}");
+        let mut accepted = Vec::new();
+        for key in &keys {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                let mut t = base.clone();
+                set(&mut t, key, toml::Value::Float(bad));
+                let leaf = key.rsplit('.').next().unwrap_or(key);
+                match TrainConfig::from_table(t, "x.toml").and_then(|c| c.validate()) {
+                    Ok(()) => accepted.push(format!("{key} = {bad}")),
+                    Err(e) => assert!(e.to_string().contains(leaf), "{key} = {bad}: {e}"),
+                }
+            }
+        }
+        assert!(accepted.is_empty(), "accepted: {accepted:?}");
     }
 
     proptest::proptest! {

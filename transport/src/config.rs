@@ -63,29 +63,33 @@ pub struct TlsFiles {
 impl TransportConfig {
     /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext
     /// beyond loopback without `insecure`, `tls/` or `quic/` without `tls` files, any other
-    /// protocol.
-    pub fn check_endpoints(&self) -> Result<(), String> {
+    /// protocol. The error is the config key at fault and why.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
         if let Some(id) = &self.run_id {
-            apex_proto::RunId::new(id).map_err(|e| e.to_string())?;
+            apex_proto::RunId::new(id).map_err(|e| ("transport.run_id", e.to_string()))?;
         }
         if let Some(t) = &self.tls {
             for f in [&t.ca, &t.cert, &t.key] {
                 if !f.is_file() {
-                    return Err(format!("tls: {} is not a readable file", f.display()));
+                    return Err((
+                        "transport.tls",
+                        format!("{} is not a readable file", f.display()),
+                    ));
                 }
             }
         }
+        let listen = |reason: String| Err(("transport.listen", reason));
         for e in &self.listen {
             if e.starts_with("tls/") || e.starts_with("quic/") {
                 if self.tls.is_none() {
-                    return Err(format!(
+                    return listen(format!(
                         "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"
                     ));
                 }
                 continue;
             }
             let Some(addr) = e.strip_prefix("tcp/") else {
-                return Err(format!(
+                return listen(format!(
                     "endpoint {e:?}: only tcp/HOST:PORT, tls/HOST:PORT and quic/HOST:PORT endpoints are supported"
                 ));
             };
@@ -93,7 +97,7 @@ impl TransportConfig {
             let loopback =
                 matches!(host, "127.0.0.1" | "localhost" | "[::1]") || host.starts_with("127.");
             if !loopback && !self.insecure {
-                return Err(format!(
+                return listen(format!(
                     "endpoint {e:?} is plaintext beyond loopback: anyone on that network could join the run; set transport.insecure = true (--insecure) to allow it"
                 ));
             }
@@ -113,19 +117,20 @@ mod tests {
             insecure,
             ..Default::default()
         };
-        assert!(cfg("tcp/127.0.0.1:7447", false).check_endpoints().is_ok());
-        let err = cfg("tcp/0.0.0.0:7447", false)
-            .check_endpoints()
-            .unwrap_err();
-        assert!(err.contains("insecure"), "{err}");
-        assert!(cfg("tcp/0.0.0.0:7447", true).check_endpoints().is_ok());
-        let err = cfg("tls/0.0.0.0:7447", true).check_endpoints().unwrap_err();
+        assert!(cfg("tcp/127.0.0.1:7447", false).validate().is_ok());
+        let (key, err) = cfg("tcp/0.0.0.0:7447", false).validate().unwrap_err();
+        assert!(
+            key == "transport.listen" && err.contains("insecure"),
+            "{err}"
+        );
+        assert!(cfg("tcp/0.0.0.0:7447", true).validate().is_ok());
+        let (_, err) = cfg("tls/0.0.0.0:7447", true).validate().unwrap_err();
         assert!(err.contains("apex certs"), "{err}");
-        assert!(cfg("udp/0.0.0.0:7447", true).check_endpoints().is_err());
+        assert!(cfg("udp/0.0.0.0:7447", true).validate().is_err());
         let bad_id = TransportConfig {
             run_id: Some("a b".into()),
             ..Default::default()
         };
-        assert!(bad_id.check_endpoints().is_err());
+        assert_eq!(bad_id.validate().unwrap_err().0, "transport.run_id");
     }
 }
