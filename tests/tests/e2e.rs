@@ -1,0 +1,13 @@
+//! The cross-process tests, as one binary: each file is a module (`apex_mode`, `checkpoint`,
+//! …), so CI links one executable of the whole stack instead of ten.
+
+mod apex_mode;
+mod checkpoint;
+mod cli;
+mod learning;
+mod mujoco_envs;
+mod multi_host;
+mod remote_actors;
+mod replay_server;
+mod segments;
+mod stops;
