@@ -53,7 +53,7 @@
 use crate::{PrioritizedConfig, PrioritizedReplay, PriorityState, ReplayError};
 use apex_proto::TransitionBuf;
 use apex_proto::tensor_file::{self, FileError};
-use apex_proto::wire::TransitionBatch;
+use apex_proto::wire::{TransitionBatch, TransitionView};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use mcap::records::MessageHeader;
 use mcap::{Compression, WriteOptions};
@@ -298,61 +298,23 @@ impl OwnedRecord {
         if flags > 1 {
             return Err(format!("flags {flags}: only bit 0 is defined"));
         }
-        let (d, a, p) = (obs_dim, act_dim, flags as usize);
-        let floats = n
-            .checked_mul(2 * d + a + 1 + p)
-            .ok_or("row count overflows")?;
-        let need = floats
-            .checked_mul(4)
-            .and_then(|b| b.checked_add(HEAD + 2 * n))
-            .ok_or("row count overflows")?;
-        if data.len() != need {
-            return Err(format!(
-                "{} bytes; {n} rows of obs_dim {d}, act_dim {a} take {need}",
-                data.len()
-            ));
-        }
-        let mut at = HEAD;
-        let mut f32s = |len: usize, field: &str| -> Result<Vec<f32>, String> {
-            let v: Vec<f32> = data[at..at + 4 * len]
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            at += 4 * len;
-            match v.iter().position(|x| !x.is_finite()) {
-                Some(i) => Err(format!("{field}[{i}] is not finite")),
-                None => Ok(v),
-            }
-        };
-        let obs = f32s(n * d, "obs")?;
-        let action = f32s(n * a, "action")?;
-        let reward = f32s(n, "reward")?;
-        let next_obs = f32s(n * d, "next_obs")?;
-        let priority = match p {
-            1 => Some(f32s(n, "priority")?),
-            _ => None,
-        };
-        if let Some(i) = priority.iter().flatten().position(|&x| x < 0.0) {
-            return Err(format!("priority[{i}] is negative"));
-        }
-        let flags_at = |from: usize, field: &str| -> Result<Vec<u8>, String> {
-            let v = data[from..from + n].to_vec();
-            match v.iter().position(|&x| x > 1) {
-                Some(i) => Err(format!("{field}[{i}] is {}, not 0 or 1", v[i])),
-                None => Ok(v),
-            }
-        };
-        let terminated = flags_at(data.len() - 2 * n, "terminated")?;
-        let truncated = flags_at(data.len() - n, "truncated")?;
-        let rows =
-            TransitionBuf::from_columns(obs, action, reward, next_obs, terminated, truncated);
+        let body = TransitionView::columns(
+            &data[HEAD..],
+            (n, obs_dim, act_dim),
+            flags == 1,
+            (u32_at(16), u32_at(20), u64_at(8)),
+        )
+        .map_err(|e| e.to_string())?;
+        let b = body.batch();
+        let mut rows = TransitionBuf::default();
+        rows.extend(&b.rows);
         Ok(Self {
             first_key: u64_at(0),
-            seq: u64_at(8),
-            actor: u32_at(16),
-            stream: u32_at(20),
+            seq: b.seq,
+            actor: b.actor,
+            stream: b.stream,
             rows,
-            priority,
+            priority: b.priority.map(<[f32]>::to_vec),
         })
     }
 

@@ -1,4 +1,4 @@
-use super::{Expect, Header, Kind, WireError, check_columns, count, dim, open, start};
+use super::{Expect, Header, Kind, Reader, WireError, check_columns, count, dim, open, start};
 use crate::Transitions;
 use std::borrow::Cow;
 
@@ -101,39 +101,51 @@ impl TransitionBatch<'_> {
                 got: bytes.len(),
             });
         }
-        let obs = r.finite_f32s(n * d, "obs")?;
-        let action = r.finite_f32s(n * a, "action")?;
-        let reward = r.finite_f32s(n, "reward")?;
-        let next_obs = r.finite_f32s(n * d, "next_obs")?;
-        let priority = match flags {
-            1 => {
-                let p = r.finite_f32s(n, "priority")?;
-                if let Some(index) = p.iter().position(|&x| x < 0.0) {
-                    return Err(WireError::Negative {
-                        field: "priority",
-                        index,
-                    });
-                }
-                Some(p)
-            }
-            _ => None,
-        };
-        let terminated = r.flags(n, "terminated")?;
-        let truncated = r.flags(n, "truncated")?;
+        let view = read_columns(&mut r, (n, d, a), flags == 1, (h.sender, stream, h.seq))?;
         r.finish()?;
-        Ok(TransitionView {
-            actor: h.sender,
-            stream,
-            seq: h.seq,
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-            truncated,
-            priority,
-        })
+        Ok(view)
     }
+}
+
+/// The columns of `n` rows of dims `(d, a)`, as a batch's body lays them out after its fixed
+/// fields, each value checked.
+fn read_columns<'a>(
+    r: &mut Reader<'a>,
+    (n, d, a): (usize, usize, usize),
+    priority: bool,
+    (actor, stream, seq): (u32, u32, u64),
+) -> Result<TransitionView<'a>, WireError> {
+    let obs = r.finite_f32s(n * d, "obs")?;
+    let action = r.finite_f32s(n * a, "action")?;
+    let reward = r.finite_f32s(n, "reward")?;
+    let next_obs = r.finite_f32s(n * d, "next_obs")?;
+    let priority = match priority {
+        true => {
+            let p = r.finite_f32s(n, "priority")?;
+            if let Some(index) = p.iter().position(|&x| x < 0.0) {
+                return Err(WireError::Negative {
+                    field: "priority",
+                    index,
+                });
+            }
+            Some(p)
+        }
+        false => None,
+    };
+    let terminated = r.flags(n, "terminated")?;
+    let truncated = r.flags(n, "truncated")?;
+    Ok(TransitionView {
+        actor,
+        stream,
+        seq,
+        obs,
+        action,
+        reward,
+        next_obs,
+        terminated,
+        truncated,
+        priority,
+    })
 }
 
 /// A [`TransitionBatch`] that [`TransitionBatch::view`] validated, read in place. Only the
@@ -150,6 +162,24 @@ pub struct TransitionView<'a> {
     terminated: &'a [u8],
     truncated: &'a [u8],
     priority: Option<Cow<'a, [f32]>>,
+}
+
+impl<'a> TransitionView<'a> {
+    /// The same columns in another container (the replay's segment files, whose records keep
+    /// them in this layout): `bytes` holds exactly `n` rows of dims `(obs_dim, act_dim)`,
+    /// checked as [`TransitionBatch::view`] checks a message's; `(actor, stream, seq)` are the
+    /// container's.
+    pub fn columns(
+        bytes: &'a [u8],
+        (n, obs_dim, act_dim): (usize, usize, usize),
+        priority: bool,
+        id: (u32, u32, u64),
+    ) -> Result<Self, WireError> {
+        let mut r = Reader::new(bytes, 0);
+        let view = read_columns(&mut r, (n, obs_dim, act_dim), priority, id)?;
+        r.finish()?;
+        Ok(view)
+    }
 }
 
 impl TransitionView<'_> {
