@@ -458,3 +458,44 @@ fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time
         "ahead: warm-up {warm_up}, then {taken} transitions for {sampled} sampled; {wall:.1} s"
     );
 }
+
+#[test]
+fn a_final_checkpoint_onto_a_full_disk_ends_the_run_clearly_without_a_learner_restart() {
+    use apex_tests::{Tmpfs, fill};
+    let fs = Tmpfs::mount("96m");
+    let outside = tempfile::tempdir().unwrap();
+    let (run, log) = (fs.path().join("run"), outside.path().join("stderr"));
+    let cfg = outside.path().join("run.toml");
+    std::fs::write(&cfg, "checkpoint_every = 1000\n").unwrap();
+    let mut launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "2", "--quiet", "--steps", "6000"])
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    fill(&fs.path().join("filler"));
+    let status = wait_for("the run to end", Duration::from_secs(300), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(!status.success(), "{err}");
+    assert!(
+        err.contains("could not write its final checkpoint"),
+        "the run says why it failed: {err}"
+    );
+    assert!(
+        !err.contains("learner exited: restarting it"),
+        "a learner that trained to its end is not trained again into the full disk: {err}"
+    );
+    let dir = apex_learner::checkpoint::find(&run).expect("a checkpoint");
+    let state = apex_learner::checkpoint::read_state(&dir).expect("the last good one reads");
+    assert!((1000..6000).contains(&state.env_steps), "{state:?}");
+}

@@ -3,7 +3,7 @@
 
 use apex_learner::checkpoint::{self, TrainState};
 use apex_learner::metrics;
-use apex_tests::{apex, short_run, text};
+use apex_tests::{Tmpfs, apex, fill, short_run, text};
 use std::path::Path;
 use std::time::Duration;
 
@@ -165,38 +165,6 @@ fn ctrl_c_ends_a_single_process_run_evaluated_and_checkpointed() {
     );
 }
 
-/// A tmpfs of `size` on a fresh directory, unmounted when dropped.
-struct Tmpfs(tempfile::TempDir);
-
-impl Tmpfs {
-    fn mount(size: &str) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let ok = std::process::Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-            .arg(dir.path())
-            .status()
-            .is_ok_and(|s| s.success());
-        assert!(ok, "mounting a tmpfs needs root (CI runs as root)");
-        Self(dir)
-    }
-}
-
-impl Drop for Tmpfs {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("umount")
-            .arg(self.0.path())
-            .status();
-    }
-}
-
-/// Fills the filesystem of `path` (a file there, written until the disk is full).
-fn fill(path: &Path) {
-    use std::io::Write;
-    let mut f = std::fs::File::create(path).unwrap();
-    let chunk = vec![0u8; 1 << 16];
-    while f.write_all(&chunk).and_then(|()| f.sync_all()).is_ok() {}
-}
-
 /// `apex train --no-apex --steps STEPS` on a run directory in `fs`, checkpointing every 1500 env
 /// steps, its stderr in `outside/stderr`; returns once the first checkpoint is written, with the
 /// run directory and the filler file that fills `fs`.
@@ -205,7 +173,7 @@ fn train_on_tmpfs(
     outside: &Path,
     steps: &str,
 ) -> (apex_tests::Child, std::path::PathBuf, std::path::PathBuf) {
-    let (run, filler) = (fs.0.path().join("run"), fs.0.path().join("filler"));
+    let (run, filler) = (fs.path().join("run"), fs.path().join("filler"));
     // The config and the log live off the tmpfs: only the run directory's disk fills up.
     let (cfg, log) = (outside.join("run.toml"), outside.join("stderr"));
     std::fs::write(&cfg, "checkpoint_every = 1500\neval_every = 1000\n").unwrap();

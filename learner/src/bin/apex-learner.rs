@@ -11,6 +11,7 @@ use apex_process::{self as process, RunArgs};
 use apex_proto::RunDir;
 use apex_telemetry::Metrics;
 use clap::Parser;
+use std::io::Write;
 use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
@@ -28,7 +29,9 @@ fn main() -> ExitCode {
     match learn(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("Error: {e:?}");
+            // Not `eprintln!`, which panics when stderr (the run's log file) cannot be written,
+            // as on a full disk: the exit status would then say "panic", not what failed.
+            let _ = writeln!(std::io::stderr(), "Error: {e:?}");
             match e.downcast_ref::<TrainError>() {
                 Some(TrainError::FinalCheckpoint(_)) => ExitCode::from(EXIT_FINAL_CHECKPOINT),
                 _ => ExitCode::FAILURE,
