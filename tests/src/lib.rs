@@ -388,3 +388,35 @@ pub fn fill(path: &Path) {
     let chunk = vec![0u8; 1 << 16];
     while f.write_all(&chunk).and_then(|()| f.sync_all()).is_ok() {}
 }
+
+/// `apex train ARGS --quiet --config CONFIG` on a run directory in `fs`, with the config file
+/// and stderr (`outside/stderr`) off the tmpfs so that only the run directory's disk fills up.
+/// Returns once the first checkpoint is written, with the run directory and a path on `fs` for
+/// [`fill`].
+pub fn train_on_tmpfs(
+    fs: &Tmpfs,
+    outside: &Path,
+    config: &str,
+    args: &[&str],
+) -> (Child, PathBuf, PathBuf) {
+    let (run, filler) = (fs.path().join("run"), fs.path().join("filler"));
+    let (cfg, log) = (outside.join("run.toml"), outside.join("stderr"));
+    std::fs::write(&cfg, config).unwrap();
+    let child = Child::spawn(
+        Command::new(apex_bin())
+            .arg("train")
+            .args(args)
+            .arg("--quiet")
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    wait_for("the first checkpoint", Duration::from_secs(300), || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    (child, run, filler)
+}

@@ -461,27 +461,14 @@ fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time
 
 #[test]
 fn a_final_checkpoint_onto_a_full_disk_ends_the_run_clearly_without_a_learner_restart() {
-    use apex_tests::{Tmpfs, fill};
+    use apex_tests::{Tmpfs, fill, train_on_tmpfs};
     let fs = Tmpfs::mount("96m");
     let outside = tempfile::tempdir().unwrap();
-    let (run, log) = (fs.path().join("run"), outside.path().join("stderr"));
-    let cfg = outside.path().join("run.toml");
-    std::fs::write(&cfg, "checkpoint_every = 1000\n").unwrap();
-    let mut launcher = Child::spawn(
-        Command::new(apex_bin())
-            .args(["train", "--actors", "2", "--quiet", "--steps", "6000"])
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--run-dir")
-            .arg(&run)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::null())
-            .stderr(std::fs::File::create(&log).unwrap()),
-    );
-    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
-        run.join("checkpoint/state.json").exists().then_some(())
-    });
-    fill(&fs.path().join("filler"));
+    let log = outside.path().join("stderr");
+    let args = ["--actors", "2", "--steps", "6000"];
+    let (mut launcher, run, filler) =
+        train_on_tmpfs(&fs, outside.path(), "checkpoint_every = 1000\n", &args);
+    fill(&filler);
     let status = wait_for("the run to end", Duration::from_secs(300), || {
         launcher.0.try_wait().ok().flatten()
     });

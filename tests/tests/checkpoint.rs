@@ -3,8 +3,8 @@
 
 use apex_learner::checkpoint::{self, TrainState};
 use apex_learner::metrics;
-use apex_tests::{Tmpfs, apex, fill, short_run, text};
-use std::path::Path;
+use apex_tests::{Child, Tmpfs, apex, fill, short_run, text};
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(300);
@@ -165,39 +165,10 @@ fn ctrl_c_ends_a_single_process_run_evaluated_and_checkpointed() {
     );
 }
 
-/// `apex train --no-apex --steps STEPS` on a run directory in `fs`, checkpointing every 1500 env
-/// steps, its stderr in `outside/stderr`; returns once the first checkpoint is written, with the
-/// run directory and the filler file that fills `fs`.
-fn train_on_tmpfs(
-    fs: &Tmpfs,
-    outside: &Path,
-    steps: &str,
-) -> (apex_tests::Child, std::path::PathBuf, std::path::PathBuf) {
-    let (run, filler) = (fs.path().join("run"), fs.path().join("filler"));
-    // The config and the log live off the tmpfs: only the run directory's disk fills up.
-    let (cfg, log) = (outside.join("run.toml"), outside.join("stderr"));
-    std::fs::write(&cfg, "checkpoint_every = 1500\neval_every = 1000\n").unwrap();
-    let child = apex_tests::Child::spawn(
-        std::process::Command::new(apex_tests::apex_bin())
-            .args([
-                "train",
-                "--no-apex",
-                "--quiet",
-                "--steps",
-                steps,
-                "--config",
-            ])
-            .arg(&cfg)
-            .arg("--run-dir")
-            .arg(&run)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::null())
-            .stderr(std::fs::File::create(&log).unwrap()),
-    );
-    apex_tests::wait_for("the first checkpoint", LIMIT, || {
-        run.join("checkpoint/state.json").exists().then_some(())
-    });
-    (child, run, filler)
+/// `apex train --no-apex --steps STEPS` on a tmpfs, checkpointing every 1500 env steps.
+fn train_on_tmpfs(fs: &Tmpfs, outside: &Path, steps: &str) -> (Child, PathBuf, PathBuf) {
+    let config = "checkpoint_every = 1500\neval_every = 1000\n";
+    apex_tests::train_on_tmpfs(fs, outside, config, &["--no-apex", "--steps", steps])
 }
 
 #[test]
