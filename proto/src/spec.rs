@@ -57,8 +57,9 @@ impl RunSpec {
                 if l > h {
                     return err(format!("{name}[{i}]"), format!("low {l} is above high {h}"));
                 }
-                // The actor squashes into the action bounds: they must be a finite interval.
-                if name == "action_space" && !(l.is_finite() && h.is_finite() && l < h) {
+                // The actor squashes into the action bounds: a finite interval, whose width
+                // is finite too (it scales tanh's output).
+                if name == "action_space" && !(l < h && (h - l).is_finite()) {
                     return err(
                         format!("{name}[{i}]"),
                         format!("[{l}, {h}] is not a finite interval"),
@@ -156,6 +157,10 @@ mod tests {
             );
         }
         read(&serde_json::to_string(&pendulum()).unwrap()).unwrap();
+        let mut wide = pendulum();
+        wide.action_space = BoxSpace::uniform(1, -3e38, 3e38);
+        let err = wide.validate().unwrap_err();
+        assert_eq!(err.field, "action_space[0]", "{err}");
     }
 
     fn bound() -> impl Strategy<Value = f32> {
