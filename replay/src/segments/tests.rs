@@ -204,6 +204,21 @@ fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() 
     let back = recover(bad.path(), &cfg(1000), &meta()).unwrap().unwrap();
     assert!(back.report.rows_restored < 42, "{:?}", back.report);
     assert!(!back.report.damaged.is_empty());
+    // Whichever byte is flipped (a length inside a chunk too, which once made the reader
+    // allocate 2e18 bytes and abort): whole batches come back, never more than were written.
+    for at in 0..bytes.len() {
+        let mut flipped = bytes.clone();
+        flipped[at] ^= 0x40;
+        std::fs::write(&path, &flipped).unwrap();
+        if let Ok(Some(back)) = recover(bad.path(), &cfg(1000), &meta()) {
+            let n = back.report.rows_restored;
+            assert!(
+                n <= 42 && n.is_multiple_of(7),
+                "byte {at}: {:?}",
+                back.report
+            );
+        }
+    }
 }
 
 #[test]
