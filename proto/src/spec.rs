@@ -39,35 +39,42 @@ impl RunSpec {
         if self.max_episode_steps == 0 {
             return err("max_episode_steps".into(), "must be positive".into());
         }
-        for (name, space) in [
-            ("observation_space", &self.observation_space),
-            ("action_space", &self.action_space),
-        ] {
-            let (low, high) = (&space.low, &space.high);
-            if low.is_empty() {
-                return err(format!("{name}.low"), "has no dimensions".into());
-            }
-            if low.len() != high.len() {
+        check_space("observation_space", &self.observation_space)?;
+        check_space("action_space", &self.action_space)?;
+        // The actor squashes into the action bounds: a finite interval, whose width is finite
+        // too (it scales tanh's output).
+        let a = &self.action_space;
+        for (i, (&l, &h)) in a.low.iter().zip(&a.high).enumerate() {
+            if !(l < h && (h - l).is_finite()) {
                 return err(
-                    name.into(),
-                    format!("low has {} dims, high {}", low.len(), high.len()),
+                    format!("action_space[{i}]"),
+                    format!("[{l}, {h}] is not a finite interval"),
                 );
-            }
-            for (i, (&l, &h)) in low.iter().zip(high).enumerate() {
-                if l > h {
-                    return err(format!("{name}[{i}]"), format!("low {l} is above high {h}"));
-                }
-                // The actor squashes into the action bounds: a finite interval, whose width
-                // is finite too (it scales tanh's output).
-                if name == "action_space" && !(l < h && (h - l).is_finite()) {
-                    return err(
-                        format!("{name}[{i}]"),
-                        format!("[{l}, {h}] is not a finite interval"),
-                    );
-                }
             }
         }
         Ok(())
+    }
+}
+
+/// A space with dimensions, bounds of one length, and low ≤ high in each.
+fn check_space(name: &str, space: &BoxSpace) -> Result<(), SpecError> {
+    let err = |field: String, reason: String| Err(SpecError { field, reason });
+    let (low, high) = (&space.low, &space.high);
+    if low.is_empty() {
+        return err(format!("{name}.low"), "has no dimensions".into());
+    }
+    if low.len() != high.len() {
+        return err(
+            name.into(),
+            format!("low has {} dims, high {}", low.len(), high.len()),
+        );
+    }
+    match low.iter().zip(high).position(|(l, h)| l > h) {
+        Some(i) => err(
+            format!("{name}[{i}]"),
+            format!("low {} is above high {}", low[i], high[i]),
+        ),
+        None => Ok(()),
     }
 }
 
