@@ -212,17 +212,28 @@ pub fn load(
     }
     let mut nets = agent.nets();
     let mut store = SafetensorsStore::from_file(&model);
-    let applied = nets.load_from(&mut store).map_err(|e| invalid(&model, e))?;
-    if !applied.missing.is_empty() || !applied.errors.is_empty() || !applied.unused.is_empty() {
-        return Err(invalid(
+    // Either file may be the damaged one: a config.toml cut short still parses, with the
+    // default network sizes, and then the weights do not fit.
+    let config_file = dir.join("config.toml");
+    let misfit = |what: String| {
+        invalid(
             &model,
             format!(
-                "does not match the configured networks (missing {:?}, unused {:?}, errors {:?})",
-                applied.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
-                applied.unused,
-                applied.errors
+                "does not hold the networks {} describes: {what}",
+                config_file.display()
             ),
-        ));
+        )
+    };
+    let applied = nets
+        .load_from(&mut store)
+        .map_err(|e| misfit(e.to_string()))?;
+    if !applied.missing.is_empty() || !applied.errors.is_empty() || !applied.unused.is_empty() {
+        return Err(misfit(format!(
+            "missing {:?}, unused {:?}, errors {:?}",
+            applied.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
+            applied.unused,
+            applied.errors
+        )));
     }
     agent.set_nets(nets);
     // Parameter ids are unique across the agent's networks, so every state checks against all.

@@ -204,6 +204,30 @@ fn a_damaged_checkpoint_file_is_refused_naming_it_or_restores_the_saved_policy()
     files.sort();
     assert_eq!(files.len(), 8, "{files:?}");
     let originals: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    // Loads the checkpoint with file `f` holding `bytes`: refused naming that file (or the
+    // probe), or the saved policy.
+    let try_load = |f: usize, bytes: &[u8]| -> Result<(), String> {
+        std::fs::write(&files[f], bytes).unwrap();
+        let loaded = config(&ckpt).and_then(|cfg| load(&ckpt, &cfg, 3, 1, Device::flex()));
+        std::fs::write(&files[f], &originals[f]).unwrap();
+        let name = files[f].file_name().unwrap().to_string_lossy();
+        match loaded {
+            Ok(r) if r.agent.policy().act(&state.probe.obs, None) == state.probe.actions => Ok(()),
+            Ok(_) => Err(format!("{name}: loaded another policy")),
+            Err(e) if e.to_string().contains(&*name) || e.to_string().contains("probe") => Ok(()),
+            Err(e) => Err(format!("{name}: {e}")),
+        }
+    };
+    // config.toml cut at each line still parses, with defaults for what is missing (found by
+    // CI: the default network sizes, which the weights do not fit).
+    let config_toml = files
+        .iter()
+        .position(|f| f.ends_with("config.toml"))
+        .unwrap();
+    let text = &originals[config_toml];
+    for end in (0..text.len()).filter(|&i| text[i] == b'\n') {
+        try_load(config_toml, &text[..end + 1]).unwrap();
+    }
     // Each case loads the whole checkpoint: a few dozen cover every file's header and body.
     let mut runner =
         proptest::test_runner::TestRunner::new(proptest::test_runner::Config::with_cases(80));
@@ -218,21 +242,7 @@ fn a_damaged_checkpoint_file_is_refused_naming_it_or_restores_the_saved_policy()
                 1 => bytes.truncate(i),
                 _ => bytes.insert(i, byte),
             }
-            std::fs::write(&files[f], &bytes).unwrap();
-            let loaded = config(&ckpt).and_then(|cfg| load(&ckpt, &cfg, 3, 1, Device::flex()));
-            std::fs::write(&files[f], &originals[f]).unwrap();
-            let name = files[f].file_name().unwrap().to_string_lossy();
-            match loaded {
-                Ok(r) => prop_assert_eq!(
-                    r.agent.policy().act(&state.probe.obs, None),
-                    state.probe.actions.clone()
-                ),
-                Err(e) => {
-                    let e = e.to_string();
-                    prop_assert!(e.contains(&*name) || e.contains("probe"), "{name}: {e}");
-                }
-            }
-            Ok(())
+            try_load(f, &bytes).map_err(TestCaseError::fail)
         })
         .unwrap();
 }
