@@ -10,8 +10,9 @@
 //! A batch is numbered when it leaves the spool, so a dropped one leaves no gap in the stream.
 //!
 //! Re-sending covers a lost link: the replay takes a stream's batches in order only, and
-//! acknowledges about once a second even when nothing moved. An ack whose `seen` is past its
-//! `next` says a batch was lost: everything from `next` is sent again. No ack for
+//! acknowledges about once a second even when nothing moved. An ack that asks for a `resend`
+//! (a batch was lost, or the replay restarted and lost its last flush interval): everything
+//! from its `next` is sent again. No ack for
 //! [`SILENCE`] says the link is down: the window is sent again (and again, every
 //! [`SILENCE`], until acks return). A live replay that is only slow keeps acknowledging the
 //! same `next` and gets no repeats.
@@ -40,7 +41,7 @@ pub enum SpoolFull {
 
 /// No acknowledgement for this long: the link is taken to be down.
 pub const SILENCE: Duration = Duration::from_secs(3);
-/// Re-sends after a reported gap are at least this far apart (the re-sent batches need a
+/// Re-sends an ack asks for are at least this far apart (the re-sent batches need a
 /// round trip to show up in an ack).
 const GAP_RESEND_EVERY: Duration = Duration::from_millis(500);
 
@@ -251,7 +252,7 @@ impl Outbox {
         {
             self.inflight.pop_front();
         }
-        if ack.seen > ack.next && self.last_resend.elapsed() >= GAP_RESEND_EVERY {
+        if ack.resend && self.last_resend.elapsed() >= GAP_RESEND_EVERY {
             self.resend()?;
         }
         Ok(())

@@ -6,7 +6,8 @@
 use crate::agent::Agent;
 use crate::learner::{Experience, TrainError, WeightSink};
 use apex_proto::wire::{
-    Expect, PriorityUpdate, Progress, Role, SampleReply, SampleRequest, WeightSnapshot,
+    Expect, PriorityUpdate, Progress, ReplayStatus, Role, SampleReply, SampleRequest,
+    WeightSnapshot,
 };
 use apex_proto::{Batch, Draw, PrioritizedBatch};
 use apex_proto::{RunId, Service};
@@ -19,9 +20,6 @@ use std::time::{Duration, Instant};
 
 /// How long the learner waits for the replay server to come up.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
-/// Sample requests unanswered this long are sent again: a replay that crashed and came back
-/// from its segments lost them (a throttled one holds them, and drops the repeats).
-const ASK_AGAIN: Duration = Duration::from_secs(2);
 
 /// Opens the learner's services of a run: the client of the replay, the broadcast (to this
 /// host's actors and, when the run listens for them, to other hosts'), and the publisher of
@@ -58,6 +56,7 @@ pub fn connect(
     };
     let client = ReplayClient {
         replies: link.receiver(Service::SampleReply)?,
+        status: link.receiver(Service::ReplayStatus)?,
         wake: link.wake(Role::Learner)?,
         requests,
         priorities,
@@ -73,9 +72,7 @@ pub fn connect(
         updates: 0,
         buf: Vec::new(),
         sample: PrioritizedBatch::default(),
-        inserted: 0,
-        resumed_at: 0,
-        offset: None,
+        clock: ReplayClock::default(),
         waited: metrics.seconds(
             "apex_learner_sample_wait_seconds_total",
             "Time spent waiting for minibatches.",
@@ -102,6 +99,7 @@ pub fn connect(
 pub struct ReplayClient {
     requests: Sender,
     replies: Receiver,
+    status: Receiver,
     priorities: Sender,
     wake: Wake,
     expect: Expect,
@@ -114,12 +112,7 @@ pub struct ReplayClient {
     buf: Vec<u8>,
     /// The newest reply's minibatch, keys and importance weights.
     sample: PrioritizedBatch,
-    /// Transitions the replay has taken, from its newest reply.
-    inserted: u64,
-    /// Env steps of the run before this learner, and what the replay's count lacks of them
-    /// (a replay that lost its data restarts its count from 0).
-    resumed_at: u64,
-    offset: Option<u64>,
+    clock: ReplayClock,
     waited: Seconds,
     _link: Rc<Link>,
 }
@@ -127,8 +120,10 @@ pub struct ReplayClient {
 impl Experience for ReplayClient {
     /// Keeps `sample_prefetch` requests in flight and waits for the next reply. The replay's
     /// rate limiter decides when it answers; each request says what it is `draw`n for (the
-    /// replay counts only updates against its replay ratio).
+    /// replay counts only updates against its replay ratio). A replay that restarted lost
+    /// the requests it held: they are asked again when its status shows the new incarnation.
     fn next_batch(&mut self, draw: Draw, stop: &AtomicBool) -> Result<bool, TrainError> {
+        self.follow_status(draw)?;
         while self.outstanding < self.prefetch {
             self.encode_request(self.seq, draw);
             self.requests.send(&self.buf)?;
@@ -136,7 +131,6 @@ impl Experience for ReplayClient {
             self.outstanding += 1;
         }
         let start = Instant::now();
-        let mut asked = Instant::now();
         loop {
             let mut got = None;
             self.replies
@@ -157,11 +151,7 @@ impl Experience for ReplayClient {
                     if stop.load(Ordering::Relaxed) {
                         return Ok(false);
                     }
-                    if asked.elapsed() >= ASK_AGAIN {
-                        // A restarted replay never got them; a live one drops the repeats.
-                        asked = Instant::now();
-                        self.ask_again(draw)?;
-                    }
+                    self.follow_status(draw)?;
                     self.wake.wait(Duration::from_millis(20))?;
                 }
             }
@@ -190,7 +180,7 @@ impl Experience for ReplayClient {
     }
 
     fn env_steps(&self) -> u64 {
-        self.inserted + self.offset.unwrap_or(0)
+        self.clock.env_steps
     }
 
     fn finished_returns(&mut self) -> Vec<f64> {
@@ -203,12 +193,31 @@ impl Experience for ReplayClient {
 }
 
 impl ReplayClient {
-    /// Sends the requests in flight again, under their own numbers, where there is room: a
-    /// stopped replay's full queue holds them already.
-    fn ask_again(&mut self, draw: Draw) -> Result<(), TrainError> {
+    /// Takes the replay's newest status; if it comes from a replay that started since the
+    /// last one, sends that replay the requests in flight again, under their own numbers (it
+    /// drops one it holds already).
+    fn follow_status(&mut self, draw: Draw) -> Result<(), TrainError> {
+        let mut newest = None;
+        self.status
+            .drain(|b| match ReplayStatus::decode(b, self.expect.run) {
+                Ok(s) => newest = Some(s),
+                Err(e) => tracing::error!(error = %e, "bad replay status dropped"),
+            })?;
+        let Some(status) = newest else {
+            return Ok(());
+        };
+        if !self.clock.follow(&status) {
+            return Ok(());
+        }
+        tracing::warn!(
+            inserted = status.inserted,
+            requests = self.outstanding,
+            "the replay restarted: asking it again for the minibatches in flight"
+        );
+        self.requests.refresh()?;
         for seq in self.seq - self.outstanding as u64..self.seq {
             self.encode_request(seq, draw);
-            self.requests.offer(&self.buf)?;
+            self.requests.send(&self.buf)?;
         }
         Ok(())
     }
@@ -226,16 +235,37 @@ impl ReplayClient {
 
     /// Counts env steps on from `env_steps`, the run's before this learner started.
     pub fn resume_at(&mut self, env_steps: u64) {
-        self.resumed_at = env_steps;
+        self.clock.env_steps = env_steps;
     }
 
     /// Takes a reply's sample as it was decoded: no copy, no conversion.
     fn take(&mut self, r: SampleReply) {
-        let resumed_at = self.resumed_at;
-        self.offset
-            .get_or_insert_with(|| resumed_at.saturating_sub(r.inserted));
-        self.inserted = self.inserted.max(r.inserted);
         self.sample = r.sample;
+    }
+}
+
+/// The run's env steps, from the replay's statuses, across the replay's restarts: a replay
+/// that comes back with fewer transitions than were counted (it lost its last flush interval,
+/// or all it had without segments) does not move the count back, and a learner resumed from a
+/// checkpoint counts on from the checkpoint's steps when the replay has fewer.
+#[derive(Debug, Default)]
+struct ReplayClock {
+    incarnation: Option<u64>,
+    /// Env steps counted before the current incarnation that its `inserted` lacks.
+    base: u64,
+    env_steps: u64,
+}
+
+impl ReplayClock {
+    /// Takes a status; true if it is the first of a replay that started after the one seen
+    /// before it.
+    fn follow(&mut self, s: &ReplayStatus) -> bool {
+        let before = self.incarnation.replace(s.incarnation);
+        if before != Some(s.incarnation) {
+            self.base = self.env_steps.saturating_sub(s.inserted);
+        }
+        self.env_steps = self.env_steps.max(self.base + s.inserted);
+        before.is_some_and(|b| b != s.incarnation)
     }
 }
 
@@ -265,5 +295,64 @@ impl WeightSink for Broadcast {
         self.weights.send(&self.buf)?;
         self.published.inc(1);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(incarnation: u64, inserted: u64) -> ReplayStatus {
+        ReplayStatus {
+            incarnation,
+            inserted,
+            size: inserted,
+        }
+    }
+
+    #[test]
+    fn env_steps_never_go_back_when_the_replay_restarts() {
+        let mut c = ReplayClock::default();
+        assert!(
+            !c.follow(&status(7, 100)),
+            "the first replay seen is no restart"
+        );
+        assert!(!c.follow(&status(7, 5100)));
+        assert_eq!(c.env_steps, 5100);
+        // Back from its segments without its last 100 rows: the count stays, then goes on.
+        assert!(c.follow(&status(8, 5000)));
+        assert_eq!(c.env_steps, 5100);
+        c.follow(&status(8, 5064));
+        assert_eq!(c.env_steps, 5164);
+        // A status of the same replay that arrives late moves nothing.
+        assert!(!c.follow(&status(8, 5010)));
+        assert_eq!(c.env_steps, 5164);
+        // Back with nothing (persistence off): counted on from where the run was.
+        assert!(c.follow(&status(9, 0)));
+        c.follow(&status(9, 36));
+        assert_eq!(c.env_steps, 5200);
+    }
+
+    #[test]
+    fn a_resumed_learner_counts_on_from_its_checkpoint_or_the_replay_whichever_is_further() {
+        let mut c = ReplayClock {
+            env_steps: 3000,
+            ..Default::default()
+        };
+        assert!(
+            !c.follow(&status(1, 4200)),
+            "the replay lived on: its count"
+        );
+        assert_eq!(c.env_steps, 4200);
+        let mut c = ReplayClock {
+            env_steps: 3000,
+            ..Default::default()
+        };
+        c.follow(&status(2, 0));
+        c.follow(&status(2, 10));
+        assert_eq!(
+            c.env_steps, 3010,
+            "a replay with nothing: the checkpoint's count"
+        );
     }
 }

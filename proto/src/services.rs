@@ -81,6 +81,8 @@ pub enum Service {
     Control,
     /// learner → watchers (the launcher): [`crate::wire::Progress`]
     Progress,
+    /// replay → the learner and watchers: [`crate::wire::ReplayStatus`]
+    ReplayStatus,
     /// replay → watchers (the launcher): [`crate::wire::ActorEvent`]
     Actors,
     /// replay → actors: [`crate::wire::Stop`], the run is over.
@@ -102,6 +104,7 @@ impl Service {
             Self::SampleReply => "sample-reply",
             Self::Control => "control",
             Self::Progress => "progress",
+            Self::ReplayStatus => "replay-status",
             Self::Actors => "actors",
             Self::Stop => "stop",
             Self::Acks => "acks",

@@ -24,8 +24,8 @@ use crate::{
     ReplayError,
 };
 use apex_proto::wire::{
-    Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, Role, RunInfo, SampleReplyRef,
-    SampleRequest, Stop, TransitionBatch, WireError,
+    Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role, RunInfo,
+    SampleReplyRef, SampleRequest, Stop, TransitionBatch, WireError,
 };
 use apex_proto::{Draw, RunDir, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -42,6 +42,8 @@ use std::time::{Duration, Instant};
 
 /// How often a stream that did not move is acknowledged anyway.
 const ACK_EVERY: Duration = Duration::from_secs(1);
+/// How often the replay's status is sent while it takes nothing.
+const STATUS_IDLE_EVERY: Duration = Duration::from_secs(1);
 
 /// The replay server's part of the run config (`[prioritized]`, `[rate_limiter]`,
 /// `[persistence]`, `[transport]` of `config.toml`).
@@ -119,6 +121,8 @@ struct Io {
     requests: Receiver,
     control: Receiver,
     replies: Sender,
+    /// Tells the learner this replay's incarnation and how many transitions it has taken.
+    status: Sender,
     /// Tells the actors the run is over (those of other hosts have no other way to know).
     stop: Sender,
     /// Tells each actor how far its stream is taken.
@@ -207,6 +211,10 @@ struct State {
     /// Each actor's link as its heartbeats tell it, and the learner's step clock.
     links: Links,
     rejected: u64,
+    /// Drawn at start: the learner tells a restarted replay by it.
+    incarnation: u64,
+    /// When the newest status was sent, and the count it carried.
+    status_sent: Option<(Instant, u64)>,
     persist: Option<segments::Persist>,
     recovery: Option<RecoveryReport>,
     lost_at_restart: Counter,
@@ -290,6 +298,7 @@ impl Server {
             requests: link.receiver(Service::SampleRequest)?,
             control: link.receiver(Service::Control)?,
             replies: link.sender(Service::SampleReply)?,
+            status: link.sender(Service::ReplayStatus)?,
             stop: link.sender(Service::Stop)?,
             acks: link.sender(Service::Acks)?,
             actors: link.sender(Service::Actors)?,
@@ -329,6 +338,8 @@ impl Server {
             buf: Vec::new(),
             links: Links::new(metrics),
             rejected: 0,
+            incarnation: rand::random::<u64>().max(1),
+            status_sent: None,
             persist,
             recovery,
             lost_at_restart,
@@ -414,6 +425,7 @@ impl Server {
         io.requests.drain(|b| st.request(b))?;
         io.control.drain(|b| st.control(b))?;
         while st.serve_one(&io.replies)? {}
+        st.publish_status(&io.status);
         if let Some(p) = st.persist.as_mut().filter(|p| p.priorities_due()) {
             p.priorities(st.replay.priority_state());
         }
@@ -510,12 +522,18 @@ impl Stream {
         }
     }
 
-    /// The stream of `actor` whose newest batch in the segments is `seq`. Its `seen` is one
-    /// ahead, so its acks ask the actor to send again all it has not had acknowledged.
+    /// The stream of `actor` whose newest batch in the segments is `seq`; until its next batch
+    /// comes, its acks ask the actor to send again all it has not had acknowledged.
     fn recovered(m: &Metrics, actor: u32, id: u32, seq: u64) -> Self {
         let mut s = Self::new(m, actor, id);
-        (s.next, s.seen, s.recovered) = (seq + 1, seq + 2, true);
+        (s.next, s.seen, s.recovered) = (seq + 1, seq + 1, true);
         s
+    }
+
+    /// Whether the actor should send again from `next`: a batch was lost on the way, or the
+    /// replay restarted.
+    fn resend(&self) -> bool {
+        self.recovered || self.seen > self.next
     }
 
     /// Goes over to stream `id` if it is another one (the actor restarted).
@@ -573,13 +591,36 @@ impl State {
                 actor,
                 stream: s.id,
                 next: s.next,
-                seen: s.seen,
+                resend: s.resend(),
                 echo: self.links.echo(actor),
             }
             .encode(self.expect.run, &mut self.buf);
             if let Err(e) = acks.send(&self.buf) {
                 tracing::debug!(error = %e, "ack not sent");
             }
+        }
+    }
+
+    /// Tells the learner where the replay stands: when it starts, at most every
+    /// [`ReplayStatus::EVERY`] while transitions come, every second without.
+    fn publish_status(&mut self, status: &Sender) {
+        let inserted = self.replay.inserted();
+        let due = self.status_sent.is_none_or(|(at, sent)| {
+            let since = at.elapsed();
+            since >= STATUS_IDLE_EVERY || (sent != inserted && since >= ReplayStatus::EVERY)
+        });
+        if !due {
+            return;
+        }
+        self.status_sent = Some((Instant::now(), inserted));
+        ReplayStatus {
+            incarnation: self.incarnation,
+            inserted,
+            size: self.replay.len() as u64,
+        }
+        .encode(self.expect.run, &mut self.buf);
+        if let Err(e) = status.refresh().and_then(|_| status.send(&self.buf)) {
+            tracing::debug!(error = %e, "replay status not sent");
         }
     }
 
@@ -656,8 +697,8 @@ impl State {
                     value: self.pending.len() as u64,
                 },
             ),
-            // Asked again by a learner still waiting (it cannot tell a slow replay from one
-            // that restarted): held already.
+            // Asked again by a learner that saw this replay start while it held the request
+            // already (it re-asks what the replay before it took): held, not doubled.
             Ok(r) if self.pending.iter().any(|p| p.seq == r.seq) => {}
             Ok(r) => self.pending.push_back(r),
             Err(e) => self.reject(Service::SampleRequest, &e),
@@ -739,7 +780,6 @@ impl State {
         self.limiter.sampled(n as u64, draw);
         let reply = SampleReplyRef {
             seq,
-            inserted: self.replay.inserted(),
             sample: &self.sample,
         };
         let (d, a) = (self.expect.obs_dim, self.expect.act_dim);

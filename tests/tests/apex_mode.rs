@@ -268,6 +268,13 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     let persisted = &stats["persistence"];
     assert_eq!(persisted["not_persisted"], 0, "{stats}");
     assert_eq!(persisted["write_failures"], 0, "{stats}");
+    // The learner told the new replay by its status and asked it again for what the dead one
+    // held; the actors were asked to send again.
+    let learner_log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
+    assert!(
+        learner_log.contains("the replay restarted"),
+        "{learner_log}"
+    );
 }
 
 #[test]

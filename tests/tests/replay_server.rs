@@ -3,7 +3,8 @@
 //! holds only the good data.
 
 use apex_proto::wire::{
-    Ack, Expect, Header, Heartbeat, PriorityUpdate, SampleReply, SampleRequest, TransitionBatch,
+    Ack, Expect, Header, Heartbeat, PriorityUpdate, ReplayStatus, SampleReply, SampleRequest,
+    TransitionBatch,
 };
 use apex_proto::{RunId, Service, Transitions};
 use apex_telemetry::{fetch, scrape_value};
@@ -231,6 +232,7 @@ fn a_stream_is_taken_in_order_once_and_acknowledged() {
     let link = Link::new(&run, &TransportConfig::default(), "test-actor").unwrap();
     let tx = link.sender(Service::Transitions).unwrap();
     let acks = link.receiver(Service::Acks).unwrap();
+    let statuses = link.receiver(Service::ReplayStatus).unwrap();
     tx.wait_for_receivers(1, Duration::from_secs(10)).unwrap();
     let numbered = |seq: u64| {
         let mut b = encoded(5, 3, seq as f32 * 10.0, run.hash());
@@ -269,8 +271,18 @@ fn a_stream_is_taken_in_order_once_and_acknowledged() {
             .ok()?;
         last.filter(|a| a.next == 4)
     });
-    assert_eq!((newest.actor, newest.stream, newest.seen), (1, 1, 4));
+    assert_eq!((newest.actor, newest.stream, newest.resend), (1, 1, false));
     assert_eq!(newest.echo, 0, "no heartbeat yet");
+    // The replay's status counts what it took once, and keeps coming while nothing moves.
+    let status = wait_for("a status of 20 taken", Duration::from_secs(10), || {
+        let mut last = None;
+        statuses
+            .drain(|b| last = ReplayStatus::decode(b, run.hash()).ok())
+            .ok()?;
+        last.filter(|s| s.inserted == 20)
+    });
+    assert_eq!(status.size, 20);
+    assert_ne!(status.incarnation, 0);
 
     // A heartbeat is answered at once with its clock (the actor times its round trip), its
     // report shows per actor, and when heartbeats stop the link is taken to be down.

@@ -57,6 +57,8 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
         Service::Control => q(c.max_actors + 4, 2, 64, 0, true, Some(Role::Replay)),
         // Newest only, like weights: a watcher reads where the run stands, not its history.
         Service::Progress => q(2, 4, 1, 1, true, None),
+        // The same for the replay's status; its history tells a (re)started learner at once.
+        Service::ReplayStatus => q(2, 4, 1, 1, true, None),
         // Events for the output: a slow watcher loses the oldest, never slows the replay.
         Service::Actors => q(2, 4, 64, 0, true, None),
         // One message at the run's end; none kept for later (a resumed run reuses the names).

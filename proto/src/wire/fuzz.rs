@@ -31,6 +31,7 @@ fn decode_all(bytes: &[u8]) -> usize {
         RunInfo::decode(bytes, RUN).is_ok(),
         Stop::decode(bytes, RUN).is_ok(),
         Ack::decode(bytes, RUN).is_ok(),
+        ReplayStatus::decode(bytes, RUN).is_ok(),
     ];
     // The header alone is not a message.
     ok[1..].iter().filter(|&&x| x).count()
@@ -224,6 +225,27 @@ fn write_corpus() {
     let last = not_text.len() - 1;
     not_text[last] = 0xff;
     cases.push(("hello-host-not-utf8", not_text));
+    let mut ack = Vec::new();
+    Ack {
+        actor: 1,
+        stream: 2,
+        next: 3,
+        resend: true,
+        echo: 4,
+    }
+    .encode(RUN, &mut ack);
+    ack[HEADER_LEN + 4] = 2;
+    cases.push(("ack-flags-unknown", ack));
+    let mut status = Vec::new();
+    ReplayStatus {
+        incarnation: 1,
+        inserted: 10,
+        size: 10,
+    }
+    .encode(RUN, &mut status);
+    let size_at = status.len() - 8;
+    status[size_at..].copy_from_slice(&11u64.to_le_bytes());
+    cases.push(("replay-status-holds-more-than-it-took", status));
     for (name, bytes) in cases {
         std::fs::write(dir.join(format!("{name}.bin")), bytes).unwrap();
     }

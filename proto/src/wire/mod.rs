@@ -30,7 +30,7 @@ mod weights;
 pub use control::{ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, Role, hostname};
 pub use join::{RunInfo, Stop};
 pub use priorities::PriorityUpdate;
-pub use progress::Progress;
+pub use progress::{Progress, ReplayStatus};
 pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
 pub use transitions::{Ack, TransitionBatch, TransitionView};
 pub use weights::{WeightSnapshot, WeightView};
@@ -43,8 +43,10 @@ pub const MAGIC: [u8; 4] = *b"APXW";
 /// a [`TransitionBatch`] names its stream. 4: a [`Heartbeat`] reports its link (round trip,
 /// bytes, spool, reconnects), an [`Ack`] echoes the heartbeat's clock, a [`Hello`] names its
 /// host; [`ActorEvent`] is new. 5: a [`SampleRequest`] says what the batch is for (its
-/// [`crate::Draw`]).
-pub const VERSION: u16 = 5;
+/// [`crate::Draw`]). 6: [`ReplayStatus`] is new and carries the run's env steps, which a
+/// [`SampleReply`] no longer does; an [`Ack`] asks for a resend with a flag instead of a
+/// `seen` count.
+pub const VERSION: u16 = 6;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.
@@ -67,6 +69,7 @@ pub enum Kind {
     Stop = 10,
     Ack = 11,
     ActorEvent = 12,
+    ReplayStatus = 13,
 }
 
 impl Kind {
@@ -84,6 +87,7 @@ impl Kind {
             10 => Self::Stop,
             11 => Self::Ack,
             12 => Self::ActorEvent,
+            13 => Self::ReplayStatus,
             _ => return None,
         })
     }

@@ -42,3 +42,53 @@ impl Progress {
         })
     }
 }
+
+/// Replay → the learner (and whoever watches the run): where the replay stands. Sent when it
+/// starts and then at most every [`ReplayStatus::EVERY`] while it takes transitions, every
+/// second without. Body: incarnation u64 (a number drawn anew each time a replay process
+/// starts: a change says the replay restarted, and what it was asked before is lost), inserted
+/// u64 (transitions it has taken over the run, its restarts included: the run's env steps),
+/// size u64 (transitions it holds). Newest only.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReplayStatus {
+    pub incarnation: u64,
+    pub inserted: u64,
+    pub size: u64,
+}
+
+impl ReplayStatus {
+    /// Shortest interval between two statuses.
+    pub const EVERY: std::time::Duration = std::time::Duration::from_millis(20);
+
+    pub fn encode(&self, run: u64, buf: &mut Vec<u8>) {
+        let header = Header {
+            kind: Kind::ReplayStatus,
+            run,
+            sender: 0,
+            seq: self.inserted,
+        };
+        let mut w = start(buf, &header);
+        w.u64(self.incarnation);
+        w.u64(self.inserted);
+        w.u64(self.size);
+    }
+
+    pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
+        let (_, mut r) = open(bytes, Kind::ReplayStatus, run)?;
+        let incarnation = r.u64("incarnation")?;
+        let inserted = r.u64("inserted")?;
+        let size = r.u64("size")?;
+        r.finish()?;
+        if size > inserted {
+            return Err(WireError::Insane {
+                field: "size",
+                value: size,
+            });
+        }
+        Ok(Self {
+            incarnation,
+            inserted,
+            size,
+        })
+    }
+}

@@ -62,13 +62,11 @@ impl SampleRequest {
 }
 
 /// Replay → learner: one prioritized minibatch. Body: count u32, obs_dim u16, act_dim u16,
-/// beta f64, inserted u64 (transitions the replay has taken so far: the run's env steps),
-/// keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
+/// beta f64, keys u64 × n, weights f32 × n, obs f32 × n·d, action f32 × n·a, reward f32 × n,
 /// next_obs f32 × n·d, done u8 × n (0 or 1; 1.0/0.0 once decoded). `seq` is the request's.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SampleReply {
     pub seq: u64,
-    pub inserted: u64,
     pub sample: PrioritizedBatch,
 }
 
@@ -90,7 +88,6 @@ impl SampleReply {
     ) -> Result<(), WireError> {
         SampleReplyRef {
             seq: self.seq,
-            inserted: self.inserted,
             sample: &self.sample,
         }
         .encode(run, obs_dim, act_dim, buf)
@@ -102,8 +99,7 @@ impl SampleReply {
         let d = dim(r.u16("obs_dim")?, expect.obs_dim, "obs_dim")?;
         let a = dim(r.u16("act_dim")?, expect.act_dim, "act_dim")?;
         let beta = r.f64("beta")?;
-        let inserted = r.u64("inserted")?;
-        let need = super::HEADER_LEN + 24 + n * (8 + 4 * (2 * d + a + 2) + 1);
+        let need = super::HEADER_LEN + 16 + n * (8 + 4 * (2 * d + a + 2) + 1);
         if bytes.len() != need {
             return Err(WireError::TrailingBytes {
                 expected: need,
@@ -123,7 +119,6 @@ impl SampleReply {
         r.finish()?;
         Ok(Self {
             seq: h.seq,
-            inserted,
             sample: PrioritizedBatch {
                 batch,
                 keys,
@@ -139,7 +134,6 @@ impl SampleReply {
 #[derive(Clone, Copy, Debug)]
 pub struct SampleReplyRef<'a> {
     pub seq: u64,
-    pub inserted: u64,
     pub sample: &'a PrioritizedBatch,
 }
 
@@ -175,7 +169,6 @@ impl SampleReplyRef<'_> {
         w.u16(obs_dim as u16);
         w.u16(act_dim as u16);
         w.f64(s.beta);
-        w.u64(self.inserted);
         w.u64s(&s.keys);
         w.f32s(&s.weights);
         w.f32s(&b.obs);

@@ -114,7 +114,6 @@ fn every_message_round_trips() {
     assert_eq!(SampleRequest::decode(&buf, RUN).unwrap(), q);
     let s = SampleReply {
         seq: 4,
-        inserted: 1234,
         sample: crate::PrioritizedBatch {
             batch: crate::Batch {
                 n: 2,
@@ -216,11 +215,27 @@ fn every_message_round_trips() {
         actor: 3,
         stream: 9,
         next: 17,
-        seen: 19,
+        resend: true,
         echo: 1_500_000,
     };
     ack.encode(RUN, &mut buf);
     assert_eq!(Ack::decode(&buf, RUN).unwrap(), ack);
+    let flags = HEADER_LEN + 4;
+    buf[flags] = 2;
+    assert_eq!(
+        Ack::decode(&buf, RUN).unwrap_err(),
+        WireError::Insane {
+            field: "flags",
+            value: 2
+        }
+    );
+    let status = ReplayStatus {
+        incarnation: 0xdead_beef,
+        inserted: 1234,
+        size: 1000,
+    };
+    status.encode(RUN, &mut buf);
+    assert_eq!(ReplayStatus::decode(&buf, RUN).unwrap(), status);
 }
 
 #[test]
@@ -353,7 +368,7 @@ fn truncations_flips_and_noise_never_panic() {
                 // Past the magic and version, to reach the body checks.
                 m[..4].copy_from_slice(&MAGIC);
                 m[4..6].copy_from_slice(&VERSION.to_le_bytes());
-                m[6] = 1 + (rnd() % 11) as u8;
+                m[6] = 1 + (rnd() % 13) as u8;
             }
             let _ = TransitionBatch::view(&m, &EXPECT);
             let _ = SampleReply::decode(&m, &EXPECT);
@@ -365,6 +380,7 @@ fn truncations_flips_and_noise_never_panic() {
             let _ = RunInfo::decode(&m, RUN);
             let _ = Stop::decode(&m, RUN);
             let _ = Ack::decode(&m, RUN);
+            let _ = ReplayStatus::decode(&m, RUN);
         }
     }
 }

@@ -216,18 +216,19 @@ impl TransitionView<'_> {
 }
 
 /// Replay → one actor's stream: every batch before `next` is taken (inserted, or refused for
-/// good), so the sender may forget them; `seen` is one past the highest batch number that
-/// arrived, so `seen > next` says a batch was lost on the way (re-send from `next`). Sent when
-/// the stream moves, on each heartbeat, and about once a second without: silence means the
-/// link is down. `echo` is the `sent_us` of the actor's newest heartbeat (0: none yet), which
-/// times the round trip on the actor's own clock. Body: stream u32, reserved u32, next u64,
-/// seen u64, echo u64; the header's sender is the actor addressed.
+/// good), so the sender may forget them; `resend` asks it to send again from `next` what it
+/// still holds (a batch was lost on the way, or the replay restarted and lost what it took in
+/// its last flush interval). Sent when the stream moves, on each heartbeat, and about once a
+/// second without: silence means the link is down. `echo` is the `sent_us` of the actor's
+/// newest heartbeat (0: none yet), which times the round trip on the actor's own clock. Body:
+/// stream u32, flags u32 (bit 0: resend), next u64, echo u64; the header's sender is the actor
+/// addressed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Ack {
     pub actor: u32,
     pub stream: u32,
     pub next: u64,
-    pub seen: u64,
+    pub resend: bool,
     pub echo: u64,
 }
 
@@ -241,25 +242,29 @@ impl Ack {
         };
         let mut w = start(buf, &header);
         w.u32(self.stream);
-        w.u32(0);
+        w.u32(self.resend as u32);
         w.u64(self.next);
-        w.u64(self.seen);
         w.u64(self.echo);
     }
 
     pub fn decode(bytes: &[u8], run: u64) -> Result<Self, WireError> {
         let (h, mut r) = open(bytes, Kind::Ack, run)?;
         let stream = r.u32("stream")?;
-        r.u32("reserved")?;
+        let flags = r.u32("flags")?;
+        if flags > 1 {
+            return Err(WireError::Insane {
+                field: "flags",
+                value: flags as u64,
+            });
+        }
         let next = r.u64("next")?;
-        let seen = r.u64("seen")?;
         let echo = r.u64("echo")?;
         r.finish()?;
         Ok(Self {
             actor: h.sender,
             stream,
             next,
-            seen,
+            resend: flags == 1,
             echo,
         })
     }
