@@ -13,9 +13,10 @@
 //! acknowledges about once a second even when nothing moved. An ack that asks for a `resend`
 //! (a batch was lost, or the replay restarted and lost its last flush interval): everything
 //! from its `next` is sent again. No ack for
-//! [`SILENCE`] says the link is down: the window is sent again (and again, every
-//! [`SILENCE`], until acks return). A live replay that is only slow keeps acknowledging the
-//! same `next` and gets no repeats.
+//! [`SILENCE`] says the link is down: over zenoh the window is sent again (and again, every
+//! [`SILENCE`], until acks return); on this host, where iceoryx2 loses nothing, it is not
+//! (the copies would wait for room in a dead replay's queue). A live replay that is only slow
+//! keeps acknowledging the same `next` and gets no repeats.
 //!
 //! The outbox also keeps the actor's view of its link ([`LinkStatus`], sent in each
 //! heartbeat): the round trip (the replay echoes the heartbeat's clock in its next ack), the
@@ -281,7 +282,11 @@ impl Outbox {
                 SILENCE.as_secs()
             );
         }
-        if !self.inflight.is_empty()
+        // On this host a silent replay is stopped or dead, not behind a lossy link: a second
+        // copy of the window would only wait for room in the queue of a replay that may never
+        // read it again; a restarted one asks for what it lacks (`resend`).
+        if self.tx.may_lose()
+            && !self.inflight.is_empty()
             && self.last_ack.elapsed() >= SILENCE
             && self.last_resend.elapsed() >= SILENCE
         {

@@ -593,7 +593,9 @@ impl ActorProcess {
     }
 
     /// Says how this actor and its link are, once every [`HEARTBEAT_EVERY`]; and hello again
-    /// until the replay acknowledges this actor.
+    /// until the replay acknowledges this actor, and while it is silent: a restarted replay
+    /// knows an actor it has taken no batch from only by its hello, and acknowledges it from
+    /// then on (else the actor spools as if the link were down).
     fn heartbeat(&mut self) -> Result<(), ActorError> {
         if self.last_heartbeat.elapsed() < HEARTBEAT_EVERY {
             return Ok(());
@@ -613,7 +615,7 @@ impl ActorProcess {
         };
         hb.encode(self.run, &mut self.buf);
         self.control.send(&self.buf)?;
-        if !self.outbox.acknowledged() {
+        if !self.outbox.acknowledged() || self.outbox.silent() {
             self.control.send(&self.hello)?;
         }
         Ok(())

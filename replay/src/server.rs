@@ -211,6 +211,8 @@ struct State {
     /// Each actor's link as its heartbeats tell it, and the learner's step clock.
     links: Links,
     rejected: u64,
+    /// Started with `--resume`: actors may have streams older than this replay.
+    restarted: bool,
     /// Drawn at start: the learner tells a restarted replay by it.
     incarnation: u64,
     /// When the newest status was sent, and the count it carried.
@@ -328,7 +330,9 @@ impl Server {
             hellos: HashSet::new(),
             streams: streams
                 .into_iter()
-                .map(|(actor, stream, seq)| (actor, Stream::recovered(metrics, actor, stream, seq)))
+                .map(|(actor, stream, seq)| {
+                    (actor, Stream::recovered(metrics, actor, stream, seq + 1))
+                })
                 .collect(),
             overflowed: 0,
             denied: 0,
@@ -338,6 +342,7 @@ impl Server {
             buf: Vec::new(),
             links: Links::new(metrics),
             rejected: 0,
+            restarted: resume,
             incarnation: rand::random::<u64>().max(1),
             status_sent: None,
             persist,
@@ -489,8 +494,8 @@ struct Stream {
     next: u64,
     /// One past the highest batch number that arrived.
     seen: u64,
-    /// Rebuilt from the segments after a restart, no batch taken since: the actor's next batch
-    /// may be past `next` (what it sent in the last flush interval is gone, and acknowledged).
+    /// Met by a restarted replay, no batch taken since: the actor's next batch may be past
+    /// `next` (what it sent in the dead replay's last flush interval is gone, and acknowledged).
     recovered: bool,
     ack_due: bool,
     last_ack: Instant,
@@ -522,11 +527,12 @@ impl Stream {
         }
     }
 
-    /// The stream of `actor` whose newest batch in the segments is `seq`; until its next batch
-    /// comes, its acks ask the actor to send again all it has not had acknowledged.
-    fn recovered(m: &Metrics, actor: u32, id: u32, seq: u64) -> Self {
+    /// The stream of `actor` as a restarted replay finds it: taken up to `next` by the
+    /// segments (0 if they hold none of it). Until its next batch comes, its acks ask the
+    /// actor to send again all it has not had acknowledged.
+    fn recovered(m: &Metrics, actor: u32, id: u32, next: u64) -> Self {
         let mut s = Self::new(m, actor, id);
-        (s.next, s.seen, s.recovered) = (seq + 1, seq + 1, true);
+        (s.next, s.seen, s.recovered) = (next, next, true);
         s
     }
 
@@ -574,10 +580,16 @@ impl Stream {
 impl State {
     /// Actor `actor`'s stream, made (as stream `id`) on first sight.
     fn stream(&mut self, actor: u32, id: u32) -> &mut Stream {
-        let m = &self.m.metrics;
+        let (m, restarted) = (&self.m.metrics, self.restarted);
         self.streams
             .entry(actor)
-            .or_insert_with(|| Stream::new(m, actor, id))
+            .or_insert_with(|| match restarted {
+                // The dead replay may have acknowledged batches of this stream without
+                // writing any: the actor no longer holds them, so its next batch is taken
+                // wherever it is.
+                true => Stream::recovered(m, actor, id, 0),
+                false => Stream::new(m, actor, id),
+            })
     }
 
     /// Tells every actor whose stream moved how far it is taken, and every other one about
@@ -790,5 +802,38 @@ impl State {
         replies.send(&self.buf)?;
         self.m.sampled.inc(1);
         Ok(true)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Stream;
+    use apex_telemetry::Metrics;
+
+    #[test]
+    fn a_stream_takes_batches_in_order_and_only_after_a_restart_skips_ahead() {
+        let m = Metrics::new();
+        let mut live = Stream::new(&m, 1, 7);
+        assert_eq!(live.takes(7, 0), Some(0));
+        assert_eq!(live.takes(7, 2), None, "a gap waits for the batch it lacks");
+        assert!(live.resend());
+        assert_eq!(live.takes(7, 1), Some(0));
+        assert_eq!(live.takes(7, 1), None, "never twice");
+        // Rebuilt from the segments up to batch 4; the dead replay acknowledged up to 8.
+        let mut rebuilt = Stream::recovered(&m, 2, 7, 5);
+        assert!(rebuilt.resend());
+        assert_eq!(rebuilt.takes(7, 9), Some(4));
+        assert_eq!(
+            rebuilt.takes(7, 11),
+            None,
+            "skipping ahead is for the first batch only"
+        );
+        assert_eq!(rebuilt.takes(7, 10), Some(0));
+        // None of its batches reached the segments, all were acknowledged: the actor's oldest
+        // held batch starts it.
+        let mut unseen = Stream::recovered(&m, 3, 7, 0);
+        assert_eq!(unseen.takes(7, 6), Some(6));
+        // An actor that restarted sends a new stream from 0.
+        assert_eq!(unseen.takes(8, 0), Some(0));
     }
 }

@@ -204,6 +204,26 @@ pub fn pids_with_args(args: &[&str]) -> Vec<u32> {
         .collect()
 }
 
+/// The pid of the run's process whose binary is `bin` (`apex-replay`, …): the one whose
+/// command line holds `--run-dir run`.
+pub fn pid_of(run: &str, bin: &str) -> Option<u32> {
+    pids_with_args(&["--run-dir", run]).into_iter().find(|p| {
+        std::fs::read(format!("/proc/{p}/cmdline")).is_ok_and(|c| {
+            let exe = c.split(|&b| b == 0).next().unwrap_or_default();
+            String::from_utf8_lossy(exe).ends_with(bin)
+        })
+    })
+}
+
+/// Sends `sig` (`-9`, `-STOP`, …) to `pid`, which must exist.
+pub fn signal(pid: u32, sig: &str) {
+    let sent = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(sent.success(), "kill {sig} {pid}");
+}
+
 /// The JSON file `name` of a run directory.
 pub fn read_json(run: &std::path::Path, name: &str) -> serde_json::Value {
     let path = run.join(name);

@@ -3,7 +3,9 @@
 
 use apex_process::endpoint;
 use apex_telemetry::{fetch, scrape_value};
-use apex_tests::{Child, apex, apex_bin, pids_with_args, read_json, text, wait_for};
+use apex_tests::{
+    Child, apex, apex_bin, pid_of, pids_with_args, read_json, signal, text, wait_for,
+};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -165,16 +167,6 @@ fn resume(run: &str, steps: u64) {
     assert!(out.status.success(), "{}", text(&out.stderr));
 }
 
-/// The pid of the run's process whose binary is `bin` (`apex-replay`, …).
-fn pid_of(run: &str, bin: &str) -> Option<u32> {
-    pids_with_args(&["--run-dir", run]).into_iter().find(|p| {
-        std::fs::read(format!("/proc/{p}/cmdline")).is_ok_and(|c| {
-            let exe = c.split(|&b| b == 0).next().unwrap_or_default();
-            String::from_utf8_lossy(exe).ends_with(bin)
-        })
-    })
-}
-
 /// Transitions the run's replay has taken, from its `/metrics`.
 fn replay_received(run: &std::path::Path) -> Option<f64> {
     let page = fetch(endpoint(run, "replay")?, "/metrics").ok()?;
@@ -325,14 +317,6 @@ fn rss(pid: u32) -> Option<u64> {
         .parse()
         .ok()?;
     Some(kib * 1024)
-}
-
-fn signal(pid: u32, sig: &str) {
-    let sent = Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success(), "kill {sig} {pid}");
 }
 
 #[test]

@@ -6,8 +6,8 @@ use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
-    Child, actor_hello, apex, apex_bin, bin, free_port, read_json, start_replay, test_run_id, text,
-    wait_for,
+    Child, actor_hello, apex, apex_bin, bin, free_port, pid_of, read_json, signal, start_replay,
+    test_run_id, text, wait_for,
 };
 use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
@@ -109,6 +109,95 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
         "all-remote Pendulum run: best {best:.1} in {:.1} s",
         wall.as_secs_f64()
     );
+}
+
+/// Rows per batch, an actor's window and its spool while the link is silent, as the kill test
+/// sets them: an actor pauses its envs after 8 spooled batches instead of collecting ~65k
+/// transitions with the old policy while the replay restarts.
+const KILL_TEST_CONFIG: &str = "[actors]\nflush_rows = 64\nspool_batches = 8\n\
+                                [transport]\ntransition_queue = 64\n";
+
+/// Every row the actors collected (their `actor-N.json` files) is in the replay once, still
+/// held by its actor at the end (no more than its window and spool), or in a batch the dead
+/// replay acknowledged but had not written (counted as lost at the restart).
+fn check_accounts(stats: &serde_json::Value, files: &[std::path::PathBuf]) {
+    let (mut collected, mut unacknowledged) = (0, 0);
+    for f in files {
+        let text = std::fs::read_to_string(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let own: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let holds = own["unacknowledged"].as_u64().unwrap();
+        assert!(holds <= (64 + 8 + 1) * 64, "{}: {own}", f.display());
+        collected += own["transitions_collected"].as_u64().unwrap();
+        unacknowledged += holds;
+    }
+    let restored = stats["recovery"]["rows_restored"].as_u64().unwrap();
+    let received = stats["transitions_received"].as_u64().unwrap();
+    let lost = stats["lost_at_restart"].as_u64().unwrap() * 64;
+    let held = restored + received;
+    eprintln!(
+        "actors collected {collected}; the replay holds {held} ({restored} restored, \
+         {received} after the restart), lost at the restart {lost}, unacknowledged {unacknowledged}"
+    );
+    assert_eq!(stats["size"].as_u64().unwrap(), held, "{stats}");
+    assert!(held <= collected, "{held} rows from {collected}: {stats}");
+    assert!(held + unacknowledged + lost >= collected, "{stats}");
+}
+
+#[test]
+fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let id = test_run_id("remote-kill");
+    let cfg = dir.path().join("run.toml");
+    std::fs::write(
+        &cfg,
+        format!("checkpoint_every = 1000\n[persistence]\nflush_every_s = 0.5\n{KILL_TEST_CONFIG}"),
+    )
+    .unwrap();
+    let log = std::fs::File::create(dir.path().join("launcher.log")).unwrap();
+    let mut launcher = Child::spawn(
+        Command::new(apex_bin())
+            .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
+            .args(["--run-id", &id, "--run-dir", &run_s, "--config"])
+            .arg(&cfg)
+            .env("RUST_LOG", "warn,apex_run=info")
+            .stdout(Stdio::null())
+            .stderr(log),
+    );
+    let mut actors = [100, 101].map(|n| (n, remote_actor(dir.path(), &endpoint, &id, n)));
+    wait_for("a periodic checkpoint", Duration::from_secs(300), || {
+        run.join("checkpoint/state.json").exists().then_some(())
+    });
+    let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
+    signal(replay, "-9");
+    // The launcher starts the replay again on the same endpoint, from its segments; the remote
+    // actors' links come back to it on their own and the run reaches its end and its target.
+    let status = wait_exit(&mut launcher, Duration::from_secs(600));
+    let out = std::fs::read_to_string(dir.path().join("launcher.log")).unwrap();
+    assert!(status.success(), "apex train: {out}");
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["restarts"]["replay"], 1, "{summary}");
+    let best = summary["best_eval_return"].as_f64().unwrap();
+    assert!(best >= TARGET, "best eval return {best} < {TARGET}: {out}");
+    let stats = read_json(&run, "replay-stats.json");
+    // The new replay holds the old one's rows and went on taking the remote actors' batches.
+    assert!(
+        stats["recovery"]["rows_restored"].as_u64() > Some(0),
+        "{stats}"
+    );
+    assert_eq!(stats["rejected"], 0, "{stats}");
+    for (n, actor) in &mut actors {
+        let status = wait_exit(actor, Duration::from_secs(30));
+        let log = std::fs::read_to_string(dir.path().join(format!("actor-{n}.log"))).unwrap();
+        assert!(status.success(), "actor {n}: {log}");
+        assert!(log.contains("the run is over"), "actor {n}: {log}");
+    }
+    let own = |n: u32| dir.path().join(format!("actor-{n}/actor-{n}.json"));
+    check_accounts(&stats, &[own(100), own(101)]);
+    let learner = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
+    assert!(learner.contains("the replay restarted"), "{learner}");
 }
 
 /// A replay alone, listening on `endpoint`, with `extra` in its config.

@@ -6,6 +6,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -159,6 +160,16 @@ impl Link {
             .initial_max_slice_len(4096)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(strategy)
+            // A full queue is waited on for a moment only: the queue may be a dead receiver's
+            // that iceoryx2 has not cleaned up (a replay killed with -9 stays in the service
+            // for a while), which would hold the sender for good. What was not delivered to
+            // anyone is offered again by `send`.
+            .set_backpressure_handler(|info: &BackpressureInfo| {
+                match info.elapsed_time < FULL_QUEUE_WAIT {
+                    true => BackpressureAction::Retry,
+                    false => BackpressureAction::DiscardData,
+                }
+            })
             .create()
             .map_err(|e| ipc_err(format!("publisher on {}", service.name()))(&e))?;
         let notifier = match q.wakes {
@@ -291,6 +302,9 @@ impl Sender {
 
 /// How long a message that must not be lost is re-sent while no receiver takes it.
 const RESEND_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long one delivery waits for room in a receiver's full queue before that receiver is
+/// skipped (the message is then offered again while no receiver took it).
+const FULL_QUEUE_WAIT: Duration = Duration::from_millis(20);
 
 pub struct Receiver {
     service: Service,

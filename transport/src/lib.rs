@@ -336,6 +336,13 @@ impl Sender {
         Ok(())
     }
 
+    /// Whether a message sent can be lost while its receiver lives: over zenoh (a link that
+    /// goes down drops what is on it), not on this host (iceoryx2 queues it, or makes the
+    /// sender wait for room).
+    pub fn may_lose(&self) -> bool {
+        self.net.is_some()
+    }
+
     /// Connects receivers that appeared since the last send; a new receiver of a service
     /// with history (weights) gets the newest message now rather than at the next send.
     pub fn refresh(&self) -> Result<(), TransportError> {
