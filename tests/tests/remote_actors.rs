@@ -112,27 +112,35 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
 }
 
 /// Rows per batch, an actor's window and its spool while the link is silent, as the kill test
-/// sets them: an actor pauses its envs after 8 spooled batches instead of collecting ~65k
-/// transitions with the old policy while the replay restarts.
-const KILL_TEST_CONFIG: &str = "[actors]\nflush_rows = 64\nspool_batches = 8\n\
-                                [transport]\ntransition_queue = 64\n";
+/// sets them: an actor pauses its envs after `SPOOL` spooled batches instead of collecting
+/// ~65k transitions with the old policy while the replay restarts.
+const ROWS: u64 = 64;
+const WINDOW: u64 = 64;
+const SPOOL: u64 = 8;
+
+fn kill_test_config() -> String {
+    format!(
+        "checkpoint_every = 1000\n[persistence]\nflush_every_s = 0.5\n\
+         [actors]\nflush_rows = {ROWS}\nspool_batches = {SPOOL}\n\
+         [transport]\ntransition_queue = {WINDOW}\n"
+    )
+}
 
 /// Every row the actors collected (their `actor-N.json` files) is in the replay once, still
 /// held by its actor at the end (no more than its window and spool), or in a batch the dead
 /// replay acknowledged but had not written (counted as lost at the restart).
-fn check_accounts(stats: &serde_json::Value, files: &[std::path::PathBuf]) {
+fn check_accounts(stats: &serde_json::Value, dir: &Path, actors: &[u32]) {
     let (mut collected, mut unacknowledged) = (0, 0);
-    for f in files {
-        let text = std::fs::read_to_string(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        let own: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for n in actors {
+        let own = read_json(&dir.join(format!("actor-{n}")), &format!("actor-{n}.json"));
         let holds = own["unacknowledged"].as_u64().unwrap();
-        assert!(holds <= (64 + 8 + 1) * 64, "{}: {own}", f.display());
+        assert!(holds <= (WINDOW + SPOOL + 1) * ROWS, "actor {n}: {own}");
         collected += own["transitions_collected"].as_u64().unwrap();
         unacknowledged += holds;
     }
     let restored = stats["recovery"]["rows_restored"].as_u64().unwrap();
     let received = stats["transitions_received"].as_u64().unwrap();
-    let lost = stats["lost_at_restart"].as_u64().unwrap() * 64;
+    let lost = stats["lost_at_restart"].as_u64().unwrap() * ROWS;
     let held = restored + received;
     eprintln!(
         "actors collected {collected}; the replay holds {held} ({restored} restored, \
@@ -151,11 +159,7 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("remote-kill");
     let cfg = dir.path().join("run.toml");
-    std::fs::write(
-        &cfg,
-        format!("checkpoint_every = 1000\n[persistence]\nflush_every_s = 0.5\n{KILL_TEST_CONFIG}"),
-    )
-    .unwrap();
+    std::fs::write(&cfg, kill_test_config()).unwrap();
     let log = std::fs::File::create(dir.path().join("launcher.log")).unwrap();
     let mut launcher = Child::spawn(
         Command::new(apex_bin())
@@ -194,8 +198,7 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
         assert!(status.success(), "actor {n}: {log}");
         assert!(log.contains("the run is over"), "actor {n}: {log}");
     }
-    let own = |n: u32| dir.path().join(format!("actor-{n}/actor-{n}.json"));
-    check_accounts(&stats, &[own(100), own(101)]);
+    check_accounts(&stats, dir.path(), &[100, 101]);
     let learner = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
     assert!(learner.contains("the replay restarted"), "{learner}");
 }
