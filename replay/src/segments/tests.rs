@@ -185,10 +185,13 @@ fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() 
             r.rows_restored <= 42 && r.rows_restored.is_multiple_of(7),
             "{r:?}"
         );
-        // Past the file's magic and header, any cut is reported.
+        // Past the file's magic and header, a cut inside a record is reported; one between
+        // records is what a writer killed right after a flush leaves, and nothing is lost.
+        let inside_a_record = super::whole_records_end(&bytes[..cut]) != cut;
         if r.rows_restored < 42 && cut > 64 {
-            assert!(
-                !r.damaged.is_empty() && r.unreadable_bytes > 0,
+            assert_eq!(
+                (!r.damaged.is_empty(), r.unreadable_bytes > 0),
+                (inside_a_record, inside_a_record),
                 "cut at {cut}: {r:?}"
             );
         }
