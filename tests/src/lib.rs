@@ -440,3 +440,52 @@ pub fn train_on_tmpfs(
     });
     (child, run, filler)
 }
+
+/// Rows per batch, an actor's window and its spool while the link is silent, as the replay
+/// kill tests set them: an actor pauses its envs after `SPOOL` spooled batches instead of collecting
+/// ~65k transitions with the old policy while the replay restarts.
+pub const ROWS: u64 = 64;
+pub const WINDOW: u64 = 64;
+pub const SPOOL: u64 = 8;
+/// How often the kill tests' replays write their segments.
+pub const FLUSH_EVERY_S: f64 = 0.5;
+
+pub fn kill_test_config() -> String {
+    format!(
+        "[persistence]\nflush_every_s = {FLUSH_EVERY_S}\n\
+         [actors]\nflush_rows = {ROWS}\nspool_batches = {SPOOL}\n\
+         [transport]\ntransition_queue = {WINDOW}\n"
+    )
+}
+
+/// Every row the actors collected (their `actor-N.json` files, at `actors`) is in the replay
+/// once, still held by its actor at the end (no more than its window and spool), or in a batch
+/// the dead replay acknowledged but had not written (counted as lost at the restart).
+pub fn check_accounts(stats: &serde_json::Value, actors: &[PathBuf]) {
+    let (mut collected, mut unacknowledged) = (0, 0);
+    for file in actors {
+        let own = read_json(
+            file.parent().unwrap(),
+            &file.file_name().unwrap().to_string_lossy(),
+        );
+        let holds = own["unacknowledged"].as_u64().unwrap();
+        assert!(
+            holds <= (WINDOW + SPOOL + 1) * ROWS,
+            "{}: {own}",
+            file.display()
+        );
+        collected += own["transitions_collected"].as_u64().unwrap();
+        unacknowledged += holds;
+    }
+    let restored = stats["recovery"]["rows_restored"].as_u64().unwrap();
+    let received = stats["transitions_received"].as_u64().unwrap();
+    let lost = stats["lost_at_restart"].as_u64().unwrap() * ROWS;
+    let held = restored + received;
+    eprintln!(
+        "actors collected {collected}; the replay holds {held} ({restored} restored, \
+         {received} after the restart), lost at the restart {lost}, unacknowledged {unacknowledged}"
+    );
+    assert_eq!(stats["size"].as_u64().unwrap(), held, "{stats}");
+    assert!(held <= collected, "{held} rows from {collected}: {stats}");
+    assert!(held + unacknowledged + lost >= collected, "{stats}");
+}

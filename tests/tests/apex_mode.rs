@@ -4,7 +4,8 @@
 use apex_process::endpoint;
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
-    Child, apex, apex_bin, pid_of, pids_with_args, read_json, signal, text, wait_for,
+    Child, FLUSH_EVERY_S, apex, apex_bin, check_accounts, kill_test_config, pid_of, pids_with_args,
+    read_json, signal, text, wait_for,
 };
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -213,9 +214,7 @@ fn finishes(launcher: &mut Child) {
 #[test]
 fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reaches_its_target() {
     let dir = tempfile::tempdir().unwrap();
-    let flush_every_s = 0.5;
-    let extra = format!("[persistence]\nflush_every_s = {flush_every_s}\n");
-    let (mut launcher, run, run_s) = start_checkpointed_run(dir.path(), &extra);
+    let (mut launcher, run, run_s) = start_checkpointed_run(dir.path(), &kill_test_config());
     let at = read_json(&run, "checkpoint/state.json");
     let replay = pid_of(&run_s, "apex-replay").expect("the run's replay server");
     // The replay's intake over the last second before the kill: what one flush interval holds.
@@ -243,11 +242,11 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     let rate = taken - before;
     let lost = taken - restored;
     eprintln!(
-        "taken by the kill ≥ {taken}, restored {restored}, lost {lost} (intake {rate}/s, flush every {flush_every_s} s); {stats}"
+        "taken by the kill ≥ {taken}, restored {restored}, lost {lost} (intake {rate}/s, flush every {FLUSH_EVERY_S} s); {stats}"
     );
     // Rows taken after the last scrape may be restored too (lost < 0); never more than a
     // flush interval's intake and the scrape-to-kill moment are missing.
-    assert!(lost <= rate * (flush_every_s + 0.5) + 256.0, "{stats}");
+    assert!(lost <= rate * (FLUSH_EVERY_S + 0.5) + 256.0, "{stats}");
     // At most the chunk being written when the replay died, in its newest segment, is cut off.
     let damaged = recovery["damaged"].as_array().unwrap();
     assert!(restored > 0.0 && damaged.len() <= 1, "{stats}");
@@ -267,6 +266,10 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
         learner_log.contains("the replay restarted"),
         "{learner_log}"
     );
+    // Both actors went on into the new replay (none was starved of it and restarted), and
+    // every row they collected is accounted for.
+    assert_eq!(summary["restarts"]["actors"], 0, "{summary}");
+    check_accounts(&stats, &[0, 1].map(|n| run.join(format!("actor-{n}.json"))));
 }
 
 #[test]

@@ -6,8 +6,8 @@ use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
-    Child, actor_hello, apex, apex_bin, bin, free_port, pid_of, read_json, signal, start_replay,
-    test_run_id, text, wait_for,
+    Child, actor_hello, apex, apex_bin, bin, check_accounts, free_port, kill_test_config, pid_of,
+    read_json, signal, start_replay, test_run_id, text, wait_for,
 };
 use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
@@ -111,46 +111,6 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     );
 }
 
-/// Rows per batch, an actor's window and its spool while the link is silent, as the kill test
-/// sets them: an actor pauses its envs after `SPOOL` spooled batches instead of collecting
-/// ~65k transitions with the old policy while the replay restarts.
-const ROWS: u64 = 64;
-const WINDOW: u64 = 64;
-const SPOOL: u64 = 8;
-
-fn kill_test_config() -> String {
-    format!(
-        "checkpoint_every = 1000\n[persistence]\nflush_every_s = 0.5\n\
-         [actors]\nflush_rows = {ROWS}\nspool_batches = {SPOOL}\n\
-         [transport]\ntransition_queue = {WINDOW}\n"
-    )
-}
-
-/// Every row the actors collected (their `actor-N.json` files) is in the replay once, still
-/// held by its actor at the end (no more than its window and spool), or in a batch the dead
-/// replay acknowledged but had not written (counted as lost at the restart).
-fn check_accounts(stats: &serde_json::Value, dir: &Path, actors: &[u32]) {
-    let (mut collected, mut unacknowledged) = (0, 0);
-    for n in actors {
-        let own = read_json(&dir.join(format!("actor-{n}")), &format!("actor-{n}.json"));
-        let holds = own["unacknowledged"].as_u64().unwrap();
-        assert!(holds <= (WINDOW + SPOOL + 1) * ROWS, "actor {n}: {own}");
-        collected += own["transitions_collected"].as_u64().unwrap();
-        unacknowledged += holds;
-    }
-    let restored = stats["recovery"]["rows_restored"].as_u64().unwrap();
-    let received = stats["transitions_received"].as_u64().unwrap();
-    let lost = stats["lost_at_restart"].as_u64().unwrap() * ROWS;
-    let held = restored + received;
-    eprintln!(
-        "actors collected {collected}; the replay holds {held} ({restored} restored, \
-         {received} after the restart), lost at the restart {lost}, unacknowledged {unacknowledged}"
-    );
-    assert_eq!(stats["size"].as_u64().unwrap(), held, "{stats}");
-    assert!(held <= collected, "{held} rows from {collected}: {stats}");
-    assert!(held + unacknowledged + lost >= collected, "{stats}");
-}
-
 #[test]
 fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on() {
     let dir = tempfile::tempdir().unwrap();
@@ -159,7 +119,11 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("remote-kill");
     let cfg = dir.path().join("run.toml");
-    std::fs::write(&cfg, kill_test_config()).unwrap();
+    std::fs::write(
+        &cfg,
+        format!("checkpoint_every = 1000\n{}", kill_test_config()),
+    )
+    .unwrap();
     let log = std::fs::File::create(dir.path().join("launcher.log")).unwrap();
     let mut launcher = Child::spawn(
         Command::new(apex_bin())
@@ -198,7 +162,8 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
         assert!(status.success(), "actor {n}: {log}");
         assert!(log.contains("the run is over"), "actor {n}: {log}");
     }
-    check_accounts(&stats, dir.path(), &[100, 101]);
+    let files = [100, 101].map(|n| dir.path().join(format!("actor-{n}/actor-{n}.json")));
+    check_accounts(&stats, &files);
     let learner = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
     assert!(learner.contains("the replay restarted"), "{learner}");
 }

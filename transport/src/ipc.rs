@@ -6,10 +6,13 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo, ReceiveError};
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use std::cell::RefCell;
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 type Ipc = ipc::Service;
@@ -84,8 +87,10 @@ pub struct Link {
 }
 
 impl Link {
-    /// Joins the run as `name` (shown by iceoryx2's tools), first removing what processes of
-    /// this host that died without cleaning up left behind.
+    /// Joins the run as `name` (shown by iceoryx2's tools). Creating the node removes what
+    /// processes of this host that died without cleaning up left behind (iceoryx2's default
+    /// `cleanup_dead_nodes_on_creation`): a replay restarted after a kill -9 takes the dead
+    /// one's place in every service before it opens them.
     pub fn new(run: &RunId, cfg: &TransportConfig, name: &str) -> Result<Self, TransportError> {
         // iceoryx2 logs to the console on its own; only its errors, unless IOX2_LOG_LEVEL says
         // otherwise (its warning that no config file exists is expected here: we pass limits).
@@ -97,8 +102,6 @@ impl Link {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
             .map_err(|e| ipc_err("create node")(&e))?;
-        let cleaned = node.try_cleanup_dead_nodes();
-        tracing::debug!(?cleaned, "cleaned up dead iceoryx2 nodes");
         Ok(Self {
             node,
             run: run.clone(),
@@ -127,7 +130,7 @@ impl Link {
             .max_subscribers(q.subscribers)
             .max_nodes(self.cfg.max_actors + 8)
             .subscriber_max_buffer_size(q.buffer)
-            .subscriber_max_borrowed_samples(2)
+            .subscriber_max_borrowed_samples(BORROWED)
             .history_size(q.history)
             .enable_safe_overflow(q.overwrite)
             .open_or_create()
@@ -161,8 +164,8 @@ impl Link {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(strategy)
             // A full queue is waited on for a moment only: the queue may be a dead receiver's
-            // that iceoryx2 has not cleaned up (a replay killed with -9 stays in the service
-            // for a while), which would hold the sender for good. What was not delivered to
+            // (a replay killed with -9 stays in the service until the next process of this
+            // host starts), which would hold the sender for good. What was not delivered to
             // anyone is offered again by `send`.
             .set_backpressure_handler(|info: &BackpressureInfo| {
                 match info.elapsed_time < FULL_QUEUE_WAIT {
@@ -195,6 +198,7 @@ impl Link {
             .create()
             .map_err(|e| ipc_err(format!("subscriber on {}", service.name()))(&e))?;
         Ok(Receiver {
+            held: RefCell::new(VecDeque::with_capacity(2 * BORROWED)),
             service,
             subscriber,
         })
@@ -300,6 +304,9 @@ impl Sender {
     }
 }
 
+/// Messages a receiver holds of each sender: iceoryx2's limit of borrowed samples per
+/// connection, which each sender's shared memory has room for.
+const BORROWED: usize = 2;
 /// How long a message that must not be lost is re-sent while no receiver takes it.
 const RESEND_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long one delivery waits for room in a receiver's full queue before that receiver is
@@ -307,6 +314,9 @@ const RESEND_TIMEOUT: Duration = Duration::from_secs(10);
 const FULL_QUEUE_WAIT: Duration = Duration::from_millis(20);
 
 pub struct Receiver {
+    /// Messages received but not yet handed out, oldest first, at most `BORROWED` of each
+    /// sender (see [`Receiver::take_one`]). Declared first: dropped before the subscriber.
+    held: RefCell<VecDeque<Sample<Ipc, [u8], ()>>>,
     service: Service,
     subscriber: Subscriber<Ipc, [u8], ()>,
 }
@@ -315,29 +325,39 @@ impl Receiver {
     /// Hands every queued message to `f`, in place in shared memory; returns how many.
     pub fn drain(&self, mut f: impl FnMut(&[u8])) -> Result<usize, TransportError> {
         let mut n = 0;
-        while let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| ipc_err(format!("receive on {}", self.service.name()))(&e))?
-        {
-            f(sample.payload());
+        while self.take_one(&mut f)? {
             n += 1;
         }
         Ok(n)
     }
 
-    /// Hands at most one queued message to `f`; returns whether there was one.
+    /// Hands at most one queued message to `f`, each sender's in turn; returns whether there
+    /// was one. iceoryx2 serves the first of its connections that has data, so a receiver that
+    /// takes fewer messages than arrive (a replay its rate limiter throttles) would only ever
+    /// read its first sender and leave the others blocked on full queues. Instead every
+    /// sender's next messages are received and held (iceoryx2 skips a connection with
+    /// `BORROWED` held) and handed out oldest first: one sender's order is kept, and no sender
+    /// waits behind more than `BORROWED` messages of each other one.
     pub fn take_one(&self, f: impl FnOnce(&[u8])) -> Result<bool, TransportError> {
-        match self
-            .subscriber
-            .receive()
-            .map_err(|e| ipc_err(format!("receive on {}", self.service.name()))(&e))?
-        {
+        let mut held = self.held.borrow_mut();
+        while let Some(sample) = self.receive()? {
+            held.push_back(sample);
+        }
+        match held.pop_front() {
             Some(sample) => {
                 f(sample.payload());
                 Ok(true)
             }
             None => Ok(false),
+        }
+    }
+
+    fn receive(&self) -> Result<Option<Sample<Ipc, [u8], ()>>, TransportError> {
+        match self.subscriber.receive() {
+            Ok(sample) => Ok(sample),
+            // Every sender that has data has `BORROWED` messages held already.
+            Err(ReceiveError::ExceedsMaxBorrows) => Ok(None),
+            Err(e) => Err(ipc_err(format!("receive on {}", self.service.name()))(&e)),
         }
     }
 }
@@ -397,6 +417,59 @@ mod tests {
         }
         sender.join().unwrap();
         assert_eq!(got, (0..200).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn a_receiver_that_takes_less_than_arrives_takes_from_every_sender_in_turn() {
+        let run = run("fair");
+        let cfg = TransportConfig {
+            transition_queue: 4,
+            ..Default::default()
+        };
+        let replay = Link::new(&run, &cfg, "replay").unwrap();
+        let rx = replay.receiver(Service::Transitions).unwrap();
+        const EACH: u32 = 60;
+        let senders: Vec<_> = (0u32..2)
+            .map(|id| {
+                let (run, cfg) = (run.clone(), cfg.clone());
+                std::thread::spawn(move || {
+                    let actor = Link::new(&run, &cfg, &format!("actor-{id}")).unwrap();
+                    let tx = actor.sender(Service::Transitions).unwrap();
+                    tx.wait_for_receivers(1, Duration::from_secs(5)).unwrap();
+                    for i in 0..EACH {
+                        tx.send(&[id, i].map(u32::to_le_bytes).concat()).unwrap();
+                    }
+                })
+            })
+            .collect();
+        // Both senders block on full queues; then one message every 2 ms, far fewer than they
+        // could send (a throttled replay).
+        std::thread::sleep(Duration::from_millis(300));
+        let mut got: Vec<(u32, u32)> = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while got.len() < 2 * EACH as usize && Instant::now() < deadline {
+            rx.take_one(|b| {
+                let word = |k: usize| u32::from_le_bytes(b[4 * k..4 * k + 4].try_into().unwrap());
+                got.push((word(0), word(1)));
+            })
+            .unwrap();
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        for s in senders {
+            s.join().unwrap();
+        }
+        let of = |id| {
+            got.iter()
+                .filter(|m| m.0 == id)
+                .map(|m| m.1)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!((of(0), of(1)), ((0..EACH).collect(), (0..EACH).collect()));
+        let first_half = &got[..EACH as usize];
+        for id in 0..2 {
+            let n = first_half.iter().filter(|m| m.0 == id).count();
+            assert!(n >= EACH as usize / 3, "sender {id}: {n} of {first_half:?}");
+        }
     }
 
     #[test]
