@@ -132,6 +132,8 @@ fn join(
                     link = Some(l);
                     continue;
                 }
+                // A certificate the run refuses stays refused: waiting would not help.
+                Err(e @ TransportError::Tls { .. }) => return Err(e.into()),
                 Err(e) => e.to_string(),
             },
             Some(l) => match l.ask(Service::Join, &buf, JOIN_TIMEOUT) {

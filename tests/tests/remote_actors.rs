@@ -329,28 +329,40 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         !matches!(refused, Ok(Ok(Some(_)))),
         "a plaintext actor got an answer"
     );
-    // A certificate of another CA: the handshake fails, the actor keeps trying, and its log
-    // says why (zenoh's warning names the certificate).
+    // Another run's CA (the actor cannot trust the router), or a certificate of another CA
+    // (the router cannot trust the actor): the actor ends with an error that names the
+    // refusal and its files, instead of retrying for ever.
     let other = tls(&theirs, "robot-2");
-    let log = dir.path().join("robot-2.log");
-    let mut intruder = Child::spawn(
-        Command::new(bin("apex-actor"))
-            .args(["--connect", &endpoint, "--run-id", &id, "--run-dir"])
-            .arg(dir.path().join("a2"))
-            .arg("--ca")
-            .arg(&other.ca)
-            .arg("--cert")
-            .arg(&other.cert)
-            .arg("--key")
-            .arg(&other.key)
-            .env("RUST_LOG", "info")
-            .stderr(std::fs::File::create(&log).unwrap()),
-    );
-    wait_for("the handshake to fail", Duration::from_secs(30), || {
-        let l = std::fs::read_to_string(&log).ok()?;
-        (l.contains("invalid peer certificate") && l.contains("waiting for")).then_some(())
-    });
-    assert!(intruder.terminate(Duration::from_secs(10)).is_some());
+    let ca = tls(&ours, "robot-1").ca;
+    for (ca, refusal) in [(&other.ca, "invalid peer certificate"), (&ca, "alert")] {
+        let started = Instant::now();
+        let out = apex_tests::run_bin(
+            "apex-actor",
+            &[
+                "--connect",
+                &endpoint,
+                "--run-id",
+                &id,
+                "--run-dir",
+                dir.path().join("a2").to_str().unwrap(),
+                "--ca",
+                ca.to_str().unwrap(),
+                "--cert",
+                other.cert.to_str().unwrap(),
+                "--key",
+                other.key.to_str().unwrap(),
+            ],
+            Duration::from_secs(30),
+        );
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "{err}");
+        assert!(
+            err.contains("TLS handshake") && err.contains(refusal),
+            "{err}"
+        );
+        assert!(err.contains(ca.to_str().unwrap()), "{err}");
+        assert!(started.elapsed() < Duration::from_secs(20), "{err}");
+    }
     // No certificate at all for a tls/ endpoint: refused before connecting.
     let out = apex_tests::run_bin(
         "apex-actor",

@@ -29,6 +29,7 @@
 pub mod acl;
 pub mod certs;
 mod config;
+mod handshake;
 mod ipc;
 pub mod net;
 
@@ -58,6 +59,17 @@ pub enum TransportError {
     },
     #[error("refused by the run: {0}")]
     Refused(String),
+    #[error(
+        "TLS handshake with {endpoint} refused: {why} (CA {}, certificate {}: are they the run's CA and a certificate it issued, from `apex certs`?)",
+        ca.display(),
+        cert.display()
+    )]
+    Tls {
+        endpoint: String,
+        why: String,
+        ca: std::path::PathBuf,
+        cert: std::path::PathBuf,
+    },
 }
 
 pub(crate) fn ipc_err(

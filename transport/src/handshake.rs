@@ -1,0 +1,104 @@
+//! One TLS handshake tried before zenoh opens a client session to a `tls/` endpoint. zenoh
+//! retries a failed handshake for as long as the session lives and says why only in its log,
+//! so an actor given another run's CA, or a certificate the run's CA did not issue, would wait
+//! for ever for a run that will never let it in. The handshake here is the one zenoh makes
+//! (TLS 1.3, ring, the run's CA as the only root, the actor's certificate for mutual TLS, the
+//! router's certificate checked against the endpoint's host): a refusal is an error that names
+//! the files, while an endpoint that does not answer yet is left to zenoh's retries. `quic/`
+//! endpoints are not checked here (their refusals are in zenoh's log only).
+
+use crate::{TlsFiles, TransportError};
+use rustls::pki_types::pem::PemObject;
+use rustls::pki_types::{CertificateDer, PrivateKeyDer, ServerName};
+use rustls::{ClientConfig, ClientConnection, RootCertStore, StreamOwned};
+use std::io::{ErrorKind, Read};
+use std::net::{TcpStream, ToSocketAddrs};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// How long the TCP connect and each step of the handshake may take.
+const STEP: Duration = Duration::from_secs(3);
+/// How long to listen after the handshake for the router refusing this side's certificate:
+/// in TLS 1.3 the client is done before the server has checked it, and a refusal is an alert.
+const VERDICT: Duration = Duration::from_millis(500);
+
+/// What the handshake with the router at `endpoint` (`tls/host:port`) found: `Ok(true)` if it
+/// let this side in, `Ok(false)` if nothing answered (not up yet, unreachable), and
+/// [`TransportError::Tls`] if either side refused the other's certificate.
+pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<bool, TransportError> {
+    let refused = |why: String| TransportError::Tls {
+        endpoint: endpoint.to_string(),
+        why,
+        ca: tls.ca.clone(),
+        cert: tls.cert.clone(),
+    };
+    let address = endpoint
+        .strip_prefix("tls/")
+        .and_then(|a| a.split(['?', '#']).next())
+        .ok_or_else(|| refused("not a tls/host:port endpoint".into()))?;
+    let (host, _) = address
+        .rsplit_once(':')
+        .ok_or_else(|| refused("the endpoint has no port".into()))?;
+    let name = ServerName::try_from(host.trim_matches(['[', ']']).to_string())
+        .map_err(|e| refused(format!("{host} is not a host name: {e}")))?;
+    let config = client_config(tls).map_err(refused)?;
+    let Some(socket) = address
+        .to_socket_addrs()
+        .ok()
+        .and_then(|mut a| a.find_map(|a| TcpStream::connect_timeout(&a, STEP).ok()))
+    else {
+        return Ok(false);
+    };
+    socket.set_read_timeout(Some(STEP)).ok();
+    socket.set_write_timeout(Some(STEP)).ok();
+    let conn = ClientConnection::new(Arc::new(config), name).map_err(|e| refused(e.to_string()))?;
+    let mut stream = StreamOwned::new(conn, socket);
+    while stream.conn.is_handshaking() {
+        if let Err(e) = stream.conn.complete_io(&mut stream.sock) {
+            return verdict(e).map_err(refused);
+        }
+    }
+    stream.sock.set_read_timeout(Some(VERDICT)).ok();
+    match stream.read(&mut [0u8; 64]) {
+        Ok(_) => Ok(true),
+        Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(true),
+        Err(e) => verdict(e).map_err(refused),
+    }
+}
+
+/// A failed step: a TLS error (a certificate refused, by either side) is the answer; anything
+/// else (a reset, a timeout) says only that the router did not finish, so `Ok(false)`.
+fn verdict(e: std::io::Error) -> Result<bool, String> {
+    match e
+        .get_ref()
+        .and_then(|inner| inner.downcast_ref::<rustls::Error>())
+    {
+        Some(tls) => Err(tls.to_string()),
+        None => Ok(false),
+    }
+}
+
+fn client_config(tls: &TlsFiles) -> Result<ClientConfig, String> {
+    let pem = |what: &str, path: &std::path::Path, e: &dyn std::fmt::Display| {
+        format!("{what} {}: {e}", path.display())
+    };
+    let mut roots = RootCertStore::empty();
+    for cert in CertificateDer::pem_file_iter(&tls.ca).map_err(|e| pem("CA", &tls.ca, &e))? {
+        let cert = cert.map_err(|e| pem("CA", &tls.ca, &e))?;
+        roots.add(cert).map_err(|e| pem("CA", &tls.ca, &e))?;
+    }
+    let chain = CertificateDer::pem_file_iter(&tls.cert)
+        .and_then(|certs| certs.collect::<Result<Vec<_>, _>>())
+        .map_err(|e| pem("certificate", &tls.cert, &e))?;
+    let key = PrivateKeyDer::from_pem_file(&tls.key).map_err(|e| pem("key", &tls.key, &e))?;
+    // ring's provider, as zenoh's TLS link uses (rustls 0.23.48 deprecates it for lacking
+    // post-quantum key exchange): the handshake must be the one zenoh will make.
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    ClientConfig::builder_with_provider(Arc::new(provider))
+        .with_protocol_versions(&[&rustls::version::TLS13])
+        .map_err(|e| e.to_string())?
+        .with_root_certificates(roots)
+        .with_client_auth_cert(chain, key)
+        .map_err(|e| pem("certificate and key", &tls.cert, &e))
+}
