@@ -387,15 +387,22 @@ mod tests {
         RunId::new(&format!("t{}-{tag}", std::process::id())).unwrap()
     }
 
-    #[test]
-    fn batches_arrive_in_order_and_none_is_lost() {
-        let run = run("order");
+    /// A run whose transition queues hold 4 batches, and its replay's side: the link and its
+    /// receiver of transitions.
+    fn short_queues(tag: &str) -> (RunId, TransportConfig, Link, Receiver) {
+        let run = run(tag);
         let cfg = TransportConfig {
             transition_queue: 4,
             ..Default::default()
         };
         let replay = Link::new(&run, &cfg, "replay").unwrap();
         let rx = replay.receiver(Service::Transitions).unwrap();
+        (run, cfg, replay, rx)
+    }
+
+    #[test]
+    fn batches_arrive_in_order_and_none_is_lost() {
+        let (run, cfg, replay, rx) = short_queues("order");
         let wake = replay.wake(Role::Replay).unwrap();
         let sender = std::thread::spawn(move || {
             // Ports are not Send: the actor's side lives on its thread, as in its own process.
@@ -421,13 +428,7 @@ mod tests {
 
     #[test]
     fn a_receiver_that_takes_less_than_arrives_takes_from_every_sender_in_turn() {
-        let run = run("fair");
-        let cfg = TransportConfig {
-            transition_queue: 4,
-            ..Default::default()
-        };
-        let replay = Link::new(&run, &cfg, "replay").unwrap();
-        let rx = replay.receiver(Service::Transitions).unwrap();
+        let (run, cfg, _replay, rx) = short_queues("fair");
         const EACH: u32 = 60;
         let senders: Vec<_> = (0u32..2)
             .map(|id| {
