@@ -22,10 +22,10 @@ const STEP: Duration = Duration::from_secs(3);
 /// in TLS 1.3 the client is done before the server has checked it, and a refusal is an alert.
 const VERDICT: Duration = Duration::from_millis(500);
 
-/// What the handshake with the router at `endpoint` (`tls/host:port`) found: `Ok(true)` if it
-/// let this side in, `Ok(false)` if nothing answered (not up yet, unreachable), and
-/// [`TransportError::Tls`] if either side refused the other's certificate.
-pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<bool, TransportError> {
+/// Makes the handshake with the router at `endpoint` (`tls/host:port`): [`TransportError::Tls`]
+/// if either side refused the other's certificate, `Ok` if it let this side in or nothing
+/// answered (not up yet, unreachable: zenoh's retries wait for it).
+pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<(), TransportError> {
     let refused = |why: String| TransportError::Tls {
         endpoint: endpoint.to_string(),
         why,
@@ -47,7 +47,7 @@ pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<bool, TransportErr
         .ok()
         .and_then(|mut a| a.find_map(|a| TcpStream::connect_timeout(&a, STEP).ok()))
     else {
-        return Ok(false);
+        return Ok(());
     };
     socket.set_read_timeout(Some(STEP)).ok();
     socket.set_write_timeout(Some(STEP)).ok();
@@ -60,21 +60,21 @@ pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<bool, TransportErr
     }
     stream.sock.set_read_timeout(Some(VERDICT)).ok();
     match stream.read(&mut [0u8; 64]) {
-        Ok(_) => Ok(true),
-        Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(true),
+        Ok(_) => Ok(()),
+        Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(()),
         Err(e) => verdict(e).map_err(refused),
     }
 }
 
 /// A failed step: a TLS error (a certificate refused, by either side) is the answer; anything
-/// else (a reset, a timeout) says only that the router did not finish, so `Ok(false)`.
-fn verdict(e: std::io::Error) -> Result<bool, String> {
+/// else (a reset, a timeout) says only that the router did not finish, so `Ok`.
+fn verdict(e: std::io::Error) -> Result<(), String> {
     match e
         .get_ref()
         .and_then(|inner| inner.downcast_ref::<rustls::Error>())
     {
         Some(tls) => Err(tls.to_string()),
-        None => Ok(false),
+        None => Ok(()),
     }
 }
 

@@ -139,9 +139,9 @@ impl Net {
         let c = config(run, side, cfg.zenoh_config.as_deref(), cfg.tls.as_ref())?;
         // A certificate the router will never take is an error now, not retries for ever (the
         // handshake checks the router's name as zenoh does, unless the user's file said not to).
-        let names = c.get_json("transport/link/tls/verify_name_on_connect");
         if let (Side::Connect(endpoints), Some(tls)) = (side, &cfg.tls)
-            && names.map_or(true, |v| v.trim() != "false")
+            && c.get_json("transport/link/tls/verify_name_on_connect")
+                .map_or(true, |v| v.trim() != "false")
         {
             for e in endpoints.iter().filter(|e| e.starts_with("tls/")) {
                 crate::handshake::check(e, tls)?;
