@@ -280,9 +280,15 @@ fn a_run_killed_whole_before_its_first_checkpoint_resumes_from_its_segments() {
         let page = fetch(endpoint(&run, "replay")?, "/metrics").ok()?;
         (scrape_value(&page, "apex_replay_persisted_total")? >= 1000.0).then_some(())
     });
-    // A power cut: every process at once, long before the first periodic checkpoint.
-    for pid in pids_with_args(&["--run-dir", run_s.as_str()]) {
-        let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+    // A power cut: every process at once, long before the first periodic checkpoint. All are
+    // stopped first: killed one by one, the launcher's death would SIGTERM (PDEATHSIG) a
+    // learner not yet killed, which then writes its final checkpoint.
+    let pids: Vec<String> = pids_with_args(&["--run-dir", run_s.as_str()])
+        .iter()
+        .map(u32::to_string)
+        .collect();
+    for sig in ["-STOP", "-9"] {
+        let _ = Command::new("kill").arg(sig).args(&pids).status();
     }
     wait_for(
         "the run's processes to die",
