@@ -667,7 +667,8 @@ pub struct Persist {
     limit: u64,
     every: Duration,
     last_priorities: Instant,
-    full_logged: bool,
+    /// Rows kept in memory only since the queue last filled; `None` while it has room.
+    behind: Option<u64>,
     buf: Vec<u8>,
     m: Arc<PersistMetrics>,
     disk: Arc<AtomicU64>,
@@ -731,7 +732,7 @@ impl Persist {
             limit: cfg.queue_bytes,
             every: Duration::from_secs_f64(cfg.priorities_every_s),
             last_priorities: Instant::now(),
-            full_logged: false,
+            behind: None,
             buf: Vec::new(),
             m,
             disk,
@@ -749,19 +750,28 @@ impl Persist {
         }
         let batch = *b;
         Record { first_key, batch }.encode(&mut self.buf);
-        let len = self.buf.len() as u64;
-        if self.queued.load(Ordering::Relaxed) + len > self.limit {
+        let (len, queued) = (self.buf.len() as u64, self.queued.load(Ordering::Relaxed));
+        if queued + len > self.limit {
             self.m.not_persisted.inc(rows);
-            if !self.full_logged {
-                self.full_logged = true;
+            if self.behind.is_none() {
                 tracing::warn!(
                     queue_bytes = self.limit,
                     "the disk is behind: batches are kept in memory only until it catches up (counted in apex_replay_not_persisted_total)"
                 );
             }
+            *self.behind.get_or_insert(0) += rows;
             return;
         }
-        self.full_logged = false;
+        // Caught up only once the queue is half empty: a queue that hovers at its limit would
+        // log at every batch.
+        if queued <= self.limit / 2
+            && let Some(n) = self.behind.take()
+        {
+            tracing::info!(
+                not_persisted = n,
+                "the disk caught up: batches are persisted again"
+            );
+        }
         self.queued.fetch_add(len, Ordering::Relaxed);
         let data = std::mem::take(&mut self.buf);
         self.send(Job::Batch {

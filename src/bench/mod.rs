@@ -82,13 +82,18 @@ pub struct BenchArgs {
     /// Ingest: the replay keeps no segments on disk (`[persistence] enabled = false`).
     #[arg(long)]
     no_persist: bool,
+    /// Ingest: the producers send transitions of `--env` under uniform random actions (64
+    /// batches collected before the clock starts, then sent in turn) instead of the peers'
+    /// synthetic rows, so that the segments compress what a run writes.
+    #[arg(long)]
+    rollouts: bool,
     /// Ingest, recover: how the segments' chunks are compressed (`[persistence] compression`).
     #[arg(long, value_parser = ["zstd", "lz4", "none"], default_value = "zstd")]
     compression: String,
     /// Snapshot size (broadcast).
     #[arg(long, default_value_t = 20_000_000)]
     bytes: usize,
-    /// The env to step (envs).
+    /// The env to step (envs; ingest with --rollouts).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
     /// Ingest, broadcast: the actors are remote, over zenoh (plain TCP unless named), not

@@ -6,6 +6,10 @@
 //!   first transition in to the last (its metrics are read at those two ends only). Each
 //!   producer sends as an actor does, through an [`Outbox`] (its window of unacknowledged
 //!   batches). Peers: `manager 1024 390` (tf2rl's Ape-X path), `queue 1024 781 copy`.
+//!   The peers' rows (row i holds i) compress some 300× in the segments; `--rollouts` sends
+//!   `--env`'s own transitions instead, for what persistence costs a run. Beside the rate, a
+//!   line gives the segments' bytes per row they hold, the rows kept in memory only because the
+//!   writer fell behind, and the writer thread's CPU time per row it wrote.
 //! - `broadcast`: a policy's weights of about `--bytes` to K subscriber processes; the time from
 //!   send until the last of them holds a decoded policy it can act with (each looks for new
 //!   weights every 100 µs, as an actor does between steps). Peer: `qblob 20000000 20` (one
@@ -21,15 +25,19 @@
 use super::{BenchArgs, NetLink};
 use anyhow::{Context, Result, bail};
 use apex_actor::outbox::Outbox;
+use apex_envs::VecEnv;
 use apex_nets::burn::tensor::Device;
 use apex_nets::{Activation, Actor, ActorKind, Arch, Policy, PolicySpec, TorsoConfig};
 use apex_process::endpoint;
-use apex_proto::Transitions;
 use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
+use apex_proto::{TransitionBuf, Transitions};
+use apex_replay::segments::{self, SegmentMeta};
 use apex_run::launch::{sibling, signal};
 use apex_telemetry::{Metrics, fetch, scrape_value};
 use apex_transport::{Link, TlsFiles, TransportConfig};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -61,7 +69,7 @@ impl Drop for Kids {
     }
 }
 
-/// A bench's run directory (the peers' obs/act sizes, `config` plus a rate limiter that
+/// A bench's run directory ([`ingest_spec`], `config` plus a rate limiter that
 /// never lets anything be sampled) and, with `--remote`, the zenoh endpoint and certificates
 /// the other side uses: the replay listens on `--host` (loopback unless given) for it.
 struct Setup {
@@ -74,12 +82,7 @@ struct Setup {
 impl Setup {
     fn new(args: &BenchArgs, config: &str) -> Result<Self> {
         let dir = tempfile::tempdir()?;
-        let spec = RunSpec {
-            env_id: "bench".into(),
-            observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
-            action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
-            max_episode_steps: 1000,
-        };
+        let spec = ingest_spec(args)?;
         std::fs::write(dir.path().join("spec.json"), serde_json::to_string(&spec)?)?;
         let mut config = format!("{config}[rate_limiter]\nmin_size = 1000000000000\n");
         let (mut connect, mut certs) = (None, None);
@@ -207,9 +210,31 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
                         "--batches",
                         &args.batches.to_string(),
                     ])
+                    .args(match args.rollouts {
+                        true => vec!["--rollouts", "--env", &args.env],
+                        false => vec![],
+                    })
                     .args(setup.remote_args())
+                    .stdin(Stdio::piped())
+                    .stdout(Stdio::piped())
                     .spawn()?,
             );
+        }
+        // All at once, when every producer holds its batches and its link: one still stepping
+        // its envs would take a core from the others' timed sends.
+        for producer in kids.0.iter_mut().skip(1) {
+            let out = producer.stdout.take().context("producer stdout")?;
+            let ready = BufReader::new(out)
+                .lines()
+                .map_while(Result::ok)
+                .any(|l| l == "READY");
+            if !ready {
+                bail!("a producer ended before it was ready");
+            }
+        }
+        for producer in kids.0.iter_mut().skip(1) {
+            let mut go = producer.stdin.take().context("producer stdin")?;
+            writeln!(go, "GO")?;
         }
         let total = (args.actors * args.rows * args.batches) as f64;
         // Timed from the first transition in to the last, so start-up does not count. The
@@ -237,22 +262,32 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         until(&|n| n >= total)?;
         let secs = t0.elapsed().as_secs_f64();
         let rate = (total - first) / secs;
-        let segments = setup.dir.path().join(apex_replay::segments::DIR);
+        let segments = setup.dir.path().join(segments::DIR);
         // After the writer's last flush (a second at most).
         std::thread::sleep(Duration::from_millis(1500));
-        let disk: u64 = std::fs::read_dir(&segments)
-            .map(|d| {
-                d.flatten()
-                    .filter_map(|e| e.metadata().ok())
-                    .map(|m| m.len())
-                    .sum()
-            })
-            .unwrap_or(0);
+        let writer_s = thread_cpu_s(kids.0[0].id(), "segments");
+        // Per row the segments still hold: those FIFO eviction passed are gone.
+        let spec = ingest_spec(args)?;
+        let meta = SegmentMeta {
+            obs_dim: spec.obs_dim(),
+            act_dim: spec.act_dim(),
+            env: spec.env_id.clone(),
+            spec_hash: spec.hash(),
+        };
+        let (mut disk, mut held) = (0u64, 0u64);
+        for (_, path) in segments::list(&segments)? {
+            disk += std::fs::metadata(&path)?.len();
+            held += segments::read(&path, &meta)?
+                .0
+                .iter()
+                .map(|r| r.record().len() as u64)
+                .sum::<u64>();
+        }
         // Taken while the writer's queue was full: in memory only, so not part of the figure's
         // promise (0 unless the disk fell behind).
         let not_persisted = metric("apex_replay_not_persisted_total");
         println!(
-            "RESULT apex ingest{}{} {} {:.3} actors={} Mtransitions/s disk={:.1} B/transition not_persisted={not_persisted}",
+            "RESULT apex ingest{}{} {} {:.3} actors={} Mtransitions/s disk={:.1} B/transition not_persisted={not_persisted} ({:.0} %) writer={:.3} core-µs/transition data={}",
             args.remote
                 .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
             match (args.no_persist, args.compression.as_str()) {
@@ -263,13 +298,45 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
             args.rows,
             rate / 1e6,
             args.actors,
-            disk as f64 / total
+            disk as f64 / held.max(1) as f64,
+            100.0 * not_persisted / total,
+            // The writer thread's CPU time per transition it wrote.
+            1e6 * writer_s / (total - not_persisted).max(1.0),
+            match args.rollouts {
+                true => &args.env,
+                false => "peers",
+            }
         );
         drop(kids);
         let _ = std::fs::remove_dir_all(setup.dir.path().join("endpoints"));
         let _ = std::fs::remove_dir_all(&segments);
     }
     Ok(())
+}
+
+/// CPU seconds (user and system) the thread `name` of process `pid` has used so far; 0 when
+/// it has none (Linux's `/proc/PID/task/TID/stat`, fields 14 and 15).
+fn thread_cpu_s(pid: u32, name: &str) -> f64 {
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return 0.0;
+    };
+    tasks
+        .flatten()
+        .filter(|t| std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim() == name))
+        .filter_map(|t| std::fs::read_to_string(t.path().join("stat")).ok())
+        .map(|stat| {
+            // After the `(comm)` field, which may hold spaces; utime and stime are 12th, 13th.
+            let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+            let f: Vec<f64> = rest
+                .split_whitespace()
+                .skip(11)
+                .take(2)
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            f.iter().sum::<f64>() / ticks
+        })
+        .sum()
 }
 
 fn free_port() -> Result<u16> {
@@ -287,33 +354,98 @@ fn files(dir: &std::path::Path, name: &str) -> TlsFiles {
     }
 }
 
-fn produce(run: &RunId, args: &BenchArgs) -> Result<()> {
-    let (rows, batches) = (args.rows, args.batches);
-    let cfg = TransportConfig::default();
-    let link = other_side(run, args, "bench-producer")?;
-    let tx = link.sender(Service::Transitions)?;
-    tx.wait_for_receivers(1, Duration::from_secs(30))?;
-    let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
-    let obs: Vec<f32> = i.iter().flat_map(|&x| [x; OBS]).collect();
-    let next_obs: Vec<f32> = i.iter().flat_map(|&x| [x + 1.0; OBS]).collect();
-    let terminated: Vec<u8> = (0..rows).map(|k| (k % 1000 == 0) as u8).collect();
-    let actor = std::process::id();
-    let batch = TransitionBatch {
-        actor,
-        stream: actor,
-        seq: 0,
-        rows: Transitions {
+/// The run's spaces: the peers' obs/act sizes, or with `--rollouts` those of `--env`.
+fn ingest_spec(args: &BenchArgs) -> Result<RunSpec> {
+    Ok(match args.rollouts {
+        true => apex_envs::make(&args.env)?.spec().clone(),
+        false => RunSpec {
+            env_id: "bench".into(),
+            observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
+            action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
+            max_episode_steps: 1000,
+        },
+    })
+}
+
+/// Batches of `--env`'s own transitions a producer sends in turn (`--rollouts`): 1 MB or more
+/// apart, farther than zstd's window reaches at the segments' level, so repeats do not
+/// flatter the compression.
+const ROLLOUT_BATCHES: usize = 64;
+/// Envs a rollout producer steps together, as an actor's batch interleaves them.
+const ROLLOUT_ENVS: usize = 16;
+
+/// What a producer sends, encoded: the peers' one synthetic batch (row i holds i in obs, 0.5
+/// in action, i+1 in next obs), or [`ROLLOUT_BATCHES`] batches of `--env` under uniform
+/// random actions.
+fn batches(run: &RunId, args: &BenchArgs, actor: u32) -> Result<Vec<Vec<u8>>> {
+    let spec = ingest_spec(args)?;
+    let (rows, obs_dim, act_dim) = (args.rows, spec.obs_dim(), spec.act_dim());
+    let encode = |rows: Transitions| -> Result<Vec<u8>> {
+        let batch = TransitionBatch {
+            actor,
+            stream: actor,
+            seq: 0,
+            rows,
+            priority: None,
+        };
+        let mut buf = Vec::new();
+        batch.encode(run.hash(), obs_dim, act_dim, &mut buf)?;
+        Ok(buf)
+    };
+    if !args.rollouts {
+        let i: Vec<f32> = (0..rows).map(|i| i as f32).collect();
+        let obs: Vec<f32> = i.iter().flat_map(|&x| [x; OBS]).collect();
+        let next_obs: Vec<f32> = i.iter().flat_map(|&x| [x + 1.0; OBS]).collect();
+        let terminated: Vec<u8> = (0..rows).map(|k| (k % 1000 == 0) as u8).collect();
+        return Ok(vec![encode(Transitions {
             obs: &obs,
             action: &vec![0.5; rows * ACT],
             reward: &i,
             next_obs: &next_obs,
             terminated: &terminated,
             truncated: &vec![0; rows],
-        },
-        priority: None,
-    };
-    let mut buf = Vec::new();
-    batch.encode(run.hash(), OBS, ACT, &mut buf)?;
+        })?]);
+    }
+    let mut envs = VecEnv::new(ROLLOUT_ENVS, actor.into(), || apex_envs::make(&args.env))?;
+    let mut rng = StdRng::seed_from_u64(actor.into());
+    let (lo, hi) = (&spec.action_space.low, &spec.action_space.high);
+    let mut action = vec![0.0f32; ROLLOUT_ENVS * act_dim];
+    let (mut buf, mut out) = (TransitionBuf::default(), Vec::new());
+    while out.len() < ROLLOUT_BATCHES {
+        for (k, a) in action.iter_mut().enumerate() {
+            *a = rng.random_range(lo[k % act_dim]..hi[k % act_dim]);
+        }
+        let obs = envs.obs().to_vec();
+        let step = envs.step(&action)?;
+        buf.extend(&Transitions {
+            obs: &obs,
+            action: &action,
+            reward: &step.reward,
+            next_obs: &step.next_obs,
+            terminated: &step.terminated,
+            truncated: &step.truncated,
+        });
+        if buf.len() >= rows {
+            out.push(encode(buf.rows().slice(0, rows, obs_dim, act_dim))?);
+            buf.clear();
+        }
+    }
+    Ok(out)
+}
+
+fn produce(run: &RunId, args: &BenchArgs) -> Result<()> {
+    let cfg = TransportConfig::default();
+    let actor = std::process::id();
+    // Before the link, so that the clock (from the first transition in) leaves it out.
+    let batches = batches(run, args, actor)?;
+    let link = other_side(run, args, "bench-producer")?;
+    let tx = link.sender(Service::Transitions)?;
+    tx.wait_for_receivers(1, Duration::from_secs(30))?;
+    println!("READY");
+    std::io::stdin()
+        .lines()
+        .next()
+        .context("no GO from the bench")??;
     let acks = link.receiver(Service::Acks)?;
     let mut outbox = Outbox::new(
         (tx, acks),
@@ -322,12 +454,12 @@ fn produce(run: &RunId, args: &BenchArgs) -> Result<()> {
         1,
         &Metrics::new(),
     );
-    for _ in 0..batches {
+    for b in 0..args.batches {
         while outbox.full() {
             outbox.pump()?;
             std::thread::sleep(Duration::from_micros(50));
         }
-        outbox.push(buf.clone());
+        outbox.push(batches[b % batches.len()].clone());
         outbox.pump()?;
     }
     while !outbox.is_empty() {
