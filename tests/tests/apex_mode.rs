@@ -329,7 +329,7 @@ fn rss(pid: u32) -> Option<u64> {
 }
 
 #[test]
-fn a_replay_stopped_for_ten_seconds_holds_the_run_back_within_bounds_and_it_finishes() {
+fn a_replay_stopped_for_twelve_seconds_holds_the_run_back_within_bounds_and_it_finishes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();
@@ -343,7 +343,9 @@ fn a_replay_stopped_for_ten_seconds_holds_the_run_back_within_bounds_and_it_fini
     );
     signal(replay, "-STOP");
     let before: Vec<u64> = pids.iter().map(|&p| rss(p).unwrap()).collect();
-    std::thread::sleep(Duration::from_secs(10));
+    // Longer than a sender gives up on a receiver that takes nothing (10 s): the learner's
+    // priorities and requests and the actors' batches wait for a stopped replay instead.
+    std::thread::sleep(Duration::from_secs(12));
     // Everyone waits: nobody died, nobody's memory grew beyond its bounded queues.
     let after: Vec<Option<u64>> = pids.iter().map(|&p| rss(p)).collect();
     signal(replay, "-CONT");
