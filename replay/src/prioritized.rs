@@ -10,6 +10,7 @@
 use crate::ReplayError;
 use crate::storage::{Storage, Transitions};
 use crate::tree::PriorityTree;
+use apex_proto::TransitionBuf;
 use apex_proto::wire::TransitionView;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -108,12 +109,18 @@ pub struct PrioritizedReplay {
     pub(crate) inserted: u64,
     /// The key of slot 0's first row: 0, or where a recovered replay's oldest row was.
     key_base: u64,
+    /// Slots held that hold no row: keys recovery found in no segment
+    /// ([`PrioritizedReplay::restore_gap`]). Never sampled, not counted in `len`.
+    empty: usize,
     /// β's annealing clock.
     pub(crate) sampled_batches: u64,
     // Scratch for the batched descent.
     targets: Vec<f64>,
     slots: Vec<usize>,
 }
+
+/// Empty slots written at a time by [`PrioritizedReplay::restore_gap`].
+const GAP_CHUNK: usize = 4096;
 
 impl PrioritizedReplay {
     pub fn new(
@@ -133,6 +140,7 @@ impl PrioritizedReplay {
             max_priority: 1.0,
             inserted: 0,
             key_base: 0,
+            empty: 0,
             sampled_batches: 0,
             targets: Vec::new(),
             slots: Vec::new(),
@@ -140,12 +148,13 @@ impl PrioritizedReplay {
         })
     }
 
+    /// Rows held.
     pub fn len(&self) -> usize {
-        self.storage.len
+        self.storage.len - self.empty
     }
 
     pub fn is_empty(&self) -> bool {
-        self.storage.len == 0
+        self.len() == 0
     }
 
     /// Transitions inserted since creation (evicted ones included); the next key.
@@ -198,6 +207,55 @@ impl PrioritizedReplay {
             })
             .collect();
         Ok(self.store(rows, Priorities::Scaled(&scaled)))
+    }
+
+    /// Holds the next `n` keys as empty slots: keys recovery found no row for (a write that
+    /// failed, a damaged chunk), so that the rows around them keep their keys, and with them
+    /// their priorities and the learner's updates. FIFO eviction passes them as it does rows.
+    pub fn restore_gap(&mut self, n: u64) {
+        let cap = self.cfg.capacity as u64;
+        // Only the newest `capacity` keys can be held.
+        if n >= cap {
+            self.tree.clear_range(0, self.storage.capacity);
+            (self.storage.head, self.storage.len, self.empty) = (0, 0, 0);
+            self.inserted += n;
+            self.key_base = self.inserted;
+            return;
+        }
+        let (d, a) = (self.storage.obs_dim, self.storage.act_dim);
+        let mut zeros = TransitionBuf::default();
+        let mut left = n as usize;
+        while left > 0 {
+            let start = self.storage.head;
+            let m = left.min(self.storage.capacity - start).min(GAP_CHUNK);
+            if zeros.len() != m {
+                zeros = TransitionBuf::from_columns(
+                    vec![0.0; m * d],
+                    vec![0.0; m * a],
+                    vec![0.0; m],
+                    vec![0.0; m * d],
+                    vec![0; m],
+                    vec![0; m],
+                );
+            }
+            self.count_overwritten(start, m);
+            self.storage.push_rows(&zeros.rows());
+            self.tree.clear_range(start, m);
+            self.empty += m;
+            left -= m;
+        }
+        self.inserted += n;
+    }
+
+    /// Takes the empty slots among `start..start + m` out of the count, before rows are
+    /// written there: real rows always have a priority above 0 (ε).
+    fn count_overwritten(&mut self, start: usize, m: usize) {
+        if self.empty > 0 && self.storage.len == self.storage.capacity {
+            let overwritten = (start..start + m)
+                .filter(|&s| self.tree.get(s) == 0.0)
+                .count();
+            self.empty -= overwritten;
+        }
     }
 
     /// The priorities of the rows held, oldest first, and the clocks.
@@ -296,6 +354,7 @@ impl PrioritizedReplay {
         while done < n {
             let start = self.storage.head;
             let m = (n - done).min(self.storage.capacity - start);
+            self.count_overwritten(start, m);
             self.storage.push_rows(&rows.slice(done, done + m, d, a));
             let largest = self.scaled(self.max_priority - self.cfg.eps);
             let scaled: Vec<f64> = match priorities {
@@ -324,7 +383,7 @@ impl PrioritizedReplay {
         rng: &mut impl Rng,
         out: &mut PrioritizedBatch,
     ) -> Result<(), ReplayError> {
-        let len = self.storage.len;
+        let len = self.len();
         if len == 0 || n == 0 {
             return Err(ReplayError::TooFew { want: n, len });
         }
@@ -379,7 +438,11 @@ impl PrioritizedReplay {
         slots.clear();
         values.clear();
         for (&key, &p) in keys.iter().zip(priorities) {
-            if key < self.inserted && self.inserted - key <= self.storage.len as u64 {
+            // An empty slot stays empty: its key was sampled from the replay before a crash.
+            if key < self.inserted
+                && self.inserted - key <= self.storage.len as u64
+                && self.tree.get(self.slot(key)) > 0.0
+            {
                 slots.push(self.slot(key));
                 values.push(self.scaled(p as f64));
             }

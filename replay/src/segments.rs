@@ -44,9 +44,10 @@
 //!
 //! # Recovery
 //!
-//! [`recover`] reads every segment in key order and keeps the newest run of batches whose keys
-//! follow one another (a write failure or a damaged chunk leaves a gap; rows before the newest
-//! gap are not restored, and counted), the newest `capacity` of those rows. Anything a file
+//! [`recover`] reads every segment in key order and restores the rows of the newest `capacity`
+//! keys under their own keys, so the priorities file and the learner's updates still find
+//! them. A key no segment holds (a write that failed or was refused while the disk was
+//! behind, a damaged chunk) comes back as an empty slot: never sampled, counted. Anything a file
 //! holds is checked as untrusted input: a damaged or truncated chunk ends that segment there
 //! (counted, with the reason); a segment of another env spec is an error.
 
@@ -359,12 +360,16 @@ pub fn exists(dir: &Path) -> bool {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RecoveryReport {
     pub segments: u64,
-    /// Rows read from the segments, and those restored into the replay (the newest
-    /// `capacity` of those after the newest gap).
+    /// Rows read from the segments, and those restored into the replay (those of the newest
+    /// `capacity` keys).
     pub rows_read: u64,
     pub rows_restored: u64,
-    /// Rows read but before a gap in the keys, so not restored.
-    pub rows_before_gap: u64,
+    /// Keys among those restored that no segment holds a row for (a write that failed or was
+    /// refused while the disk was behind, a damaged chunk): held as empty slots, never sampled.
+    pub keys_missing: u64,
+    /// Rows read but not restored because a later record's keys went back over them (not
+    /// written by a replay: segments from two runs mixed by hand).
+    pub rows_overlapped: u64,
     /// Bytes past the last whole record of segments that could not be read to their end (the
     /// chunk a crash cut off, damage), and why, one line per such segment: a replay killed
     /// while writing leaves one, its newest.
@@ -406,11 +411,11 @@ pub fn recover(
         let mut end = *first;
         for r in records {
             report.rows_read += r.len() as u64;
-            let follows = chain
+            let ordered = chain
                 .last()
-                .is_none_or(|p| p.first_key + p.len() as u64 == r.first_key);
-            if !follows {
-                report.rows_before_gap += chain.iter().map(|c| c.len() as u64).sum::<u64>();
+                .is_none_or(|p| p.first_key + p.len() as u64 <= r.first_key);
+            if !ordered {
+                report.rows_overlapped += chain.iter().map(|c| c.len() as u64).sum::<u64>();
                 chain.clear();
             }
             let at = newest.entry(r.actor).or_default();
@@ -444,22 +449,27 @@ pub fn recover(
         keep_from,
         state.as_ref(),
     )?;
+    let kept = state
+        .as_ref()
+        .map_or(0..0, |s| s.first_key..s.first_key + s.scaled.len() as u64);
     for r in chain
         .iter()
         .filter(|r| r.first_key + r.len() as u64 > keep_from)
     {
         // Only the rows from `keep_from` on, of the record that straddles it.
         let (rec, from) = (r.record(), keep_from.saturating_sub(r.first_key) as usize);
+        let at = r.first_key + from as u64;
+        if at > replay.inserted() {
+            report.keys_missing += at - replay.inserted();
+            replay.restore_gap(at - replay.inserted());
+        }
         let rows = rec.batch.rows.slice(from, rec.len(), obs_dim, meta.act_dim);
         let initial = rec.batch.priority.map(|p| &p[from..]);
         replay.restore(&rows, initial, state.as_ref())?;
+        let to = at + rows.len() as u64;
+        report.priorities_restored += to.min(kept.end).saturating_sub(at.max(kept.start));
     }
     report.rows_restored = replay.len() as u64;
-    if let Some(s) = &state {
-        let (lo, hi) = (s.first_key, s.first_key + s.scaled.len() as u64);
-        let held = replay.inserted() - replay.len() as u64;
-        report.priorities_restored = hi.min(replay.inserted()).saturating_sub(lo.max(held));
-    }
     Ok(Some(Recovered {
         replay,
         streams: newest.into_iter().map(|(a, (_, s, q))| (a, s, q)).collect(),

@@ -449,9 +449,10 @@ fn report_recovery(r: &RecoveryReport, dir: &Path) {
         priorities = r.priorities_restored,
         "replay recovered from its segments"
     );
-    if r.rows_before_gap > 0 || !r.damaged.is_empty() {
+    if r.keys_missing > 0 || r.rows_overlapped > 0 || !r.damaged.is_empty() {
         tracing::warn!(
-            before_gap = r.rows_before_gap,
+            keys_missing = r.keys_missing,
+            rows_overlapped = r.rows_overlapped,
             unreadable_bytes = r.unreadable_bytes,
             damaged = ?r.damaged,
             "part of the replay's segments could not be restored"

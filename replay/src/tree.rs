@@ -74,6 +74,17 @@ impl PriorityTree {
             self.sum[0][s] = v;
             self.min[0][s] = v;
         }
+        self.fix_range(start, n);
+    }
+
+    /// Empties the slots `start..start + n`: no mass to sample, and out of the minimum.
+    pub(crate) fn clear_range(&mut self, start: usize, n: usize) {
+        self.sum[0][start..start + n].fill(0.0);
+        self.min[0][start..start + n].fill(f64::INFINITY);
+        self.fix_range(start, n);
+    }
+
+    fn fix_range(&mut self, start: usize, n: usize) {
         self.dirty.clear();
         if n > 0 {
             self.dirty.extend(start / B..=(start + n - 1) / B);

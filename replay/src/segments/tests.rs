@@ -243,26 +243,77 @@ fn segments_of_another_env_are_refused_naming_both() {
     assert!(err.to_string().contains("segment-"), "{err}");
 }
 
+/// The rows `r` holds under `keys` are the reference's rows of those keys, bit for bit.
+fn same_rows_at(r: &PrioritizedReplay, reference: &PrioritizedReplay, keys: &[u64]) {
+    let (mut a, mut b) = (crate::Batch::default(), crate::Batch::default());
+    r.storage.gather(keys.iter().map(|&k| r.slot(k)), &mut a);
+    reference
+        .storage
+        .gather(keys.iter().map(|&k| reference.slot(k)), &mut b);
+    assert_eq!(a, b);
+}
+
 #[test]
-fn a_gap_in_the_keys_keeps_the_newest_rows_and_counts_the_others() {
+fn a_gap_in_the_keys_comes_back_as_empty_slots_and_every_other_row_under_its_key() {
     let dir = tempfile::tempdir().unwrap();
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
     let mut p = start(dir.path(), 1000, None);
     feed(&mut reference, &mut p, 15);
+    reference.update_priorities(&[3, 90], &[7.0, 0.25]).unwrap();
     p.close(reference.priority_state());
-    // The middle segment lost (as after a failed write).
+    // The middle segment (keys 42..84) lost, as after failed writes.
     let files = list(dir.path()).unwrap();
     assert_eq!(files.len(), 3, "{files:?}");
     std::fs::remove_file(&files[1].1).unwrap();
     let back = recover(dir.path(), &cfg(1000), &meta()).unwrap().unwrap();
     let r = &back.report;
     assert_eq!(
-        (r.rows_read, r.rows_before_gap, r.rows_restored),
-        (63, 42, 21),
+        (
+            r.rows_read,
+            r.keys_missing,
+            r.rows_restored,
+            r.rows_overlapped
+        ),
+        (63, 42, 63, 0),
         "{r:?}"
     );
-    assert_eq!(back.replay.inserted(), 105);
-    same_keys_as(&back.replay, &reference);
+    assert_eq!(r.priorities_restored, 63, "{r:?}");
+    let mut back = back.replay;
+    assert_eq!((back.len(), back.inserted()), (63, 105));
+    let held: Vec<u64> = (0..42).chain(84..105).collect();
+    same_rows_at(&back, &reference, &held);
+    // The rows keep their priorities (those of the learner's updates too); the gap has none.
+    let (got, want) = (back.priority_state(), reference.priority_state());
+    for k in 0..105 {
+        let p = got.scaled[k];
+        match (42..84).contains(&k) {
+            true => assert_eq!(p, 0.0, "key {k}"),
+            false => assert_eq!(p, want.scaled[k], "key {k}"),
+        }
+    }
+    // Never sampled, and a late update of a key in the gap leaves it empty.
+    back.update_priorities(&[50], &[100.0]).unwrap();
+    let mut x = PrioritizedBatch::default();
+    for seed in 0..20 {
+        back.sample(64, &mut StdRng::seed_from_u64(seed), &mut x)
+            .unwrap();
+        assert!(x.keys.iter().all(|k| !(42..84).contains(k)), "{:?}", x.keys);
+        assert!(x.weights.iter().all(|w| w.is_finite() && *w > 0.0));
+        same_rows_at(&back, &reference, &x.keys);
+    }
+
+    // With room for only the newest 70 keys (35..105): 7 rows, the gap, 21 rows. FIFO
+    // eviction then passes the empty slots as it passes rows.
+    let mut small = recover(dir.path(), &cfg(70), &meta()).unwrap().unwrap();
+    let r = &small.report;
+    assert_eq!((r.keys_missing, r.rows_restored), (42, 28), "{r:?}");
+    for i in 0..6 {
+        let c = columns(100 + i, 7);
+        small.replay.insert_batch(&c.rows.rows(), None).unwrap();
+    }
+    // 42 new keys took the slots of keys 35..77: 7 rows and 35 empty ones.
+    assert_eq!(small.replay.len(), 28 + 42 - 7);
+    assert_eq!(small.replay.inserted(), 147);
 }
 
 proptest! {
