@@ -10,4 +10,4 @@ pub mod process;
 
 pub use collector::{Collector, Exploration};
 pub use outbox::SpoolFull;
-pub use process::{ActorProcess, ActorSummary, ActorsConfig};
+pub use process::{ActorError, ActorProcess, ActorSummary, ActorsConfig};

@@ -98,6 +98,18 @@ pub enum ActorError {
     Refused(String),
 }
 
+impl ActorError {
+    /// Whether the run refused this actor ([`TransportError::is_refusal`]): started again
+    /// unchanged, it would be refused again.
+    pub fn is_refusal(&self) -> bool {
+        match self {
+            Self::Refused(_) => true,
+            Self::Transport(e) => e.is_refusal(),
+            _ => false,
+        }
+    }
+}
+
 /// How long a stopping actor waits for the replay to acknowledge its last batches: a replay
 /// that takes them answers within milliseconds (a remote one within a round trip), and one that
 /// holds them back (its rate limiter, once the learner has stopped) will not take them at all;
@@ -133,7 +145,7 @@ fn join(
                     continue;
                 }
                 // A certificate the run refuses stays refused: waiting would not help.
-                Err(e @ TransportError::Tls { .. }) => return Err(e.into()),
+                Err(e) if e.is_refusal() => return Err(e.into()),
                 Err(e) => e.to_string(),
             },
             Some(l) => match l.ask(Service::Join, &buf, JOIN_TIMEOUT) {

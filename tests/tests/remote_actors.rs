@@ -355,7 +355,8 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
             Duration::from_secs(30),
         );
         let err = text(&out.stderr);
-        assert!(!out.status.success(), "{err}");
+        // The status a supervisor does not restart (systemd's RestartPreventExitStatus).
+        assert_eq!(out.status.code(), Some(78), "{err}");
         assert!(
             err.contains("TLS handshake") && err.contains(refusal),
             "{err}"

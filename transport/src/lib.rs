@@ -72,6 +72,14 @@ pub enum TransportError {
     },
 }
 
+impl TransportError {
+    /// Whether the run refused this side (its version, env or certificate): asking again as it
+    /// is gets the same answer, unlike a link that is down or a side not up yet.
+    pub fn is_refusal(&self) -> bool {
+        matches!(self, Self::Refused(_) | Self::Tls { .. })
+    }
+}
+
 pub(crate) fn ipc_err(
     what: impl Into<String>,
 ) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError {

@@ -5,16 +5,18 @@
 //!   (`use_ofenet`, `[ofenet]`, `[actor]`) from `DIR/config.toml`, the env from `DIR/spec.json`.
 //! - On another host: `apex-actor --connect tcp/LEARNER:7447 --run-id ID`. Needs no copy of
 //!   the run: it asks the run's replay for both files, waits (with backoff, saying so) while
-//!   the run is not up yet, and exits non-zero with the reason if the run refuses it.
+//!   the run is not up yet, and exits with the reason and status 78 ([`REFUSED`]) if the run
+//!   refuses it.
 
 use anyhow::{Context, Result, bail};
-use apex_actor::ActorProcess;
+use apex_actor::{ActorError, ActorProcess};
 use apex_process::{self as process, RunArgs};
 use apex_proto::{RunDir, RunId};
 use apex_telemetry::Metrics;
-use apex_transport::{TlsFiles, TransportConfig};
+use apex_transport::{TlsFiles, TransportConfig, TransportError};
 use clap::Parser;
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
@@ -57,13 +59,24 @@ struct Args {
     connect_timeout: u64,
 }
 
-fn main() -> Result<()> {
+/// The exit status of an actor the run refused (its version, env or certificate; sysexits'
+/// `EX_CONFIG`): a supervisor should not start it again unchanged
+/// (`RestartPreventExitStatus=78` in `deploy/systemd/apex-remote-actor@.service`).
+const REFUSED: u8 = 78;
+
+fn main() -> Result<ExitCode> {
     process::init_logging();
     let args = Args::parse();
     let stop = process::stop_flag()?;
     let metrics = Metrics::new();
     if !args.connect.is_empty() {
-        return remote(args, &metrics, &stop);
+        return match remote(args, &metrics, &stop) {
+            Err(e) if refused(&e) => {
+                eprintln!("Error: {e:?}");
+                Ok(ExitCode::from(REFUSED))
+            }
+            r => r.map(|()| ExitCode::SUCCESS),
+        };
     }
     let (Some(dir), Some(id)) = (&args.run_dir, args.actor_id) else {
         bail!(
@@ -88,7 +101,17 @@ fn main() -> Result<()> {
     )
     .context("starting the actor")?;
     actor.run(&stop)?;
-    write_summary(dir, &actor)
+    write_summary(dir, &actor)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn refused(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<ActorError>()
+            .is_some_and(ActorError::is_refusal)
+            || c.downcast_ref::<TransportError>()
+                .is_some_and(TransportError::is_refusal)
+    })
 }
 
 /// `<dir>/actor-<id>.json`: what became of the actor's transitions.
