@@ -116,7 +116,8 @@ pub fn stop_flag() -> std::io::Result<Arc<AtomicBool>> {
 }
 
 /// Serves `metrics` on `127.0.0.1:port` (0 = a free port), logs the address and records it in
-/// `<run_dir>/endpoints/<role>.metrics`.
+/// `<run_dir>/endpoints/<role>.metrics`. A process whose disk is full still starts (a replay
+/// restarted after a crash, say): the address is then only in its log, with the reason.
 pub fn serve_metrics(
     metrics: &Metrics,
     run_dir: &Path,
@@ -124,8 +125,8 @@ pub fn serve_metrics(
     port: u16,
 ) -> std::io::Result<SocketAddr> {
     let addr = metrics.serve(SocketAddr::from(([127, 0, 0, 1], port)))?;
+    tracing::info!(role, "metrics on http://{addr}/metrics");
     let dir = run_dir.join("endpoints");
-    std::fs::create_dir_all(&dir)?;
     let run = run_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -135,9 +136,14 @@ pub fn serve_metrics(
         "labels": { "job": "apex", "role": role, "run": run },
     }]);
     // Written whole: a reader never sees half an address.
-    apex_proto::write_atomic(&dir.join(format!("{role}.json")), format!("{sd}\n"))?;
-    apex_proto::write_atomic(&dir.join(format!("{role}.metrics")), format!("{addr}\n"))?;
-    tracing::info!(role, "metrics on http://{addr}/metrics");
+    let record = || -> std::io::Result<()> {
+        std::fs::create_dir_all(&dir)?;
+        apex_proto::write_atomic(&dir.join(format!("{role}.json")), format!("{sd}\n"))?;
+        apex_proto::write_atomic(&dir.join(format!("{role}.metrics")), format!("{addr}\n"))
+    };
+    if let Err(e) = record() {
+        tracing::warn!(error = %e, dir = %dir.display(), "could not record the metrics address");
+    }
     Ok(addr)
 }
 

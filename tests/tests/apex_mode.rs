@@ -462,6 +462,43 @@ fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time
 }
 
 #[test]
+fn a_replay_killed_while_the_disk_is_full_comes_back_once_and_the_run_finishes_when_room_returns() {
+    use apex_tests::{Tmpfs, fill, train_on_tmpfs};
+    let fs = Tmpfs::mount("96m");
+    let outside = tempfile::tempdir().unwrap();
+    let args = ["--actors", "2", "--steps", "12000"];
+    let (mut launcher, run, filler) =
+        train_on_tmpfs(&fs, outside.path(), "checkpoint_every = 1000\n", &args);
+    let run_s = run.to_str().unwrap().to_string();
+    let log = || std::fs::read_to_string(outside.path().join("stderr")).unwrap_or_default();
+    fill(&filler);
+    let old = pid_of(&run_s, "apex-replay").expect("the run's replay server");
+    signal(old, "-9");
+    // The new replay starts on the full disk and stays up: what it cannot write (its segments,
+    // its metrics address) is counted or logged, not fatal.
+    let new = wait_for("the replay's restart", Duration::from_secs(60), || {
+        pid_of(&run_s, "apex-replay").filter(|&p| p != old)
+    });
+    std::thread::sleep(Duration::from_secs(3));
+    assert_eq!(pid_of(&run_s, "apex-replay"), Some(new), "{}", log());
+    std::fs::remove_file(&filler).unwrap();
+    let status = wait_for("the run to end", Duration::from_secs(300), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{}", log());
+    let summary = read_json(&run, "summary.json");
+    let once = serde_json::json!({"replay": 1, "learner": 0, "actors": 0});
+    assert_eq!(summary["restarts"], once, "{summary}");
+    let stats = read_json(&run, "replay-stats.json");
+    let failures = stats["persistence"]["write_failures"].as_u64().unwrap();
+    eprintln!("write failures of the restarted replay: {failures}; {summary}");
+    assert!(
+        failures > 0,
+        "the restarted replay wrote onto the full disk: {stats}"
+    );
+}
+
+#[test]
 fn a_final_checkpoint_onto_a_full_disk_ends_the_run_clearly_without_a_learner_restart() {
     use apex_tests::{Tmpfs, fill, train_on_tmpfs};
     let fs = Tmpfs::mount("96m");
