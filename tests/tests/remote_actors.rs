@@ -31,6 +31,17 @@ fn remote_actor(dir: &Path, endpoint: &str, run_id: &str, id: u32) -> Child {
     )
 }
 
+/// `apex train --actors 0 --listen ENDPOINT --run-id ID --run-dir RUN`: a run whose actors
+/// are all remote, its launcher's own lines at info.
+fn train_listening(run: &Path, endpoint: &str, id: &str) -> Command {
+    let mut c = Command::new(apex_bin());
+    c.args(["train", "--actors", "0", "--quiet", "--listen", endpoint])
+        .args(["--run-id", id, "--run-dir"])
+        .arg(run)
+        .env("RUST_LOG", "warn,apex_run=info");
+    c
+}
+
 fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
     wait_for("the process to exit", limit, || {
         child.0.try_wait().ok().flatten()
@@ -48,11 +59,7 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     std::thread::sleep(Duration::from_secs(3));
     let start = Instant::now();
     let launcher = Child::spawn(
-        Command::new(apex_bin())
-            .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
-            .args(["--run-id", &id, "--run-dir"])
-            .arg(&run)
-            .env("RUST_LOG", "warn,apex_run=info")
+        train_listening(&run, &endpoint, &id)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped()),
     );
@@ -126,11 +133,9 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
     .unwrap();
     let log = std::fs::File::create(dir.path().join("launcher.log")).unwrap();
     let mut launcher = Child::spawn(
-        Command::new(apex_bin())
-            .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
-            .args(["--run-id", &id, "--run-dir", &run_s, "--config"])
+        train_listening(&run, &endpoint, &id)
+            .arg("--config")
             .arg(&cfg)
-            .env("RUST_LOG", "warn,apex_run=info")
             .stdout(Stdio::null())
             .stderr(log),
     );
