@@ -367,9 +367,9 @@ fn ingest_spec(args: &BenchArgs) -> Result<RunSpec> {
     })
 }
 
-/// Batches of `--env`'s own transitions a producer sends in turn (`--rollouts`): 1 MB or more
-/// apart, farther than zstd's window reaches at the segments' level, so repeats do not
-/// flatter the compression.
+/// Batches of `--env`'s own transitions a producer sends in turn (`--rollouts`): a batch comes
+/// again 64 batches (11 MB of HalfCheetah rows) later, in another of the segments' 4 MiB chunks,
+/// which are compressed one by one, so repeats do not flatter the compression.
 const ROLLOUT_BATCHES: usize = 64;
 /// Envs a rollout producer steps together, as an actor's batch interleaves them.
 const ROLLOUT_ENVS: usize = 16;
