@@ -212,16 +212,8 @@ impl PrioritizedReplay {
     /// Holds the next `n` keys as empty slots: keys recovery found no row for (a write that
     /// failed, a damaged chunk), so that the rows around them keep their keys, and with them
     /// their priorities and the learner's updates. FIFO eviction passes them as it does rows.
+    /// Recovery's gaps are shorter than `capacity` (it restores the newest `capacity` keys).
     pub fn restore_gap(&mut self, n: u64) {
-        let cap = self.cfg.capacity as u64;
-        // Only the newest `capacity` keys can be held.
-        if n >= cap {
-            self.tree.clear_range(0, self.storage.capacity);
-            (self.storage.head, self.storage.len, self.empty) = (0, 0, 0);
-            self.inserted += n;
-            self.key_base = self.inserted;
-            return;
-        }
         let (d, a) = (self.storage.obs_dim, self.storage.act_dim);
         let mut zeros = TransitionBuf::default();
         let mut left = n as usize;
