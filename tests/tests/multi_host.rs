@@ -2,6 +2,7 @@
 //! run learns Pendulum-v1 with every actor remote, over mutual TLS, one actor host's link is cut for 10 s and
 //! restored, and the counts add up (what the actors collected is what the replay took, plus at
 //! most what they counted as dropped or unacknowledged at the end; nothing inserted twice).
+//! And an actor host behind a narrow link still gets a large policy.
 
 use apex_tests::{Child, Hosts, apex, apex_bin, bin, read_json, test_run_id, text, wait_for};
 use std::path::Path;
@@ -171,5 +172,60 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
         wall.as_secs_f64(),
         stats["stream_duplicates"],
         stats["stream_gaps"]
+    );
+}
+
+/// An actor host behind a 12 Mbit/s link (`tbf` on both ends of its veth) still gets a 20 MB
+/// policy, through the run's router as in a run (`apex bench broadcast --remote tls`). With
+/// zenoh's default 5 s for a blocking message to enter a link's queue, the router closed that
+/// link at every answer and the weights never arrived.
+#[test]
+fn an_actor_host_behind_a_12_mbit_link_still_gets_a_20_mb_policy() {
+    let hosts = Hosts::new("narrow", 1);
+    for (ns, dev) in [(&hosts.learner, "vA1"), (&hosts.actors[0], "vL")] {
+        let tbf = ["rate", "12mbit", "burst", "64kb", "latency", "100ms"];
+        let out = std::process::Command::new("ip")
+            .args([
+                "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf",
+            ])
+            .args(tbf)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "tc: {}", text(&out.stderr));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("bench.log");
+    let mut bench = Child::spawn(
+        Hosts::command(&hosts.learner, &apex_bin())
+            .args(["bench", "broadcast", "--actors", "1", "--reps", "1"])
+            .args(["--steps", "1", "--bytes", "20000000", "--remote", "tls"])
+            .args([
+                "--host",
+                &Hosts::learner_addr(1),
+                "--netns",
+                &hosts.actors[0],
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(std::fs::File::create(dir.path().join("bench.out")).unwrap())
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    // Two snapshots (one to connect, one timed): ~25 s each at 12 Mbit/s.
+    let status = wait_for("the weights to arrive", Duration::from_secs(150), || {
+        bench.0.try_wait().ok().flatten()
+    });
+    let (out, err) = (
+        log_of(dir.path(), "bench.out"),
+        log_of(dir.path(), "bench.log"),
+    );
+    assert!(status.success(), "{out}\n{err}");
+    let ms: f64 = out
+        .split_whitespace()
+        .nth(3)
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("a RESULT line: {out}"));
+    eprintln!("20 MB held after {ms:.0} ms over 12 Mbit/s");
+    assert!(
+        !err.contains("Closing transport"),
+        "the router closed the link: {err}"
     );
 }

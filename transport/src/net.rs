@@ -15,11 +15,12 @@
 //! Weights are pulled, not pushed ([`NetOffer`]): a remote receiver asks for a newer snapshot
 //! than the one it holds, the replay's process answers at once if it has one or as soon as
 //! the learner publishes one (the question waits up to [`ASK_NEWER`]), and the answer travels
-//! at that receiver's link's pace, from a thread of its own. A pushed 20 MB snapshot had 50
-//! ms (zenoh's deadline for a message in fragments) to enter each link's queue and never
-//! reached an actor behind a 50 Mbit/s link; a blocking push would hold every other actor
-//! behind the slowest. Pulled, a slow actor gets fewer versions, always the newest, and
-//! nobody waits on it; a restarted or reconnected actor gets the current weights at once.
+//! at that receiver's link's pace, from a thread of its own, within [`ANSWER_WITHIN`]. A
+//! pushed 20 MB snapshot had 50 ms (zenoh's deadline for a message in fragments) to enter
+//! each link's queue and never reached an actor behind a 50 Mbit/s link; a blocking push
+//! would hold every other actor behind the slowest. Pulled, a slow actor gets fewer
+//! versions, always the newest, and nobody waits on it; a restarted or reconnected actor gets
+//! the current weights at once.
 
 use crate::{TlsFiles, TransportConfig, TransportError};
 use apex_proto::{RunId, Service};
@@ -51,6 +52,8 @@ pub enum Side {
 
 /// How long a receiver's question for newer weights waits for them at the server.
 pub const ASK_NEWER: Duration = Duration::from_secs(5);
+/// How long a weights answer may take to reach its asker's link: 20 MB needs about 3 Mbit/s.
+pub const ANSWER_WITHIN: Duration = Duration::from_secs(60);
 
 /// The services that cross hosts; every other one stays on the host (iceoryx2).
 pub(crate) fn carried(service: Service) -> bool {
@@ -100,6 +103,14 @@ pub(crate) fn config(
     ];
     if let Side::Listen(_) = side {
         settings.push(("access_control", crate::acl::config(run).to_string()));
+        // zenoh gives a blocking message one deadline to enter the link's queue whole, all its
+        // fragments (`zenoh-transport` `common/pipeline.rs`, `WaitTime`), and closes the link
+        // past it: at its 5 s a 20 MB weights answer never reached an actor behind 12 Mbit/s.
+        // The answers are the router's only blocking messages, each on a thread of its own.
+        settings.push((
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            ANSWER_WITHIN.as_micros().to_string(),
+        ));
     }
     if let Some(t) = tls {
         let path = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
@@ -417,7 +428,7 @@ fn pull(session: Session, key: String, inbox: Arc<Inbox>) -> Result<Puller, Tran
                     // The answer waits for room on this link instead of being dropped.
                     .congestion_control(CongestionControl::Block)
                     // The answer may be 20 MB on a slow link: time to arrive after the wait.
-                    .timeout(ASK_NEWER * 12)
+                    .timeout(ASK_NEWER + ANSWER_WITHIN)
                     .wait();
                 if let Ok(replies) = replies {
                     while let Ok(reply) = replies.recv() {
