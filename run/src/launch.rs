@@ -58,6 +58,21 @@ pub fn sibling(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// Has the kernel SIGTERM `cmd`'s process when the thread that spawns it dies, so a killed
+/// launcher (or bench) never leaves a run behind; it holds through `ip netns exec`.
+pub fn dies_with_parent(cmd: &mut Command) -> &mut Command {
+    // SAFETY: prctl is async-signal-safe, and this closure touches nothing else.
+    #[cfg(target_os = "linux")]
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    cmd
+}
+
 pub fn signal(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid; a stale pid only yields ESRCH.
     unsafe {
@@ -138,17 +153,7 @@ impl Launcher {
             .map_err(io(&path))?;
         let log2 = log.try_clone().map_err(io(&path))?;
         let mut cmd = Command::new(sibling(bin)?);
-        // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
-        // the launcher dies, so a killed launcher never leaves a run behind.
-        #[cfg(target_os = "linux")]
-        unsafe {
-            use std::os::unix::process::CommandExt;
-            cmd.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                Ok(())
-            });
-        }
-        let child = cmd
+        let child = dies_with_parent(&mut cmd)
             .arg("--run-dir")
             .arg(&self.run_dir)
             .args(["--run-id", self.run_id.as_str()])

@@ -18,7 +18,7 @@
 //! `--remote tcp|tls|quic`: the other side is on another host, over zenoh, through an
 //! `apex-replay` (the run's router) listening on `--host` (loopback unless given); with
 //! `--netns NS` the other side runs in that network namespace (`scripts/bench-remote-weights`
-//! makes one behind a link with `tc netem` delay and loss).
+//! makes one behind a link with delay and loss: `tc netem`, or `scripts/slow-link` without it).
 //!
 //! Both re-run this binary for the other side (`--role producer|subscriber`).
 
@@ -33,7 +33,7 @@ use apex_proto::wire::{TransitionBatch, WeightSnapshot};
 use apex_proto::{BoxSpace, RunId, RunSpec, Service};
 use apex_proto::{TransitionBuf, Transitions};
 use apex_replay::segments::{self, SegmentMeta};
-use apex_run::launch::{sibling, signal};
+use apex_run::launch::{dies_with_parent, sibling, signal};
 use apex_telemetry::{Metrics, fetch, scrape_value};
 use apex_transport::{Link, TlsFiles, TransportConfig};
 use rand::rngs::StdRng;
@@ -124,7 +124,7 @@ impl Setup {
     /// Starts `apex-replay` for `run`; returns it once its metrics endpoint is up.
     fn replay(&self, run: &RunId) -> Result<(Child, std::net::SocketAddr)> {
         let bin = sibling("apex-replay")?;
-        let child = Command::new(&bin)
+        let child = dies_with_parent(&mut Command::new(&bin))
             .arg("--run-dir")
             .arg(self.dir.path())
             .args(["--run-id", run.as_str()])
@@ -195,7 +195,7 @@ pub fn ingest(args: &BenchArgs) -> Result<()> {
         let received = || metric("apex_replay_transitions_received_total");
         for _ in 0..args.actors {
             kids.0.push(
-                Command::new(sibling("apex")?)
+                dies_with_parent(&mut Command::new(sibling("apex")?))
                     .args([
                         "bench",
                         "ingest",
@@ -516,7 +516,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             }
             None => Command::new(sibling("apex")?),
         };
-        let mut child = cmd
+        let mut child = dies_with_parent(&mut cmd)
             .args([
                 "bench",
                 "broadcast",
