@@ -13,7 +13,7 @@ use apex_actor::{ActorError, ActorProcess};
 use apex_process::{self as process, RunArgs};
 use apex_proto::{RunDir, RunId};
 use apex_telemetry::Metrics;
-use apex_transport::{TlsFiles, TransportConfig, TransportError};
+use apex_transport::{TlsFiles, TransportConfig};
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -105,12 +105,11 @@ fn main() -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Every error of joining and acting is an [`ActorError`], which carries the rule.
 fn refused(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
         c.downcast_ref::<ActorError>()
             .is_some_and(ActorError::is_refusal)
-            || c.downcast_ref::<TransportError>()
-                .is_some_and(TransportError::is_refusal)
     })
 }
 
