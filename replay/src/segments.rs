@@ -47,7 +47,8 @@
 //! [`recover`] reads every segment in key order and restores the rows of the newest `capacity`
 //! keys under their own keys, so the priorities file and the learner's updates still find
 //! them. A key no segment holds (a write that failed or was refused while the disk was
-//! behind, a damaged chunk) comes back as an empty slot: never sampled, counted. Anything a file
+//! behind, a damaged chunk) comes back as an empty slot: never sampled, counted; keys older
+//! than the oldest row left (the oldest segment deleted or unreadable) are counted, not held. Anything a file
 //! holds is checked as untrusted input: a damaged or truncated chunk ends that segment there
 //! (counted, with the reason); a segment of another env spec is an error.
 
@@ -367,6 +368,9 @@ pub struct RecoveryReport {
     /// Keys among those restored that no segment holds a row for (a write that failed or was
     /// refused while the disk was behind, a damaged chunk): held as empty slots, never sampled.
     pub keys_missing: u64,
+    /// Keys of the newest `capacity` that are older than the oldest row left (the oldest
+    /// segments deleted, or unreadable from their start): lost, and not held as slots.
+    pub keys_before_oldest: u64,
     /// Rows read but not restored because a later record's keys went back over them (not
     /// written by a replay: segments from two runs mixed by hand).
     pub rows_overlapped: u64,
@@ -440,7 +444,9 @@ pub fn recover(
     };
     let end = chain.last().map_or(0, |r| r.first_key + r.len() as u64);
     let start = chain.first().map_or(0, |r| r.first_key);
-    let keep_from = start.max(end.saturating_sub(cfg.capacity as u64));
+    let window = end.saturating_sub(cfg.capacity as u64);
+    let keep_from = start.max(window);
+    report.keys_before_oldest = start.saturating_sub(window);
     let obs_dim = meta.obs_dim;
     let mut replay = PrioritizedReplay::resumed(
         cfg.clone(),

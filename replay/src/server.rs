@@ -449,9 +449,14 @@ fn report_recovery(r: &RecoveryReport, dir: &Path) {
         priorities = r.priorities_restored,
         "replay recovered from its segments"
     );
-    if r.keys_missing > 0 || r.rows_overlapped > 0 || !r.damaged.is_empty() {
+    if r.keys_missing > 0
+        || r.keys_before_oldest > 0
+        || r.rows_overlapped > 0
+        || !r.damaged.is_empty()
+    {
         tracing::warn!(
             keys_missing = r.keys_missing,
+            keys_before_oldest = r.keys_before_oldest,
             rows_overlapped = r.rows_overlapped,
             unreadable_bytes = r.unreadable_bytes,
             damaged = ?r.damaged,

@@ -251,6 +251,7 @@ fn a_replay_killed_with_sigkill_is_restarted_from_its_segments_and_the_run_reach
     let damaged = recovery["damaged"].as_array().unwrap();
     assert!(restored > 0.0 && damaged.len() <= 1, "{stats}");
     assert_eq!(recovery["keys_missing"], 0, "{stats}");
+    assert_eq!(recovery["keys_before_oldest"], 0, "{stats}");
     assert_eq!(
         stats["size"].as_f64().unwrap(),
         restored + stats["transitions_received"].as_f64().unwrap(),

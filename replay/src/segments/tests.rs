@@ -314,6 +314,24 @@ fn a_gap_in_the_keys_comes_back_as_empty_slots_and_every_other_row_under_its_key
     // 42 new keys took the slots of keys 35..77: 7 rows and 35 empty ones.
     assert_eq!(small.replay.len(), 28 + 42 - 7);
     assert_eq!(small.replay.inserted(), 147);
+
+    // The oldest segment lost too: its keys and the gap's are older than every row left,
+    // so they are counted as lost before the oldest, not held.
+    std::fs::remove_file(&files[0].1).unwrap();
+    for (capacity, before) in [(1000, 84), (70, 49)] {
+        let back = recover(dir.path(), &cfg(capacity), &meta())
+            .unwrap()
+            .unwrap();
+        let r = &back.report;
+        assert_eq!(
+            (r.keys_before_oldest, r.keys_missing, r.rows_restored),
+            (before, 0, 21),
+            "capacity {capacity}: {r:?}"
+        );
+        assert_eq!((back.replay.len(), back.replay.inserted()), (21, 105));
+        let held: Vec<u64> = (84..105).collect();
+        same_rows_at(&back.replay, &reference, &held);
+    }
 }
 
 proptest! {
