@@ -168,6 +168,37 @@ fn join(
     Ok(None)
 }
 
+/// Joins the run `run` of another host through its zenoh endpoints `connect` as `id`: asks
+/// the replay for the run's spec and config (so this host needs no copy of them), waiting
+/// with backoff while nobody answers and saying what it waits for. `Ok(None)`: `stop` was
+/// raised first.
+pub(crate) fn join_run(
+    connect: &[String],
+    transport: &TransportConfig,
+    run: &RunId,
+    id: u32,
+    stop: &AtomicBool,
+) -> Result<Option<(Link, RunDir)>, ActorError> {
+    let ask = Hello {
+        role: Role::Actor,
+        id,
+        pid: std::process::id(),
+        spec_hash: 0,
+        net_hash: 0,
+        stream: 0,
+        host: apex_proto::wire::hostname(),
+    };
+    let at = format!("run {} at {}", run.as_str(), connect.join(", "));
+    let what = format!("the replay of {at}");
+    let Some((link, reply)) = join(connect, transport, run, &ask, &what, stop)? else {
+        return Ok(None);
+    };
+    let info = RunInfo::decode(&reply, run.hash())?;
+    let run_dir = RunDir::from_texts(at.as_ref(), &info.config_toml, &info.spec_json)?;
+    tracing::info!(env = %run_dir.spec.env_id, run = run.as_str(), "joined the run");
+    Ok(Some((link, run_dir)))
+}
+
 /// The keys of the run config an actor reads besides its sections: the algorithm (its
 /// exploration), the seed and the networks it loads weights into. Required: the run's
 /// resolved `config.toml` always has them, and their defaults live with the learner. The env
@@ -302,40 +333,33 @@ impl ActorProcess {
         )
     }
 
-    /// Joins the run `run` of another host through its zenoh endpoints `connect`: asks the
-    /// replay for the run's spec and config (so this host needs no copy of them), waiting with
-    /// backoff while nobody answers and saying what it waits for, then connects as actor `id`.
-    /// `Ok(None)`: `stop` was raised while waiting. A refusal (another protocol version, an
-    /// env that differs in this build) is [`ActorError::Refused`] with the replay's reason.
+    /// Joins the run `run` of another host through its zenoh endpoints `connect` (see
+    /// [`join_run`]), then connects as actor `id`. With `via_relay`, its weights come from
+    /// this host's relay ([`crate::relay`]) instead of its own download. `Ok(None)`: `stop`
+    /// was raised while waiting. A refusal (another protocol version, an env that differs in
+    /// this build) is [`ActorError::Refused`] with the replay's reason.
     pub fn remote(
         connect: &[String],
         transport: &TransportConfig,
         run: &RunId,
         id: u32,
+        via_relay: bool,
         metrics: &Metrics,
         stop: &AtomicBool,
     ) -> Result<Option<Self>, ActorError> {
-        let ask = Hello {
-            role: Role::Actor,
-            id,
-            pid: std::process::id(),
-            spec_hash: 0,
-            net_hash: 0,
-            stream: 0,
-            host: apex_proto::wire::hostname(),
-        };
-        let what = format!(
-            "the replay of run {} at {}",
-            run.as_str(),
-            connect.join(", ")
-        );
-        let Some((link, reply)) = join(connect, transport, run, &ask, &what, stop)? else {
+        let Some((link, run_dir)) = join_run(connect, transport, run, id, stop)? else {
             return Ok(None);
         };
-        let info = RunInfo::decode(&reply, run.hash())?;
-        let origin = format!("run {} at {}", run.as_str(), connect.join(", "));
-        let run_dir = RunDir::from_texts(origin.as_ref(), &info.config_toml, &info.spec_json)?;
-        tracing::info!(env = %run_dir.spec.env_id, run = run.as_str(), "joined the run");
+        let link = match via_relay {
+            false => link,
+            true => {
+                tracing::info!(
+                    "weights come from this host's relay (apex-actor --relay): acting at random until it has them"
+                );
+                let limits = run_dir.section("transport")?;
+                link.with_host_relay(run, &limits, &format!("apex-actor-{id}"))?
+            }
+        };
         Self::open(&run_dir, link, run, id, 0, metrics, JOIN_TIMEOUT).map(Some)
     }
 

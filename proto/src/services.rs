@@ -53,6 +53,14 @@ impl RunId {
         crate::wire::run_hash(&self.0)
     }
 
+    /// The id under which a remote host's weights relay and its actors name their services on
+    /// that host: `<run>.host`. No run has it ('.' is not allowed in a run id), so a relay
+    /// never mixes with the run's own services where both share a host's shared memory (a
+    /// relay beside the learner, a test's network namespaces).
+    pub fn host_relay(&self) -> RunId {
+        Self(format!("{}.host", self.0))
+    }
+
     /// `apex/<run>/<service>`: transitions, weights, priorities, sample-request, sample-reply,
     /// control.
     pub fn service(&self, service: Service) -> String {
@@ -127,6 +135,10 @@ mod tests {
         assert_eq!(
             run.wake(crate::wire::Role::Learner),
             "apex/pendulum_0-a/wake-learner"
+        );
+        assert_eq!(
+            run.host_relay().service(Service::Weights),
+            "apex/pendulum_0-a.host/weights"
         );
         for bad in ["", "a/b", "has space", "dots.are.out", &"x".repeat(65)] {
             assert!(RunId::new(bad).is_err(), "{bad:?}");

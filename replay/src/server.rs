@@ -93,6 +93,9 @@ pub struct ServerStats {
     pub remote_overflowed: u64,
     /// Messages of other hosts' processes that access control refused.
     pub acl_denied: u64,
+    /// Weight snapshots sent to other hosts: one per remote actor, or per host relay (for all
+    /// of its host's actors), per version it got.
+    pub weights_answers: u64,
     /// Transitions the replay held (all of the actors' warm-up) when the learner asked for its
     /// first update batch; `None` before.
     pub trained_from: Option<u64>,
@@ -150,6 +153,7 @@ struct ServerMetrics {
     actors: Counter,
     overflowed: Counter,
     denied: Counter,
+    weights_answers: Counter,
     /// `rejected_total{service, reason}`, created on first use.
     rejected: HashMap<(&'static str, &'static str), Counter>,
     metrics: Metrics,
@@ -164,6 +168,7 @@ impl ServerMetrics {
             evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are lost in transport: actors wait for acknowledgements and re-send what was not taken.", &[]),
             overflowed: m.counter("apex_replay_remote_batches_overflowed_total", "Batches from other hosts dropped on arrival because the queue was full (an actor past its window); their actors re-send them.", &[]),
             denied: m.counter("apex_replay_acl_denied_total", "Messages and declarations of other hosts' processes refused by access control (publishing weights, reading transitions, anything but an actor's part); each kind is logged once with the peer's identity.", &[]),
+            weights_answers: m.counter("apex_replay_weights_answers_total", "Weight snapshots sent to other hosts: one per remote actor, or per host relay (for all of its host's actors), per version it got.", &[]),
             size: m.gauge("apex_replay_size", "Transitions held.", &[]),
             sampled: m.counter("apex_replay_sampled_batches_total", "Minibatches sent to the learner.", &[]),
             samples_per_insert: m.gauge("apex_replay_samples_per_insert", "Sampled transitions per inserted transition (after min_size).", &[]),
@@ -200,10 +205,11 @@ struct State {
     hellos: HashSet<(u32, u32)>,
     /// Each actor's stream of batches, as far as it is taken.
     streams: HashMap<u32, Stream>,
-    /// Remote batches dropped on arrival so far (a full queue), and access-control refusals,
-    /// as the transport counts them.
+    /// Remote batches dropped on arrival so far (a full queue), access-control refusals and
+    /// weights answers, as the transport counts them.
     overflowed: u64,
     denied: u64,
+    weights_answers: u64,
     rng: StdRng,
     pending: VecDeque<SampleRequest>,
     sample: PrioritizedBatch,
@@ -336,6 +342,7 @@ impl Server {
                 .collect(),
             overflowed: 0,
             denied: 0,
+            weights_answers: 0,
             rng: StdRng::seed_from_u64(seed ^ 0x7e91a7),
             pending: VecDeque::new(),
             sample: PrioritizedBatch::default(),
@@ -369,6 +376,7 @@ impl Server {
             stream_gaps: st.streams.values().map(|s| s.gaps.get()).sum(),
             remote_overflowed: m.overflowed.get(),
             acl_denied: m.denied.get(),
+            weights_answers: m.weights_answers.get(),
             trained_from: st.limiter.trained_from(),
             persistence: st.persist.as_ref().map(segments::Persist::stats),
             recovery: st.recovery.clone(),
@@ -410,7 +418,8 @@ impl Server {
     pub fn poll(&mut self) -> Result<(), ServerError> {
         let (io, st) = (&self.io, &mut self.state);
         if let Some(w) = &io.weights {
-            w.pump()?;
+            w.pump(|_| true)?;
+            (st.m.weights_answers).follow(&mut st.weights_answers, w.answered());
         }
         while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
         st.acknowledge(&io.acks);

@@ -107,6 +107,10 @@ pub struct BenchArgs {
     /// Broadcast with --remote: run the subscribers in this network namespace (`ip netns`).
     #[arg(long, requires = "remote")]
     netns: Option<String>,
+    /// Broadcast with --remote: the subscribers share one download through their host's
+    /// relay (`apex-actor --relay`), started beside them.
+    #[arg(long)]
+    relay: bool,
     /// Internal: the other side of a transport bench.
     #[arg(long, hide = true)]
     role: Option<String>,

@@ -13,7 +13,8 @@
 //! - `broadcast`: a policy's weights of about `--bytes` to K subscriber processes; the time from
 //!   send until the last of them holds a decoded policy it can act with (each looks for new
 //!   weights every 100 µs, as an actor does between steps). Peer: `qblob 20000000 20` (one
-//!   receiver, which holds a copy of the bytes).
+//!   receiver, which holds a copy of the bytes). Remote with `--relay`, the subscribers take
+//!   them from their host's relay (`apex-actor --relay`'s code), which downloads each once.
 //!
 //! `--remote tcp|tls|quic`: the other side is on another host, over zenoh, through an
 //! `apex-replay` (the run's router) listening on `--host` (loopback unless given); with
@@ -156,14 +157,23 @@ impl Setup {
     }
 }
 
-/// The other side's link: over zenoh to `connect` (with the bench's certificate from
-/// `certs`), or this host's shared memory.
-fn other_side(run: &RunId, args: &BenchArgs, name: &str) -> Result<Link> {
-    let cfg = TransportConfig {
+/// The other side's transport: the run's limits (the bench's config leaves them at their
+/// defaults) and, remote, the bench's certificate from `certs`.
+fn side_config(args: &BenchArgs) -> TransportConfig {
+    TransportConfig {
         tls: args.certs.as_deref().map(|d| files(d, "bench")),
         ..TransportConfig::default()
-    };
+    }
+}
+
+/// The other side's link: over zenoh to `connect` (beside its host's relay with `--relay`),
+/// or this host's shared memory.
+fn other_side(run: &RunId, args: &BenchArgs, name: &str) -> Result<Link> {
+    let cfg = side_config(args);
     Ok(match args.connect.as_deref() {
+        Some(e) if args.relay => {
+            Link::remote(run, &cfg, &[e.to_string()])?.with_host_relay(run, &cfg, name)?
+        }
         Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
         None => Link::new(run, &cfg, name)?,
     })
@@ -493,8 +503,10 @@ fn policy(bytes: usize) -> Result<(Vec<u8>, u64)> {
 }
 
 pub fn broadcast(args: &BenchArgs) -> Result<()> {
-    if let (Some("subscriber"), Some(id)) = (args.role.as_deref(), &args.run_id) {
-        return subscribe(&RunId::new(id)?, args);
+    match (args.role.as_deref(), &args.run_id) {
+        (Some("subscriber"), Some(id)) => return subscribe(&RunId::new(id)?, args),
+        (Some("relay"), Some(id)) => return relay(&RunId::new(id)?, args),
+        _ => {}
     }
     let run = run_id("broadcast")?;
     let setup = Setup::new(args, "")?;
@@ -505,9 +517,9 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
     }
     let link = Link::new(&run, &TransportConfig::default(), "bench-learner")?;
     let tx = link.sender(Service::Weights)?;
-    let (got_tx, got) = std::sync::mpsc::channel::<(u64, u128)>();
-    for _ in 0..args.actors {
-        // In another network namespace (`--netns`): an actor host behind a real link.
+    // The other side: in another network namespace (`--netns`), an actor host behind a real
+    // link.
+    let side = |role: &str| -> Result<Command> {
         let mut cmd = match &args.netns {
             Some(ns) => {
                 let mut c = Command::new("ip");
@@ -516,12 +528,12 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             }
             None => Command::new(sibling("apex")?),
         };
-        let mut child = dies_with_parent(&mut cmd)
+        dies_with_parent(&mut cmd)
             .args([
                 "bench",
                 "broadcast",
                 "--role",
-                "subscriber",
+                role,
                 "--run-id",
                 run.as_str(),
             ])
@@ -534,8 +546,16 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
                 &args.bytes.to_string(),
             ])
             .args(setup.remote_args())
-            .stdout(Stdio::piped())
-            .spawn()?;
+            .args(args.relay.then_some("--relay"))
+            .env("RUST_LOG", "warn");
+        Ok(cmd)
+    };
+    if args.relay {
+        kids.0.push(side("relay")?.spawn()?);
+    }
+    let (got_tx, got) = std::sync::mpsc::channel::<(u64, u128)>();
+    for _ in 0..args.actors {
+        let mut child = side("subscriber")?.stdout(Stdio::piped()).spawn()?;
         let out = child.stdout.take().context("subscriber stdout")?;
         let got_tx = got_tx.clone();
         std::thread::spawn(move || {
@@ -609,15 +629,24 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
         }
         times.sort_by(f64::total_cmp);
         println!(
-            "RESULT apex broadcast{} {} {:.3} actors={} ms (median of {})",
+            "RESULT apex broadcast{}{} {} {:.3} actors={} ms (median of {})",
             args.remote
                 .map_or(String::new(), |l| format!("-zenoh-{}", l.name())),
+            if args.relay { "-relay" } else { "" },
             args.bytes,
             times[times.len() / 2],
             args.actors,
             times.len()
         );
     }
+    Ok(())
+}
+
+/// A remote host's weights relay, as `apex-actor --relay` runs it, until the bench ends.
+fn relay(run: &RunId, args: &BenchArgs) -> Result<()> {
+    let stop = apex_process::stop_flag()?;
+    let connect = [args.connect.clone().context("a relay needs --connect")?];
+    apex_actor::relay::relay_weights(&connect, &side_config(args), run, &Metrics::new(), &stop)?;
     Ok(())
 }
 

@@ -2,7 +2,8 @@
 //! run learns Pendulum-v1 with every actor remote, over mutual TLS, one actor host's link is cut for 10 s and
 //! restored, and the counts add up (what the actors collected is what the replay took, plus at
 //! most what they counted as dropped or unacknowledged at the end; nothing inserted twice).
-//! And an actor host behind a narrow link still gets a large policy.
+//! An actor host behind a narrow link still gets a large policy, and the actors of one host
+//! behind its weights relay share one download of each policy.
 
 use apex_tests::{Child, Hosts, apex, apex_bin, bin, read_json, test_run_id, text, wait_for};
 use std::path::Path;
@@ -16,35 +17,29 @@ fn log_of(dir: &Path, name: &str) -> String {
     std::fs::read_to_string(dir.join(name)).unwrap_or_default()
 }
 
-#[test]
-fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
-    let hosts = Hosts::new("cut", 2);
-    let dir = tempfile::tempdir().unwrap();
-    // Mutual TLS, as on a real network: the learner's certificate names the addresses the
-    // actor hosts reach it at, each actor host has its own.
-    let certs = dir.path().join("certs");
+/// Mutual TLS, as on a real network, in `dir/certs`: the learner's certificate names the
+/// addresses the `hosts` actor hosts reach it at, and each actor host has its own, `robot-<i>`.
+/// Returns the flags of a host's files by its name.
+fn certs(dir: &Path, hosts: usize) -> impl Fn(&str) -> [String; 6] {
+    let certs = dir.join("certs");
     let c = certs.to_str().unwrap();
-    let cmds: [&[&str]; 4] = [
-        &["certs", "init", "--dir", c],
-        &[
-            "certs",
-            "issue",
-            "learner",
-            "--dir",
-            c,
-            "--host",
-            "10.77.1.1",
-            "--host",
-            "10.77.2.1",
-        ],
-        &["certs", "issue", "robot-1", "--dir", c],
-        &["certs", "issue", "robot-2", "--dir", c],
-    ];
+    let mut learner = vec!["certs", "issue", "learner", "--dir", c];
+    let addrs: Vec<String> = (1..=hosts).map(Hosts::learner_addr).collect();
+    for a in &addrs {
+        learner.extend(["--host", a.as_str()]);
+    }
+    let robots: Vec<String> = (1..=hosts).map(|i| format!("robot-{i}")).collect();
+    let mut cmds = vec![vec!["certs", "init", "--dir", c], learner];
+    cmds.extend(
+        robots
+            .iter()
+            .map(|r| vec!["certs", "issue", r.as_str(), "--dir", c]),
+    );
     for args in cmds {
-        let out = apex(args, Duration::from_secs(30));
+        let out = apex(&args, Duration::from_secs(30));
         assert!(out.status.success(), "{}", text(&out.stderr));
     }
-    let tls = |name: &str| {
+    move |name: &str| {
         let f = |ext: &str| certs.join(format!("{name}.{ext}")).display().to_string();
         [
             "--ca".to_string(),
@@ -54,21 +49,34 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
             "--key".to_string(),
             f("key"),
         ]
-    };
+    }
+}
+
+/// `apex train` on the learner's host with no actors of its own, listening for remote ones
+/// over TLS; its output goes to `dir/train.log`.
+fn learner(hosts: &Hosts, dir: &Path, id: &str, tls: [String; 6]) -> Child {
+    Child::spawn(
+        Hosts::command(&hosts.learner, &apex_bin())
+            .args(["train", "--actors", "0", "--quiet"])
+            .args(["--listen", &format!("tls/0.0.0.0:{PORT}"), "--run-id", id])
+            .args(tls)
+            .arg("--run-dir")
+            .arg(dir.join("run"))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("train.log")).unwrap()),
+    )
+}
+
+#[test]
+fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
+    let hosts = Hosts::new("cut", 2);
+    let dir = tempfile::tempdir().unwrap();
+    let tls = certs(dir.path(), 2);
     let run = dir.path().join("run");
     let id = test_run_id("multi");
     let start = Instant::now();
-    let mut launcher = Child::spawn(
-        Hosts::command(&hosts.learner, &apex_bin())
-            .args(["train", "--actors", "0", "--quiet"])
-            .args(["--listen", &format!("tls/0.0.0.0:{PORT}"), "--run-id", &id])
-            .args(tls("learner"))
-            .arg("--run-dir")
-            .arg(&run)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.path().join("train.log")).unwrap()),
-    );
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"));
     let mut actors: Vec<Child> = hosts
         .actors
         .iter()
@@ -228,4 +236,88 @@ fn an_actor_host_behind_a_12_mbit_link_still_gets_a_20_mb_policy() {
         !err.contains("Closing transport"),
         "the router closed the link: {err}"
     );
+}
+
+/// Two actors on one remote host behind its weights relay (`apex-actor --relay`; the actors
+/// `--via-relay`): both act with the learner's policy, the one that starts late gets it at
+/// once, and the run sends each version to that host once, to the relay, not to each actor.
+#[test]
+fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
+    let hosts = Hosts::new("relay", 1);
+    let dir = tempfile::tempdir().unwrap();
+    let tls = certs(dir.path(), 1);
+    let id = test_run_id("relay");
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"));
+    let endpoint = format!("tls/{}:{PORT}", Hosts::learner_addr(1));
+    let on_host = |name: &str, args: &[&str]| {
+        Child::spawn(
+            Hosts::command(&hosts.actors[0], &bin("apex-actor"))
+                .args(["--connect", &endpoint, "--run-id", &id])
+                .args(tls("robot-1"))
+                .args(args)
+                .arg("--run-dir")
+                .arg(dir.path().join(name))
+                .env("RUST_LOG", "info,apex_actor::relay=debug")
+                .stdout(Stdio::null())
+                .stderr(std::fs::File::create(dir.path().join(format!("{name}.log"))).unwrap()),
+        )
+    };
+    let log = |name: &str| log_of(dir.path(), &format!("{name}.log"));
+    let relayed = || log("relay").matches("weights relayed").count();
+    let mut relay = on_host("relay", &["--relay"]);
+    let mut first = on_host("actor-1", &["--via-relay", "--actor-id", "101"]);
+    wait_for(
+        "the first actor to act with weights",
+        Duration::from_secs(120),
+        || log("actor-1").contains("first weights").then_some(()),
+    );
+    // A late actor gets the relay's newest at once, not at the learner's next version.
+    let mut late = on_host("actor-2", &["--via-relay", "--actor-id", "102"]);
+    wait_for(
+        "the late actor to act with weights",
+        Duration::from_secs(30),
+        || log("actor-2").contains("first weights").then_some(()),
+    );
+    // Versions that both actors had: each would have been downloaded twice without the relay.
+    let before = relayed();
+    wait_for("five more versions", Duration::from_secs(60), || {
+        (relayed() >= before + 5).then_some(())
+    });
+    let status = launcher.terminate(Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "apex train: {status:?} {}",
+        log_of(dir.path(), "train.log")
+    );
+    for (name, child) in [
+        ("relay", &mut relay),
+        ("actor-1", &mut first),
+        ("actor-2", &mut late),
+    ] {
+        let status = wait_for(
+            "the run's end to reach the host",
+            Duration::from_secs(30),
+            || child.0.try_wait().ok().flatten(),
+        );
+        assert!(status.success(), "{name}: {}", log(name));
+        assert!(
+            log(name).contains("the run is over"),
+            "{name}: {}",
+            log(name)
+        );
+    }
+    let stats = read_json(&dir.path().join("run"), "replay-stats.json");
+    assert_eq!(stats["actor_hellos"], 2, "{stats}");
+    assert!(
+        stats["transitions_received"].as_u64().unwrap() > 0,
+        "{stats}"
+    );
+    // One answer per version the relay got (and one in flight at the end, at most); two
+    // actors that asked for themselves would have had one each.
+    let (answers, relayed) = (stats["weights_answers"].as_u64().unwrap(), relayed() as u64);
+    assert!(
+        (relayed..=relayed + 1).contains(&answers),
+        "{answers} answers for {relayed} relayed versions: {stats}"
+    );
+    eprintln!("two actors behind one relay: {relayed} versions, {answers} downloads");
 }

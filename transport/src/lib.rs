@@ -10,7 +10,10 @@
 //! - with `transport.listen` set, the replay is also the run's zenoh router on those endpoints:
 //!   remote actors send it transitions, and it relays the learner's weights to them
 //!   ([`Link::relay`]);
-//! - a remote actor ([`Link::remote`]) speaks zenoh only, to the endpoint it was given.
+//! - a remote actor ([`Link::remote`]) speaks zenoh only, to the endpoint it was given;
+//! - several actors on one remote host can share one weights download: the host's relay
+//!   pulls them over zenoh and publishes them on the host's iceoryx2, where its actors take
+//!   them ([`Link::with_host_relay`]); every other service of theirs still crosses hosts.
 //!
 //! Only transitions, control, weights, acks, stop and join cross hosts ([`net`]); sampling
 //! and priorities stay between the replay and the learner on their host.
@@ -94,6 +97,9 @@ pub(crate) fn ipc_err(
 pub struct Link {
     ipc: Option<ipc::Link>,
     net: Option<net::Net>,
+    /// A remote host's link beside its weights relay: iceoryx2 carries the weights only (under
+    /// [`RunId::host_relay`]'s names), zenoh everything else.
+    host_relay: bool,
     /// Raised by messages from zenoh for the role this process wakes as.
     signal: Option<(Role, Arc<net::Signal>, Arc<AtomicBool>)>,
 }
@@ -106,6 +112,7 @@ impl Link {
         Ok(Self {
             ipc: Some(ipc::Link::new(run, cfg, name)?),
             net: None,
+            host_relay: false,
             signal: None,
         })
     }
@@ -132,6 +139,7 @@ impl Link {
         Ok(Self {
             ipc: Some(ipc),
             net,
+            host_relay: false,
             signal,
         })
     }
@@ -147,20 +155,44 @@ impl Link {
         Ok(Self {
             ipc: None,
             net: Some(net),
+            host_relay: false,
             signal: None,
         })
     }
 
+    /// This remote link, joined to its host's weights relay (`cfg`: the run's limits, as the
+    /// relay has them). For the relay, [`Link::relay`] then pulls the weights over zenoh and
+    /// publishes them on this host; for an actor, its weights receiver takes them from there.
+    /// Either may start first: the actors' receivers connect to a relay that comes (or comes
+    /// back) later.
+    pub fn with_host_relay(
+        mut self,
+        run: &RunId,
+        cfg: &TransportConfig,
+        name: &str,
+    ) -> Result<Self, TransportError> {
+        self.ipc = Some(ipc::Link::new(&run.host_relay(), cfg, name)?);
+        self.host_relay = true;
+        Ok(self)
+    }
+
+    /// Which carriers move `service` on this link: (iceoryx2, zenoh).
+    fn carriers(&self, service: Service) -> (Option<&ipc::Link>, Option<&net::Net>) {
+        // Beside a host relay, iceoryx2 carries the weights only, and zenoh all but them.
+        let weights = service == Service::Weights;
+        let on_host = ipc::carried(service) && (!self.host_relay || weights);
+        let across = net::carried(service) && !(self.host_relay && weights);
+        (
+            self.ipc.as_ref().filter(|_| on_host),
+            self.net.as_ref().filter(|_| across),
+        )
+    }
+
     /// A sender of `service`'s messages on every carrier of this link that carries it.
     pub fn sender(&self, service: Service) -> Result<Sender, TransportError> {
-        let ipc = match &self.ipc {
-            Some(l) if ipc::carried(service) => Some(l.sender(service)?),
-            _ => None,
-        };
-        let net = match &self.net {
-            Some(n) if net::carried(service) => Some(n.sender(service)?),
-            _ => None,
-        };
+        let (ipc, net) = self.carriers(service);
+        let ipc = ipc.map(|l| l.sender(service)).transpose()?;
+        let net = net.map(|n| n.sender(service)).transpose()?;
         if ipc.is_none() && net.is_none() {
             return Err(not_carried(service));
         }
@@ -169,23 +201,14 @@ impl Link {
 
     /// A receiver of `service`'s messages from every carrier of this link that carries it.
     pub fn receiver(&self, service: Service) -> Result<Receiver, TransportError> {
-        let ipc = match &self.ipc {
-            Some(l) if ipc::carried(service) => Some(l.receiver(service)?),
-            _ => None,
-        };
+        let (ipc, net) = self.carriers(service);
+        let ipc = ipc.map(|l| l.receiver(service)).transpose()?;
         let wakes = self.signal.as_ref().map(|(_, s, _)| s.clone());
-        let net = match &self.net {
-            Some(n) if net::carried(service) => Some(n.receiver(service, wakes)?),
-            _ => None,
-        };
+        let net = net.map(|n| n.receiver(service, wakes)).transpose()?;
         if ipc.is_none() && net.is_none() {
             return Err(not_carried(service));
         }
-        Ok(Receiver {
-            ipc,
-            net,
-            net_first: Default::default(),
-        })
+        Ok(Receiver::of(ipc, net))
     }
 
     /// The event that senders to `role` notify (this host's processes only sleep on it).
@@ -212,18 +235,26 @@ impl Link {
             .transpose()
     }
 
-    /// Offers the newest of `service`'s messages on this host to the receivers of other
-    /// hosts: each asks for a newer one than it holds and gets it at its own link's pace
-    /// (the replay relays the learner's weights this way; [`Relay::pump`] forwards).
-    /// `None` on a link that reaches no other host.
+    /// Relays the newest of `service`'s messages between this host and others
+    /// ([`Relay::pump`] forwards). On the run's host (the replay), it offers this host's to
+    /// the receivers of other hosts: each asks for a newer one than it holds and gets it at
+    /// its own link's pace. On a remote host's relay ([`Link::with_host_relay`]), it asks
+    /// for them once for the host and publishes each on it. `None` on a link that reaches
+    /// no other host.
     pub fn relay(&self, service: Service) -> Result<Option<Relay>, TransportError> {
-        match (&self.ipc, &self.net) {
-            (Some(i), Some(n)) => Ok(Some(Relay {
-                from: i.receiver(service)?,
-                to: n.offer(service)?,
-            })),
-            _ => Ok(None),
-        }
+        let (Some(i), Some(n)) = (&self.ipc, &self.net) else {
+            return Ok(None);
+        };
+        Ok(Some(match self.host_relay {
+            false => Relay {
+                from: Receiver::of(Some(i.receiver(service)?), None),
+                to: Onward::Offer(n.offer(service)?),
+            },
+            true => Relay {
+                from: Receiver::of(None, Some(n.receiver(service, None)?)),
+                to: Onward::Host(Box::new(i.sender(service)?)),
+            },
+        }))
     }
 
     /// Asks the run a question; `Ok(None)` when nobody answered within `timeout` (the other
@@ -307,24 +338,59 @@ fn spawn_waker(
     }
 }
 
-/// This host's newest message of a service, offered to other hosts ([`Link::relay`]).
+/// The newest message of a service, relayed between hosts ([`Link::relay`]).
 pub struct Relay {
-    from: ipc::Receiver,
-    to: net::NetOffer,
+    from: Receiver,
+    to: Onward,
+}
+
+/// Where a relay forwards to.
+enum Onward {
+    /// Other hosts, who ask for it.
+    Offer(net::NetOffer),
+    /// This host's receivers, over iceoryx2 (boxed: an iceoryx2 port is large).
+    Host(Box<ipc::Sender>),
 }
 
 impl Relay {
-    /// Offers the newest message that arrived since the last call; returns whether one did.
-    pub fn pump(&self) -> Result<bool, TransportError> {
+    /// Forwards the newest message that arrived since the last call, if it passes `check`
+    /// (the bytes' own decoder: a relay spreads nothing its receivers would refuse); returns
+    /// the bytes forwarded, 0 if none.
+    pub fn pump(&self, check: impl Fn(&[u8]) -> bool) -> Result<usize, TransportError> {
+        if let Onward::Host(s) = &self.to {
+            // Receivers that connected since get the newest at once (the service's history).
+            s.refresh()?;
+        }
         let mut newest = None;
         self.from.drain(|b| newest = Some(b.to_vec()))?;
-        Ok(match newest {
-            Some(b) => {
-                self.to.set(&b);
-                true
+        let Some(b) = newest.filter(|b| check(b)) else {
+            return Ok(0);
+        };
+        match &self.to {
+            Onward::Offer(o) => o.set(&b),
+            Onward::Host(s) => {
+                s.send(&b)?;
             }
-            None => false,
-        })
+        }
+        Ok(b.len())
+    }
+
+    /// This host's receivers connected now (0 for an offer to other hosts, who are not
+    /// counted).
+    pub fn receivers(&self) -> usize {
+        match &self.to {
+            Onward::Offer(_) => 0,
+            Onward::Host(s) => s.receivers(),
+        }
+    }
+
+    /// Messages sent to other hosts' askers so far, one per asker per message it got (0 for
+    /// a host's relay, which asks).
+    pub fn answered(&self) -> u64 {
+        match &self.to {
+            Onward::Offer(o) => o.answered(),
+            Onward::Host(_) => 0,
+        }
     }
 }
 
@@ -406,6 +472,14 @@ pub struct Receiver {
 }
 
 impl Receiver {
+    fn of(ipc: Option<ipc::Receiver>, net: Option<net::NetReceiver>) -> Self {
+        Self {
+            ipc,
+            net,
+            net_first: Default::default(),
+        }
+    }
+
     /// Hands every queued message to `f`, from this host (in place in shared memory) and
     /// from others; returns how many.
     pub fn drain(&self, mut f: impl FnMut(&[u8])) -> Result<usize, TransportError> {

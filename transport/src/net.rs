@@ -211,8 +211,11 @@ impl Net {
                     .and_then(|p| <[u8; 8]>::try_from(p.to_bytes().as_ref()).ok())
                     .map_or(0, u64::from_le_bytes);
                 let Ok(mut o) = held.lock() else { return };
-                match &o.newest {
-                    Some(bytes) if o.serial > have => answer(query, o.serial, bytes.clone()),
+                match o.newest.clone() {
+                    Some(bytes) if o.serial > have => {
+                        o.answered += 1;
+                        answer(query, o.serial, bytes);
+                    }
                     _ => {
                         o.waiting.retain(|(asked, _)| asked.elapsed() < ASK_NEWER);
                         o.waiting.push((std::time::Instant::now(), query));
@@ -352,12 +355,13 @@ impl NetSender {
     }
 }
 
-/// What an offer holds: its newest message, numbered, and the questions waiting for a newer
-/// one than it.
+/// What an offer holds: its newest message, numbered, the questions waiting for a newer
+/// one than it, and how many answers it sent.
 struct Offered {
     serial: u64,
     newest: Option<ZBytes>,
     waiting: Vec<(std::time::Instant, zenoh::query::Query)>,
+    answered: u64,
 }
 
 impl Default for Offered {
@@ -369,6 +373,7 @@ impl Default for Offered {
             serial: now.map_or(0, |d| d.as_micros() as u64),
             newest: None,
             waiting: Vec::new(),
+            answered: 0,
         }
     }
 }
@@ -387,9 +392,16 @@ impl NetOffer {
         o.serial += 1;
         o.newest = Some(z.clone());
         let serial = o.serial;
+        o.answered += o.waiting.len() as u64;
         for (_, query) in o.waiting.drain(..) {
             answer(query, serial, z.clone());
         }
+    }
+
+    /// Answers sent so far: one per asker (a remote actor, or a host's relay) per message it
+    /// got.
+    pub(crate) fn answered(&self) -> u64 {
+        self.state.lock().map_or(0, |o| o.answered)
     }
 }
 

@@ -7,6 +7,8 @@
 //!   the run: it asks the run's replay for both files, waits (with backoff, saying so) while
 //!   the run is not up yet, and exits with the reason and status 78 ([`REFUSED`]) if the run
 //!   refuses it.
+//! - Several actors on one other host: one `apex-actor --connect … --relay` downloads each
+//!   policy once for the host, and each actor started with `--via-relay` takes it from there.
 
 use anyhow::{Context, Result, bail};
 use apex_actor::{ActorError, ActorProcess};
@@ -44,6 +46,14 @@ struct Args {
     cert: Option<PathBuf>,
     #[arg(long, requires = "ca")]
     key: Option<PathBuf>,
+    /// With --connect: do not act; download each new policy once for this host's actors
+    /// started with --via-relay (exits 0 when the run ends).
+    #[arg(long, requires = "connect")]
+    relay: bool,
+    /// With --connect: take the weights from this host's relay (`apex-actor --relay`) instead
+    /// of downloading them; acts at random until the relay has them.
+    #[arg(long, requires = "connect", conflicts_with = "relay")]
+    via_relay: bool,
     /// With --connect: a zenoh config file (JSON5) for what apex leaves at zenoh's defaults.
     #[arg(long, requires = "connect")]
     zenoh_config: Option<PathBuf>,
@@ -134,7 +144,8 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
         std::env::temp_dir().join(format!("apex-actor-{}-{id}", run_id.as_str()))
     });
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    process::serve_metrics(metrics, &dir, "actor", args.metrics_port.unwrap_or(0))?;
+    let role = if args.relay { "relay" } else { "actor" };
+    process::serve_metrics(metrics, &dir, role, args.metrics_port.unwrap_or(0))?;
     let tls = match (&args.ca, &args.cert, &args.key) {
         (Some(ca), Some(cert), Some(key)) => Some(TlsFiles {
             ca: ca.clone(),
@@ -151,8 +162,20 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
         tls,
         ..TransportConfig::default()
     };
-    let joined = ActorProcess::remote(&args.connect, &transport, &run_id, id, metrics, stop)
-        .context("joining the run")?;
+    if args.relay {
+        return apex_actor::relay::relay_weights(&args.connect, &transport, &run_id, metrics, stop)
+            .context("relaying the run's weights");
+    }
+    let joined = ActorProcess::remote(
+        &args.connect,
+        &transport,
+        &run_id,
+        id,
+        args.via_relay,
+        metrics,
+        stop,
+    )
+    .context("joining the run")?;
     let Some(mut actor) = joined else {
         tracing::info!("stopped before the run answered");
         return Ok(());
