@@ -601,6 +601,7 @@ impl ActorProcess {
                         "first weights: acting with the policy"
                     );
                 }
+                tracing::debug!(actor = self.id, version, "weights loaded");
                 self.policy = Some(policy);
                 self.version = Some(version);
                 self.m.version.set(version as f64);

@@ -240,7 +240,8 @@ fn an_actor_host_behind_a_12_mbit_link_still_gets_a_20_mb_policy() {
 
 /// Two actors on one remote host behind its weights relay (`apex-actor --relay`; the actors
 /// `--via-relay`): both act with the learner's policy, the one that starts late gets it at
-/// once, and the run sends each version to that host once, to the relay, not to each actor.
+/// once, a relay killed with -9 and started again serves them again, and the run sends each
+/// version to that host once, to the relay, not to each actor.
 #[test]
 fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
     let hosts = Hosts::new("relay", 1);
@@ -257,13 +258,22 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
                 .args(args)
                 .arg("--run-dir")
                 .arg(dir.path().join(name))
-                .env("RUST_LOG", "info,apex_actor::relay=debug")
+                .env(
+                    "RUST_LOG",
+                    "info,apex_actor::relay=debug,apex_actor::process=debug",
+                )
                 .stdout(Stdio::null())
                 .stderr(std::fs::File::create(dir.path().join(format!("{name}.log"))).unwrap()),
         )
     };
     let log = |name: &str| log_of(dir.path(), &format!("{name}.log"));
-    let relayed = || log("relay").matches("weights relayed").count();
+    let relayed = || {
+        ["relay", "relay-2"]
+            .iter()
+            .map(|r| log(r).matches("weights relayed").count())
+            .sum::<usize>()
+    };
+    let loaded = |name: &str| log(name).matches("weights loaded").count();
     let mut relay = on_host("relay", &["--relay"]);
     let mut first = on_host("actor-1", &["--via-relay", "--actor-id", "101"]);
     wait_for(
@@ -283,6 +293,16 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
     wait_for("five more versions", Duration::from_secs(60), || {
         (relayed() >= before + 5).then_some(())
     });
+    // The relay dies without a word; another takes its place, and both actors go on loading.
+    relay.0.kill().unwrap();
+    relay.0.wait().unwrap();
+    let (one, two) = (loaded("actor-1"), loaded("actor-2"));
+    let mut relay = on_host("relay-2", &["--relay"]);
+    wait_for(
+        "the actors to load the new relay's weights",
+        Duration::from_secs(60),
+        || (loaded("actor-1") >= one + 3 && loaded("actor-2") >= two + 3).then_some(()),
+    );
     let status = launcher.terminate(Duration::from_secs(60));
     assert!(
         status.is_some_and(|s| s.success()),
@@ -290,7 +310,7 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
         log_of(dir.path(), "train.log")
     );
     for (name, child) in [
-        ("relay", &mut relay),
+        ("relay-2", &mut relay),
         ("actor-1", &mut first),
         ("actor-2", &mut late),
     ] {
@@ -312,11 +332,12 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
         stats["transitions_received"].as_u64().unwrap() > 0,
         "{stats}"
     );
-    // One answer per version the relay got (and one in flight at the end, at most); two
-    // actors that asked for themselves would have had one each.
+    // One answer per version a relay got (and, at most, one the killed relay got but did not
+    // publish and one in flight at the end); two actors that asked for themselves would have
+    // had one each.
     let (answers, relayed) = (stats["weights_answers"].as_u64().unwrap(), relayed() as u64);
     assert!(
-        (relayed..=relayed + 1).contains(&answers),
+        (relayed..=relayed + 2).contains(&answers),
         "{answers} answers for {relayed} relayed versions: {stats}"
     );
     eprintln!("two actors behind one relay: {relayed} versions, {answers} downloads");
