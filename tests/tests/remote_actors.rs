@@ -177,13 +177,13 @@ fn a_replay_killed_under_remote_actors_comes_back_on_its_endpoint_and_they_go_on
 fn listening_replay(
     dir: &Path,
     id: &str,
-    endpoint: &str,
+    endpoints: &[&str],
     extra: &str,
 ) -> (Child, std::net::SocketAddr) {
     start_replay(
         dir,
         id,
-        &format!("[transport]\nlisten = [\"{endpoint}\"]\n{extra}"),
+        &format!("[transport]\nlisten = {endpoints:?}\n{extra}"),
     )
 }
 
@@ -192,7 +192,7 @@ fn the_run_refuses_an_actor_of_another_version_or_env_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("refuse");
-    let (mut server, addr) = listening_replay(dir.path(), &id, &endpoint, "");
+    let (mut server, addr) = listening_replay(dir.path(), &id, &[&endpoint], "");
     let run = RunId::new(&id).unwrap();
     let link = Link::remote(
         &run,
@@ -292,13 +292,18 @@ fn tls(dir: &Path, name: &str) -> TlsFiles {
 }
 
 /// A replay alone on a TLS `endpoint`, with the learner's certificate of `certs`.
-fn tls_replay(dir: &Path, id: &str, endpoint: &str, certs: &Path) -> (Child, std::net::SocketAddr) {
+fn tls_replay(
+    dir: &Path,
+    id: &str,
+    endpoints: &[&str],
+    certs: &Path,
+) -> (Child, std::net::SocketAddr) {
     let t = tls(certs, "learner");
     let extra = format!(
         "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",
         t.ca, t.cert, t.key
     );
-    listening_replay(dir, id, endpoint, &extra)
+    listening_replay(dir, id, endpoints, &extra)
 }
 
 #[test]
@@ -308,9 +313,10 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     certs(&ours, &["learner", "robot-1"]);
     certs(&theirs, &["robot-2"]);
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let quic = format!("quic/127.0.0.1:{}", free_port());
     let id = test_run_id("tls");
     let run = RunId::new(&id).unwrap();
-    let (mut server, addr) = tls_replay(dir.path(), &id, &endpoint, &ours);
+    let (mut server, addr) = tls_replay(dir.path(), &id, &[&endpoint, &quic], &ours);
     let hello = actor_hello(run.hash(), 7, 0);
     // With a certificate of the run's CA: answered.
     let good = TransportConfig {
@@ -337,15 +343,20 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     // Another run's CA (the actor cannot trust the router), or a certificate of another CA
     // (the router cannot trust the actor): the actor ends with an error that names the
     // refusal and its files, instead of retrying for ever.
+    // Over TCP (tls/) and inside QUIC (quic/) alike.
     let other = tls(&theirs, "robot-2");
     let ca = tls(&ours, "robot-1").ca;
-    for (ca, refusal) in [(&other.ca, "invalid peer certificate"), (&ca, "alert")] {
+    let cases = [(&other.ca, "invalid peer certificate"), (&ca, "alert")];
+    for (to, (ca, refusal)) in [&endpoint, &quic]
+        .into_iter()
+        .flat_map(|e| cases.map(|c| (e, c)))
+    {
         let started = Instant::now();
         let out = apex_tests::run_bin(
             "apex-actor",
             &[
                 "--connect",
-                &endpoint,
+                to,
                 "--run-id",
                 &id,
                 "--run-dir",
@@ -363,7 +374,7 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         // The status a supervisor does not restart (systemd's RestartPreventExitStatus).
         assert_eq!(out.status.code(), Some(78), "{err}");
         assert!(
-            err.contains("TLS handshake") && err.contains(refusal),
+            err.contains(&format!("TLS handshake with {to}")) && err.contains(refusal),
             "{err}"
         );
         assert!(err.contains(ca.to_str().unwrap()), "{err}");
@@ -396,7 +407,7 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let id = test_run_id("acl");
     let run = RunId::new(&id).unwrap();
-    let (mut server, addr) = tls_replay(dir.path(), &id, &endpoint, &certs_dir);
+    let (mut server, addr) = tls_replay(dir.path(), &id, &[&endpoint], &certs_dir);
     let remote = |name: &str| {
         let cfg = TransportConfig {
             tls: Some(tls(&certs_dir, name)),

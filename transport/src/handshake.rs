@@ -1,11 +1,11 @@
-//! One TLS handshake tried before zenoh opens a client session to a `tls/` endpoint. zenoh
-//! retries a failed handshake for as long as the session lives and says why only in its log,
-//! so an actor given another run's CA, or a certificate the run's CA did not issue, would wait
-//! for ever for a run that will never let it in. The handshake here is the one zenoh makes
-//! (TLS 1.3, ring, the run's CA as the only root, the actor's certificate for mutual TLS, the
-//! router's certificate checked against the endpoint's host): a refusal is an error that names
-//! the files, while an endpoint that does not answer yet is left to zenoh's retries. `quic/`
-//! endpoints are not checked here (their refusals are in zenoh's log only).
+//! One TLS handshake tried before zenoh opens a client session to a `tls/` or `quic/`
+//! endpoint. zenoh retries a failed handshake for as long as the session lives and says why
+//! only in its log, so an actor given another run's CA, or a certificate the run's CA did not
+//! issue, would wait for ever for a run that will never let it in. The handshake here is the
+//! one zenoh makes (TLS 1.3, ring, the run's CA as the only root, the actor's certificate for
+//! mutual TLS, the router's certificate checked against the endpoint's host; over TCP, or
+//! inside QUIC with quinn and zenoh's ALPN protocols): a refusal is an error that names the
+//! files, while an endpoint that does not answer yet is left to zenoh's retries.
 
 use crate::{TlsFiles, TransportError};
 use rustls::pki_types::pem::PemObject;
@@ -22,9 +22,13 @@ const STEP: Duration = Duration::from_secs(3);
 /// in TLS 1.3 the client is done before the server has checked it, and a refusal is an alert.
 const VERDICT: Duration = Duration::from_millis(500);
 
-/// Makes the handshake with the router at `endpoint` (`tls/host:port`): [`TransportError::Tls`]
-/// if either side refused the other's certificate, `Ok` if it let this side in or nothing
-/// answered (not up yet, unreachable: zenoh's retries wait for it).
+/// zenoh's QUIC ALPN protocols, as its QUIC link offers them (`zenoh-link-commons`,
+/// `quic/utils.rs`): a router that shares none would refuse the handshake for that alone.
+const QUIC_ALPN: [&[u8]; 5] = [b"zenoh-ms-mr", b"zenoh-ms", b"zenoh-mr", b"zenoh", b"hq-29"];
+
+/// Makes the handshake with the router at `endpoint` (`tls/host:port` or `quic/host:port`):
+/// [`TransportError::Tls`] if either side refused the other's certificate, `Ok` if it let
+/// this side in or nothing answered (not up yet, unreachable: zenoh's retries wait for it).
 pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<(), TransportError> {
     let refused = |why: String| TransportError::Tls {
         endpoint: endpoint.to_string(),
@@ -32,16 +36,22 @@ pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<(), TransportError
         ca: tls.ca.clone(),
         cert: tls.cert.clone(),
     };
-    let address = endpoint
-        .strip_prefix("tls/")
-        .and_then(|a| a.split(['?', '#']).next())
-        .ok_or_else(|| refused("not a tls/host:port endpoint".into()))?;
+    let (quic, rest) = match endpoint.split_once('/') {
+        Some(("tls", rest)) => (false, rest),
+        Some(("quic", rest)) => (true, rest),
+        _ => return Err(refused("not a tls/ or quic/ host:port endpoint".into())),
+    };
+    let address = rest.split(['?', '#']).next().unwrap_or_default();
     let (host, _) = address
         .rsplit_once(':')
         .ok_or_else(|| refused("the endpoint has no port".into()))?;
-    let name = ServerName::try_from(host.trim_matches(['[', ']']).to_string())
+    let host = host.trim_matches(['[', ']']);
+    let name = ServerName::try_from(host.to_string())
         .map_err(|e| refused(format!("{host} is not a host name: {e}")))?;
     let config = client_config(tls).map_err(refused)?;
+    if quic {
+        return check_quic(address, host, config).map_err(refused);
+    }
     let Some(socket) = address
         .to_socket_addrs()
         .ok()
@@ -63,6 +73,63 @@ pub(crate) fn check(endpoint: &str, tls: &TlsFiles) -> Result<(), TransportError
         Ok(_) => Ok(()),
         Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(()),
         Err(e) => verdict(e).map_err(refused),
+    }
+}
+
+/// [`check`] inside QUIC: the router's refusal of this side's certificate comes as the close of
+/// a connection whose handshake this side had completed.
+fn check_quic(address: &str, host: &str, mut config: ClientConfig) -> Result<(), String> {
+    let Some(addr) = address.to_socket_addrs().ok().and_then(|mut a| a.next()) else {
+        return Ok(());
+    };
+    config.alpn_protocols = QUIC_ALPN.iter().map(|p| p.to_vec()).collect();
+    let crypto =
+        quinn::crypto::rustls::QuicClientConfig::try_from(config).map_err(|e| e.to_string())?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| format!("a runtime for the QUIC check: {e}"))?;
+    runtime.block_on(async {
+        let local = match addr {
+            std::net::SocketAddr::V4(_) => "0.0.0.0:0",
+            std::net::SocketAddr::V6(_) => "[::]:0",
+        };
+        let Ok(mut client) = quinn::Endpoint::client(local.parse().map_err(|e| format!("{e}"))?)
+        else {
+            return Ok(());
+        };
+        client.set_default_client_config(quinn::ClientConfig::new(Arc::new(crypto)));
+        let connecting = client.connect(addr, host).map_err(|e| e.to_string())?;
+        let conn = match tokio::time::timeout(STEP, connecting).await {
+            Ok(Ok(conn)) => conn,
+            Ok(Err(e)) => return quic_verdict(e),
+            Err(_) => return Ok(()),
+        };
+        let verdict = match tokio::time::timeout(VERDICT, conn.closed()).await {
+            Ok(e) => quic_verdict(e),
+            Err(_) => Ok(()),
+        };
+        conn.close(0u32.into(), b"checked");
+        verdict
+    })
+}
+
+/// A failed QUIC step: a TLS alert (a certificate refused, by either side) is the answer;
+/// anything else (a timeout, a reset) says only that the router did not finish, so `Ok`.
+fn quic_verdict(e: quinn::ConnectionError) -> Result<(), String> {
+    // QUIC carries TLS alerts as the transport error codes 0x100 + alert (RFC 9001, 4.8).
+    let tls_alert = |code: quinn::TransportErrorCode| (0x100..0x200).contains(&u64::from(code));
+    match e {
+        // rustls' own words, as over TCP ("invalid peer certificate: …").
+        quinn::ConnectionError::TransportError(t) if tls_alert(t.code) => Err(match t.reason {
+            r if r.is_empty() => t.code.to_string(),
+            r => r,
+        }),
+        quinn::ConnectionError::ConnectionClosed(c) if tls_alert(c.error_code) => {
+            let alert = rustls::AlertDescription::from(u64::from(c.error_code) as u8);
+            Err(format!("received fatal alert: {alert:?}"))
+        }
+        _ => Ok(()),
     }
 }
 

@@ -154,7 +154,10 @@ impl Net {
             && c.get_json("transport/link/tls/verify_name_on_connect")
                 .map_or(true, |v| v.trim() != "false")
         {
-            for e in endpoints.iter().filter(|e| e.starts_with("tls/")) {
+            for e in endpoints
+                .iter()
+                .filter(|e| e.starts_with("tls/") || e.starts_with("quic/"))
+            {
                 crate::handshake::check(e, tls)?;
             }
         }
