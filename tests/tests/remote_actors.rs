@@ -380,14 +380,17 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
         assert!(err.contains(ca.to_str().unwrap()), "{err}");
         assert!(started.elapsed() < Duration::from_secs(20), "{err}");
     }
-    // No certificate at all for a tls/ endpoint: refused before connecting.
-    let out = apex_tests::run_bin(
-        "apex-actor",
-        &["--connect", &endpoint, "--run-id", &id],
-        Duration::from_secs(30),
-    );
-    assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("--ca"), "{}", text(&out.stderr));
+    // No certificate at all for a tls/ or quic/ endpoint: refused before connecting.
+    for to in [&endpoint, &quic] {
+        let out = apex_tests::run_bin(
+            "apex-actor",
+            &["--connect", to, "--run-id", &id],
+            Duration::from_secs(30),
+        );
+        let err = text(&out.stderr);
+        assert!(!out.status.success());
+        assert!(err.contains(&format!("{to} needs --ca")), "{err}");
+    }
     // Only the good actor's question reached the replay: nobody else was even refused.
     let page = fetch(addr, "/metrics").unwrap();
     for (metric, n) in [

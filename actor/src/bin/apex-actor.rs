@@ -38,7 +38,7 @@ struct Args {
     /// act for that run instead of one in --run-dir.
     #[arg(long, requires = "run_id")]
     connect: Vec<String>,
-    /// With --connect to a tls/ endpoint: the run's CA certificate, and this actor's
+    /// With --connect to a tls/ or quic/ endpoint: the run's CA certificate, and this actor's
     /// certificate and key (`apex certs issue NAME` on the machine with the CA).
     #[arg(long, requires_all = ["connect", "cert", "key"])]
     ca: Option<PathBuf>,
@@ -154,8 +154,9 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
         }),
         _ => None,
     };
-    if tls.is_none() && args.connect.iter().any(|e| e.starts_with("tls/")) {
-        bail!("a tls/ endpoint needs --ca, --cert and --key (apex certs issue NAME makes them)");
+    let secured = |e: &&String| e.starts_with("tls/") || e.starts_with("quic/");
+    if let (None, Some(e)) = (&tls, args.connect.iter().find(secured)) {
+        bail!("{e} needs --ca, --cert and --key (apex certs issue NAME makes them)");
     }
     let transport = TransportConfig {
         zenoh_config: args.zenoh_config.clone(),
