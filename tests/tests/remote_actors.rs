@@ -54,9 +54,10 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     let run = dir.path().join("run");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("remote");
-    // One actor is up before the run: it waits, saying what for, and joins when it comes.
+    // One actor is up 30 s before the run: it waits, its backoff at its longest by then,
+    // saying what for, and joins when the run comes.
     let mut early = remote_actor(dir.path(), &endpoint, &id, 100);
-    std::thread::sleep(Duration::from_secs(3));
+    std::thread::sleep(Duration::from_secs(30));
     let start = Instant::now();
     let launcher = Child::spawn(
         train_listening(&run, &endpoint, &id)
@@ -89,8 +90,9 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
         assert!(log.contains("joined the run"), "actor {id}: {log}");
     }
     let early_log = std::fs::read_to_string(dir.path().join("actor-100.log")).unwrap();
+    // Said again every 10 s while it waited.
     assert!(
-        early_log.contains("waiting for the replay of run"),
+        early_log.matches("waiting for the replay of run").count() >= 3,
         "{early_log}"
     );
     assert_eq!(
