@@ -170,12 +170,13 @@ fn side_config(args: &BenchArgs) -> TransportConfig {
 /// or this host's shared memory.
 fn other_side(run: &RunId, args: &BenchArgs, name: &str) -> Result<Link> {
     let cfg = side_config(args);
-    Ok(match args.connect.as_deref() {
-        Some(e) if args.relay => {
-            Link::remote(run, &cfg, &[e.to_string()])?.with_host_relay(run, &cfg, name)?
-        }
-        Some(e) => Link::remote(run, &cfg, &[e.to_string()])?,
-        None => Link::new(run, &cfg, name)?,
+    let Some(e) = args.connect.as_deref() else {
+        return Ok(Link::new(run, &cfg, name)?);
+    };
+    let link = Link::remote(run, &cfg, &[e.to_string()])?;
+    Ok(match args.relay {
+        true => link.with_host_relay(run, &cfg, name)?,
+        false => link,
     })
 }
 

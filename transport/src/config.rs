@@ -60,6 +60,12 @@ pub struct TlsFiles {
     pub key: PathBuf,
 }
 
+/// Whether a zenoh endpoint runs TLS and so needs [`TlsFiles`]: `tls/` (over TCP) and
+/// `quic/`.
+pub fn secured(endpoint: &str) -> bool {
+    endpoint.starts_with("tls/") || endpoint.starts_with("quic/")
+}
+
 impl TransportConfig {
     /// Refuses a bad `run_id`, and an endpoint apex cannot serve safely, naming it: plaintext
     /// beyond loopback without `insecure`, `tls/` or `quic/` without `tls` files, any other
@@ -80,7 +86,7 @@ impl TransportConfig {
         }
         let listen = |reason: String| Err(("transport.listen", reason));
         for e in &self.listen {
-            if e.starts_with("tls/") || e.starts_with("quic/") {
+            if secured(e) {
                 if self.tls.is_none() {
                     return listen(format!(
                         "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"

@@ -36,7 +36,7 @@ mod handshake;
 mod ipc;
 pub mod net;
 
-pub use config::{TlsFiles, TransportConfig};
+pub use config::{TlsFiles, TransportConfig, secured};
 pub use net::Served;
 
 use apex_proto::wire::Role;

@@ -154,10 +154,7 @@ impl Net {
             && c.get_json("transport/link/tls/verify_name_on_connect")
                 .map_or(true, |v| v.trim() != "false")
         {
-            for e in endpoints
-                .iter()
-                .filter(|e| e.starts_with("tls/") || e.starts_with("quic/"))
-            {
+            for e in endpoints.iter().filter(|e| crate::secured(e)) {
                 crate::handshake::check(e, tls)?;
             }
         }

@@ -15,7 +15,7 @@ use apex_actor::{ActorError, ActorProcess};
 use apex_process::{self as process, RunArgs};
 use apex_proto::{RunDir, RunId};
 use apex_telemetry::Metrics;
-use apex_transport::{TlsFiles, TransportConfig};
+use apex_transport::{TlsFiles, TransportConfig, secured};
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -154,8 +154,7 @@ fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -
         }),
         _ => None,
     };
-    let secured = |e: &&String| e.starts_with("tls/") || e.starts_with("quic/");
-    if let (None, Some(e)) = (&tls, args.connect.iter().find(secured)) {
+    if let (None, Some(e)) = (&tls, args.connect.iter().find(|e| secured(e))) {
         bail!("{e} needs --ca, --cert and --key (apex certs issue NAME makes them)");
     }
     let transport = TransportConfig {
