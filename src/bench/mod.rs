@@ -61,6 +61,10 @@ pub struct BenchArgs {
     /// Update, infer: actor and critics as MLP-DenseNets, as the presets (the peer's `dense`).
     #[arg(long)]
     dense: bool,
+    /// Update: the learner's threads (`learner.threads`; 0 = every core), as the peer's
+    /// `threads` argument, whose default is 2.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
     /// Timed repetitions; each prints one RESULT line.
     #[arg(long, default_value_t = 5)]
     reps: usize,

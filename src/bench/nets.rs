@@ -34,6 +34,7 @@ fn peer_config(args: &BenchArgs) -> LearnerConfig {
     };
     LearnerConfig {
         batch_size: BATCH,
+        threads: args.threads,
         ofenet: OfenetConfig {
             layers: 8,
             total_units: 240,
@@ -57,9 +58,13 @@ fn agent(args: &BenchArgs) -> Result<Agent> {
     Ok(Agent::new(&cfg, OBS, ACT, apex_nets::device(cfg.device)?))
 }
 
-/// `apex`, `apex-bn`, `apex-dense` or `apex-bn-dense`, as the peer names the same networks.
+/// `apex`, `apex-bn`, `apex-dense` or `apex-bn-dense`, as the peer names the same networks;
+/// `apex-1t-…` with `--threads 1`, as the peer names a thread count other than its default 2.
 fn name(args: &BenchArgs) -> String {
     let mut name = "apex".to_string();
+    if ![0, 2].contains(&args.threads) {
+        name.push_str(&format!("-{}t", args.threads));
+    }
     for (on, flag) in [(args.bn, "-bn"), (args.dense, "-dense")] {
         if on {
             name.push_str(flag);
