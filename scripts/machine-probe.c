@@ -96,18 +96,20 @@ static double wake_us(void) {
   return dt / (2.0 * HANDS) * 1e6;
 }
 
+// The best of `runs` readings: the lowest for a time, the highest for a rate.
+static double best(double (*probe)(void), int runs, int lowest) {
+  double b = probe();
+  for (int r = 1; r < runs; r++) {
+    double v = probe();
+    if (lowest ? v < b : v > b) b = v;
+  }
+  return b;
+}
+
 int main(void) {
-  double ghz = 0;
-  for (int r = 0; r < 3; r++) {
-    double g = clock_ghz();
-    if (g > ghz) ghz = g;
-  }
+  double ghz = best(clock_ghz, 3, 0);
   double gbs = copy_gbs();
-  double wake = 1e9;
-  for (int r = 0; r < 3; r++) {
-    double w = wake_us();
-    if (w < wake) wake = w;
-  }
+  double wake = best(wake_us, 3, 1);
   printf("core clock %.2f GHz (dependent adds), memory %.1f GB/s (memcpy of 512 MB, read + write), "
          "wake-up %.1f us (a blocked thread woken from the other side); best of 3-5 each\n",
          ghz, gbs, wake);
