@@ -179,20 +179,21 @@ impl Agent {
 
     fn update_here(&mut self, batch: &Batch, weights: Option<&[f32]>) -> UpdateStats {
         let t = self.tensors(batch, weights);
-        let (cfg, grad_steps) = (&self.cfg, self.grad_steps);
-        let (aux_loss, mut stats) = match cfg.concurrent_aux && self.pool.is_some() {
+        let (cfg, grad_steps, parallel) = (&self.cfg, self.grad_steps, self.pool.is_some());
+        let (aux_loss, mut stats) = match cfg.concurrent_aux && parallel {
             true => {
                 let view = self.features.view();
                 let (features, rl) = (&mut self.features, &mut self.rl);
                 rayon::join(
                     || features.aux_step(&t.s, &t.a, &t.s_next),
-                    || rl_step(rl, cfg, &t, &view, grad_steps),
+                    || rl_step(rl, cfg, &t, &view, grad_steps, parallel),
                 )
             }
             false => {
                 let aux_loss = self.features.aux_step(&t.s, &t.a, &t.s_next);
                 let view = self.features.view();
-                (aux_loss, rl_step(&mut self.rl, cfg, &t, &view, grad_steps))
+                let stats = rl_step(&mut self.rl, cfg, &t, &view, grad_steps, parallel);
+                (aux_loss, stats)
             }
         };
         self.aux_steps += u64::from(aux_loss.is_some());
@@ -256,16 +257,18 @@ impl Agent {
     }
 }
 
-/// The RL half of an update: SAC's or TD3's, on the features of `view`.
+/// The RL half of an update: SAC's or TD3's, on the features of `view`; `parallel` when it
+/// runs in the learner's pool.
 fn rl_step(
     rl: &mut Rl,
     cfg: &LearnerConfig,
     t: &BatchTensors,
     view: &FeatureView,
     grad_steps: u64,
+    parallel: bool,
 ) -> UpdateStats {
     match cfg.algo {
-        Algo::Sac => crate::sac::update(rl, cfg, t, view),
+        Algo::Sac => crate::sac::update(rl, cfg, t, view, parallel),
         Algo::Td3 => crate::td3::update(rl, cfg, t, view, grad_steps),
     }
 }

@@ -69,30 +69,6 @@ impl Rl {
         from_rows(&v, n, self.act_dim, &self.data)
     }
 
-    /// `min_θ Σ_i w (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½; `w` = 1 unless
-    /// the batch is prioritized); returns the loss, the mean of `Q1` and `|Q1 − y|` per row.
-    pub(crate) fn critic_step(
-        &mut self,
-        cfg: &LearnerConfig,
-        z_sa: Tensor<2>,
-        y: Tensor<2>,
-        w: Option<&Tensor<2>>,
-    ) -> (f32, f32, Vec<f32>) {
-        let (q1, q2) = self.critic.forward(z_sa);
-        let q1_plain = q1.clone().without_autodiff();
-        let q_mean = q1_plain.clone().mean().into_scalar::<f32>();
-        let td_abs = to_vec((q1_plain - y.clone().without_autodiff()).abs());
-        let (e1, e2) = ((q1 - y.clone()).square(), (q2 - y).square());
-        let loss = match w {
-            Some(w) => (e1 * w.clone()).mean() + (e2 * w.clone()).mean(),
-            None => e1.mean() + e2.mean(),
-        };
-        let value = loss.clone().into_scalar::<f32>();
-        let grads = loss.backward();
-        self.opt_critic.step(cfg.lr.critic, &mut self.critic, grads);
-        (value, q_mean, td_abs)
-    }
-
     /// Target critics (and TD3's target actor) follow the online ones.
     pub(crate) fn track_targets(&mut self, tau: f64) {
         // Moved through, not cloned, so `polyak` updates the targets' buffers in place.
@@ -103,4 +79,29 @@ impl Rl {
             self.actor_target = Some(polyak(t, &self.actor, tau));
         }
     }
+}
+
+/// `min_θ Σ_i w (Q_i(z_sa) − y)²` for both critics (eq. 3.2, without the ½; `w` = 1 unless
+/// the batch is prioritized); returns the loss, the mean of `Q1` and `|Q1 − y|` per row.
+pub(crate) fn critic_step(
+    critic: &mut TwinCritic,
+    opt: &mut Adam,
+    cfg: &LearnerConfig,
+    z_sa: Tensor<2>,
+    y: Tensor<2>,
+    w: Option<&Tensor<2>>,
+) -> (f32, f32, Vec<f32>) {
+    let (q1, q2) = critic.forward(z_sa);
+    let q1_plain = q1.clone().without_autodiff();
+    let q_mean = q1_plain.clone().mean().into_scalar::<f32>();
+    let td_abs = to_vec((q1_plain - y.clone().without_autodiff()).abs());
+    let (e1, e2) = ((q1 - y.clone()).square(), (q2 - y).square());
+    let loss = match w {
+        Some(w) => (e1 * w.clone()).mean() + (e2 * w.clone()).mean(),
+        None => e1.mean() + e2.mean(),
+    };
+    let value = loss.clone().into_scalar::<f32>();
+    let grads = loss.backward();
+    opt.step(cfg.lr.critic, critic, grads);
+    (value, q_mean, td_abs)
 }

@@ -3,7 +3,7 @@
 
 use crate::config::LearnerConfig;
 use crate::features::FeatureView;
-use crate::rl::{BatchTensors, Rl, UpdateStats};
+use crate::rl::{BatchTensors, Rl, UpdateStats, critic_step};
 
 /// `grad_steps`: updates done before this one (the actor's delay counts them).
 pub fn update(
@@ -31,7 +31,14 @@ pub fn update(
     let a_next = (actor_target.mean_action(z_s_next.clone()) + noise).clamp(-1.0, 1.0);
     let q_next = agent.critic_target.min_q(f.target_z_sa(z_s_next, a_next));
     let y = t.r.clone() + t.not_done.clone() * q_next.mul_scalar(gamma);
-    let (critic_loss, q_mean, td_abs) = agent.critic_step(cfg, z_sa, y, t.w.as_ref());
+    let (critic_loss, q_mean, td_abs) = critic_step(
+        &mut agent.critic,
+        &mut agent.opt_critic,
+        cfg,
+        z_sa,
+        y,
+        t.w.as_ref(),
+    );
 
     // Delayed actor: max_φ Q1(s, μ_φ(s)), then targets.
     let mut actor_loss = None;

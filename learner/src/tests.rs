@@ -45,7 +45,7 @@ fn an_rl_step_leaves_ofenet_alone_and_moves_actor_and_critics() {
         let t = agent.tensors(&batch, None);
         let view = agent.features.view();
         let stats = match algo {
-            Algo::Sac => sac::update(&mut agent.rl, &agent.cfg, &t, &view),
+            Algo::Sac => sac::update(&mut agent.rl, &agent.cfg, &t, &view, false),
             Algo::Td3 => td3::update(&mut agent.rl, &agent.cfg, &t, &view, 0),
         };
         assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_some());
@@ -155,7 +155,7 @@ fn the_update_after_a_checkpoint_reload_is_the_update_without_one() {
 }
 
 #[test]
-fn a_concurrent_update_is_the_rl_step_on_the_features_from_before_the_aux_step() {
+fn a_concurrent_update_is_the_serial_rl_step_on_the_features_from_before_the_aux_step() {
     // Wide enough critics for the learner's pool (the only case the two steps overlap in).
     let mut cfg = pendulum_config();
     cfg.critic.units = 256;
@@ -170,11 +170,12 @@ fn a_concurrent_update_is_the_rl_step_on_the_features_from_before_the_aux_step()
     let mut ordered = Agent::new(&cfg, 3, 1, Device::flex());
     for _ in 0..3 {
         concurrent.update(&batch);
-        // By hand: the view first, then the aux step, then the RL step on that view.
+        // By hand, one step after the other: the view, the aux step, then the RL step on that
+        // view, its critic step before its actor step (the pool runs all three at once).
         let t = ordered.tensors(&batch, None);
         let view = ordered.features.view();
         ordered.features.aux_step(&t.s, &t.a, &t.s_next);
-        sac::update(&mut ordered.rl, &ordered.cfg, &t, &view);
+        sac::update(&mut ordered.rl, &ordered.cfg, &t, &view, false);
     }
     let ofenet = |a: &Agent| params(a.features.ofenet().unwrap());
     assert_eq!(ofenet(&concurrent), ofenet(&ordered));
