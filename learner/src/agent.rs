@@ -59,6 +59,9 @@ pub struct Agent {
 impl Agent {
     /// Fresh networks for `obs_dim`/`act_dim`, initialised from `cfg.seed`.
     pub fn new(cfg: &LearnerConfig, obs_dim: usize, act_dim: usize, data: Device) -> Self {
+        if !apex_nets::keep_freed_memory() {
+            tracing::warn!("the heap returns freed memory to the kernel: updates run slower");
+        }
         data.seed(cfg.seed);
         let dev = data.clone().autodiff();
         let ofe_cfg = cfg.use_ofenet.then_some(&cfg.ofenet);

@@ -6,6 +6,7 @@
 //! - [`Actor`] (tanh-Gaussian for SAC, deterministic for TD3) and [`TwinCritic`].
 //! - [`dense`]: the fused `σ(x W + b)` every layer above runs through.
 //! - [`polyak`]: target-network tracking; [`Policy`]: batched inference from `f32` slices.
+//! - [`keep_freed_memory`]: the heap setting a training process runs its updates with.
 //!
 //! Linear weights are stored `[in, out]` (burn's row layout), so a `safetensors` checkpoint holds
 //! `x @ W + b` weights, the transpose of `torch.nn.Linear.weight`.
@@ -15,6 +16,7 @@ mod actor;
 mod critic;
 mod dense;
 mod device;
+mod heap;
 mod ofenet;
 mod policy;
 mod polyak;
@@ -26,6 +28,7 @@ pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
 pub use critic::TwinCritic;
 pub use dense::{PARALLEL_MACS, activate, dense, dense_bn};
 pub use device::{DeviceChoice, DeviceError, device};
+pub use heap::keep_freed_memory;
 pub use ofenet::{Ofenet, OfenetConfig};
 pub use policy::{Policy, PolicyError, PolicySpec};
 pub use polyak::{polyak, stable_ids};
