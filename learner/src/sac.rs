@@ -44,6 +44,8 @@ pub fn update(
         let z_sa = f.z_sa(z_s.clone(), t.a.clone());
         let z_s_next = f.target_z_s(t.s_next.clone());
         let (a_next, logp_next) = actor_before.sample(z_s_next.clone(), eps_next);
+        // Let go of the snapshot, so the actor's Adam step can update its weights in place.
+        drop(actor_before);
         let q_next = critic_target.min_q(f.target_z_sa(z_s_next, a_next));
         let v_next = q_next - logp_next.mul_scalar(alpha);
         let y = t.r.clone() + t.not_done.clone() * v_next.mul_scalar(gamma);
@@ -58,6 +60,8 @@ pub fn update(
         let actor_loss = (logp.clone().mul_scalar(alpha) - q).mean();
         let actor_loss_value = actor_loss.clone().into_scalar::<f32>();
         let grads = actor_loss.backward();
+        // Likewise for the critics' Adam step, once the backward pass no longer reads them.
+        drop(critic_before);
         opt_actor.step(cfg.lr.actor, actor, grads);
 
         // Temperature: min_α −α (log π + H̄), with H̄ = −dim(A) by default.
