@@ -126,6 +126,11 @@ pub struct LearnerConfig {
     /// Env steps between evaluations.
     pub eval_every: usize,
     pub eval_episodes: usize,
+    /// Seconds that must pass between two evaluations; a point of the `eval_every` schedule
+    /// that comes sooner waits (0 = none). Actors running ahead reach `eval_every` env steps in
+    /// seconds, and each evaluation (`eval_episodes` episodes and the critic's srank) takes the
+    /// cores that training shares.
+    pub eval_min_interval_s: f64,
     /// δ of the effective rank `srank_δ` of the critic's penultimate features.
     pub srank_delta: f64,
     /// Env steps between checkpoints; 0 = none by steps.
@@ -167,6 +172,7 @@ impl Default for LearnerConfig {
             ofenet_pretrain_steps: 10_000,
             eval_every: 5_000,
             eval_episodes: 10,
+            eval_min_interval_s: 0.0,
             srank_delta: 0.01,
             checkpoint_every: 0,
             checkpoint_every_s: 300.0,
@@ -263,11 +269,13 @@ impl LearnerConfig {
         if self.time_limit.is_some_and(|t| t.is_zero()) {
             return Err(invalid("time_limit", "must be positive"));
         }
-        if !(self.checkpoint_every_s.is_finite() && self.checkpoint_every_s >= 0.0) {
-            return Err(invalid(
-                "checkpoint_every_s",
-                "must be a number of seconds ≥ 0",
-            ));
+        for (key, s) in [
+            ("checkpoint_every_s", self.checkpoint_every_s),
+            ("eval_min_interval_s", self.eval_min_interval_s),
+        ] {
+            if !(s.is_finite() && s >= 0.0) {
+                return Err(invalid(key, "must be a number of seconds ≥ 0"));
+            }
         }
         if self.use_ofenet {
             if self.ofenet.layers == 0 {
@@ -366,6 +374,12 @@ mod tests {
         cfg.critic.units = 0;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("critic.units"), "{err}");
+        let cfg = LearnerConfig {
+            eval_min_interval_s: f64::NAN,
+            ..LearnerConfig::default()
+        };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("`eval_min_interval_s`"), "{err}");
         LearnerConfig::default().validate().unwrap();
     }
 

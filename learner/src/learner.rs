@@ -8,10 +8,10 @@
 //! 1. a fresh run pre-trains OFENet: `ofenet_pretrain_steps` auxiliary updates on warm-up
 //!    batches, then publishes the policy (before that, actors act uniformly at random);
 //! 2. until the run has `total_steps` env steps, its `time_limit` is spent, or `stop` is
-//!    raised: one batch → one OFENet +
-//!    one RL update → its new priorities back to the experience → the policy to the sink every
-//!    `publish_weights_every` updates; an evaluation every `eval_every` env steps (on the
-//!    evaluator thread), a checkpoint every `checkpoint_every` env steps or
+//!    raised: one batch → one OFENet + one RL update → its new priorities back to the
+//!    experience → the policy to the sink every `publish_weights_every` updates; an evaluation
+//!    every `eval_every` env steps, at most one per `eval_min_interval_s` seconds (on the
+//!    evaluator thread); a checkpoint every `checkpoint_every` env steps or
 //!    `checkpoint_every_s` seconds, whichever comes first;
 //! 3. a final publish, evaluation and checkpoint, and `summary.json`.
 //!
@@ -305,6 +305,8 @@ impl Learner {
             e => (steps / e + 1) * e,
         };
         let mut next_eval = next(self.state.env_steps, every);
+        let eval_gap = Duration::from_secs_f64(self.cfg.eval_min_interval_s);
+        let mut last_eval: Option<Instant> = None;
         let mut next_ckpt = next(self.state.env_steps, self.cfg.checkpoint_every as u64);
         let every_s = (self.cfg.checkpoint_every_s > 0.0)
             .then(|| Duration::from_secs_f64(self.cfg.checkpoint_every_s));
@@ -331,8 +333,9 @@ impl Learner {
                 sink.publish(&self.agent)?;
             }
             let env_steps = self.sync(exp);
-            if env_steps >= next_eval {
+            if env_steps >= next_eval && last_eval.is_none_or(|t| t.elapsed() >= eval_gap) {
                 self.submit_eval(exp);
+                last_eval = Some(Instant::now());
                 next_eval = next(env_steps, every);
             }
             if env_steps >= next_ckpt || every_s.is_some_and(|t| last_ckpt.elapsed() >= t) {

@@ -404,16 +404,19 @@ fn a_learner_killed_with_sigkill_is_restarted_from_its_checkpoint_and_the_run_re
 fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time_limit() {
     // Two env steps per sampled transition: the actors collect far more than the learner
     // trains on, as in the thesis' Ape-X runs. OFENet pre-trains on the 1000 warm-up steps.
+    // `eval_every` comes many times a second; the evaluations wait for `eval_min_interval_s`.
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let cfg = dir.path().join("ahead.toml");
     let (min_size, actors, envs, flush_rows) = (1000, 2, 4, 64);
+    let eval_gap = 4.0;
     // An actor flushes once a step of its envs brings it to `flush_rows`.
     let flush = flush_rows + envs - 1;
     std::fs::write(
         &cfg,
         format!(
-            "random_steps = {min_size}\n[actors]\nenvs_per_actor = {envs}\nflush_rows = {flush_rows}\n\
+            "random_steps = {min_size}\neval_every = 200\neval_min_interval_s = {eval_gap}\n\
+             [actors]\nenvs_per_actor = {envs}\nflush_rows = {flush_rows}\n\
              [rate_limiter]\nmin_size = {min_size}\nsamples_per_insert = 0.5\ntolerance = 4096.0\n"
         ),
     )
@@ -457,8 +460,18 @@ fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time
         taken as f64 >= 1.5 * sampled as f64,
         "{taken} transitions taken for {sampled} sampled: {stats}"
     );
+    // The evaluations before the final one are `eval_min_interval_s` apart (the record's
+    // time is when one finished, a Pendulum evaluation's few ms after it began).
+    let records = apex_learner::metrics::read(&run.join("metrics.jsonl")).unwrap();
+    let times: Vec<f64> = records.iter().map(|r| r.wall_s).collect();
+    let scheduled = &times[..times.len() - 1];
+    assert!(
+        scheduled.len() >= 2 && scheduled.windows(2).all(|w| w[1] - w[0] >= eval_gap - 0.5),
+        "evaluations at {times:?} s, at most one per {eval_gap} s"
+    );
     eprintln!(
-        "ahead: warm-up {warm_up}, then {taken} transitions for {sampled} sampled; {wall:.1} s"
+        "ahead: warm-up {warm_up}, then {taken} transitions for {sampled} sampled; {wall:.1} s; \
+         evaluations at {times:.1?} s"
     );
 }
 
