@@ -26,8 +26,12 @@
 //! iceoryx2 silently drops messages published before a subscriber connected, so senders
 //! [`Sender::wait_for_receivers`] first; its default limits (2 publishers, buffer 2) do not
 //! suit many actors, so every service's limits come from [`TransportConfig`]; killed
-//! processes leave `/dev/shm/iox2_*` files, which [`Link::new`] cleans up. zenoh finds peers
-//! by multicast and gossip unless told not to: both are off.
+//! processes leave `/dev/shm/iox2_*` files, which [`Link::new`] cleans up. One such file stays
+//! by design: `iox2_<domain hash>_node.0_10_0.global_mgmt` (16 bytes), the host's counter of
+//! iceoryx2 node ids, which iceoryx2 creates without an owner so that every process of the
+//! default domain shares it, and removes only where no such process runs (its `remove` is
+//! `unsafe` for that reason). It is neither a run's nor a test's. zenoh finds peers by
+//! multicast and gossip unless told not to: both are off.
 
 pub mod acl;
 pub mod certs;
