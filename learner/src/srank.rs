@@ -5,9 +5,7 @@ use nalgebra::DMatrix;
 
 /// `srank_δ` of the row-major `n × d` matrix `phi`; 0 for an all-zero matrix.
 pub fn srank(phi: &[f32], n: usize, d: usize, delta: f64) -> usize {
-    let m = DMatrix::from_row_slice(n, d, &phi.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
-    let mut sigma: Vec<f64> = m.singular_values().iter().copied().collect();
-    sigma.sort_by(|a, b| b.total_cmp(a));
+    let sigma = singular_values(phi, n, d);
     let total: f64 = sigma.iter().sum();
     if total <= 0.0 {
         return 0;
@@ -22,9 +20,38 @@ pub fn srank(phi: &[f32], n: usize, d: usize, delta: f64) -> usize {
     sigma.len()
 }
 
+/// σ(Φ), largest first, as the square roots of the eigenvalues of the smaller Gram matrix
+/// (Φ Φᵀ or Φᵀ Φ): a symmetric eigenproblem of min(n, d)², cheaper than the SVD of the
+/// critic's 256 × 1015 features, which runs on the learner's thread at every evaluation. Rounding
+/// moves a σ by at most ~√(min(n, d)·ε)·σ_max, 2.4e-7 σ_max at 256 (ε of f64), far below
+/// the share δ that srank resolves.
+fn singular_values(phi: &[f32], n: usize, d: usize) -> Vec<f64> {
+    let t = transposed(phi, n, d);
+    let gram = if n <= d {
+        t.transpose() * &t
+    } else {
+        &t * t.transpose()
+    };
+    let mut sigma: Vec<f64> = gram
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|&l| l.max(0.0).sqrt())
+        .collect();
+    sigma.sort_by(|a, b| b.total_cmp(a));
+    sigma
+}
+
+/// Φᵀ in f64: the row-major `n × d` slice read as nalgebra's column-major `d × n`, no copy
+/// beyond the conversion.
+fn transposed(phi: &[f32], n: usize, d: usize) -> DMatrix<f64> {
+    DMatrix::from_iterator(d, n, phi.iter().map(|&x| f64::from(x)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
 
     #[test]
     fn diagonal_matrix() {
@@ -51,5 +78,32 @@ mod tests {
         let (c, s) = (0.6f32, 0.8f32);
         assert_eq!(srank(&[c, -s, s, c], 2, 2, 0.01), 2);
         assert_eq!(srank(&[0.0; 6], 2, 3, 0.01), 0);
+    }
+
+    #[test]
+    fn singular_values_match_the_svd() {
+        // Wide (the critic's features: batch < width) and tall, with one direction 100× the rest
+        // so the spectrum spans the range srank cuts through.
+        let mut rng = StdRng::seed_from_u64(0);
+        for (n, d) in [(48, 130), (130, 48)] {
+            let phi: Vec<f32> = (0..n * d)
+                .map(|i| {
+                    let u: f32 = rng.random_range(-0.5..0.5);
+                    if i % d == 0 { 100.0 * u } else { u }
+                })
+                .collect();
+            // σ(Φᵀ) = σ(Φ).
+            let mut svd: Vec<f64> = transposed(&phi, n, d)
+                .singular_values()
+                .iter()
+                .copied()
+                .collect();
+            svd.sort_by(|a, b| b.total_cmp(a));
+            let gram = singular_values(&phi, n, d);
+            assert_eq!(gram.len(), svd.len());
+            for (g, s) in gram.iter().zip(&svd) {
+                assert!((g - s).abs() <= 1e-7 * svd[0], "{g} against the SVD's {s}");
+            }
+        }
     }
 }

@@ -17,6 +17,9 @@ pub enum What {
     Update,
     /// Batch-32 action sampling through phi_s and the actor.
     Infer,
+    /// The effective rank of the critic's features on one batch of 256, as each evaluation
+    /// computes it on the learner's thread.
+    Srank,
     /// Prioritized replay at capacity 1M: add, sample(256), update, sample+update cycles.
     Replay,
     /// Actor processes → apex-replay over shared memory, batches of --rows transitions.
@@ -55,10 +58,10 @@ pub struct BenchArgs {
     /// Actor and critic width U.
     #[arg(long, default_value_t = 256)]
     units: usize,
-    /// Update, infer: BatchNorm in OFENet's layers, as the MuJoCo preset (the peer's `bn`).
+    /// Update, infer, srank: BatchNorm in OFENet's layers, as the MuJoCo preset (the peer's `bn`).
     #[arg(long)]
     bn: bool,
-    /// Update, infer: actor and critics as MLP-DenseNets, as the presets (the peer's `dense`).
+    /// Update, infer, srank: actor and critics as MLP-DenseNets, as the presets (the peer's `dense`).
     #[arg(long)]
     dense: bool,
     /// Update: the learner's threads (`learner.threads`; 0 = every core), as the peer's
@@ -130,6 +133,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     match args.what {
         What::Update => nets::update(&args),
         What::Infer => nets::infer(&args),
+        What::Srank => nets::srank(&args),
         What::Replay => replay::run(&args),
         What::Ingest => transport::ingest(&args),
         What::Recover => segments::recover(&args),

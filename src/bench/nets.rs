@@ -73,10 +73,10 @@ fn name(args: &BenchArgs) -> String {
     name
 }
 
-pub fn update(args: &BenchArgs) -> Result<()> {
-    let mut agent = agent(args)?;
+/// A batch of the peer's shape: normal observations and rewards, uniform actions.
+fn batch() -> Batch {
     let mut rng = StdRng::seed_from_u64(0);
-    let batch = Batch {
+    Batch {
         n: BATCH,
         obs: normal(&mut rng, BATCH * OBS),
         action: (0..BATCH * ACT)
@@ -85,24 +85,42 @@ pub fn update(args: &BenchArgs) -> Result<()> {
         reward: normal(&mut rng, BATCH),
         next_obs: normal(&mut rng, BATCH * OBS),
         done: vec![0.0; BATCH],
-    };
+    }
+}
+
+pub fn update(args: &BenchArgs) -> Result<()> {
+    let mut agent = agent(args)?;
+    let batch = batch();
+    time_ms(args, "update", || {
+        format!("loss={:.4}", agent.update(&batch).critic_loss)
+    });
+    Ok(())
+}
+
+/// What an evaluation adds to the learner's thread: `srank` of `Q1`'s penultimate features on
+/// one batch (the preset critic's are 256 × 1015 with `--bn --dense`).
+pub fn srank(args: &BenchArgs) -> Result<()> {
+    let agent = agent(args)?;
+    let batch = batch();
+    time_ms(args, "srank", || format!("srank={}", agent.srank(&batch)));
+    Ok(())
+}
+
+/// `--warmup` untimed calls, then one `RESULT` line of milliseconds per call for each of
+/// `--reps` runs of `--steps` calls, ending with what the last call said.
+fn time_ms(args: &BenchArgs, what: &str, mut call: impl FnMut() -> String) {
     for _ in 0..args.warmup {
-        agent.update(&batch);
+        call();
     }
     for _ in 0..args.reps {
         let t = Instant::now();
-        let mut loss = 0.0;
+        let mut said = String::new();
         for _ in 0..args.steps {
-            loss = agent.update(&batch).critic_loss;
+            said = call();
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / args.steps as f64;
-        println!(
-            "RESULT {} update {} {ms:.4} loss={loss:.4}",
-            name(args),
-            args.units
-        );
+        println!("RESULT {} {what} {} {ms:.4} {said}", name(args), args.units);
     }
-    Ok(())
 }
 
 pub fn infer(args: &BenchArgs) -> Result<()> {
