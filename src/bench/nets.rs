@@ -9,6 +9,7 @@ use apex_proto::Batch;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
+use std::fmt::Display;
 use std::time::Instant;
 
 // The peer's problem size (`torch_ofe_sac_update.py`): HalfCheetah-like dims, batch 256.
@@ -91,9 +92,7 @@ fn batch() -> Batch {
 pub fn update(args: &BenchArgs) -> Result<()> {
     let mut agent = agent(args)?;
     let batch = batch();
-    time_ms(args, "update", || {
-        format!("loss={:.4}", agent.update(&batch).critic_loss)
-    });
+    time_ms(args, "update", "loss", || agent.update(&batch).critic_loss);
     Ok(())
 }
 
@@ -102,24 +101,26 @@ pub fn update(args: &BenchArgs) -> Result<()> {
 pub fn srank(args: &BenchArgs) -> Result<()> {
     let agent = agent(args)?;
     let batch = batch();
-    time_ms(args, "srank", || format!("srank={}", agent.srank(&batch)));
+    time_ms(args, "srank", "srank", || agent.srank(&batch));
     Ok(())
 }
 
 /// `--warmup` untimed calls, then one `RESULT` line of milliseconds per call for each of
-/// `--reps` runs of `--steps` calls, ending with what the last call said.
-fn time_ms(args: &BenchArgs, what: &str, mut call: impl FnMut() -> String) {
+/// `--reps` runs of `--steps` calls, ending with `label=` the last call's value (formatted once,
+/// after the clock stops).
+fn time_ms<T: Display>(args: &BenchArgs, what: &str, label: &str, mut call: impl FnMut() -> T) {
     for _ in 0..args.warmup {
         call();
     }
     for _ in 0..args.reps {
         let t = Instant::now();
-        let mut said = String::new();
+        let mut last = None;
         for _ in 0..args.steps {
-            said = call();
+            last = Some(call());
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / args.steps as f64;
-        println!("RESULT {} {what} {} {ms:.4} {said}", name(args), args.units);
+        let said = last.map_or(String::new(), |v| format!(" {label}={v:.4}"));
+        println!("RESULT {} {what} {} {ms:.4}{said}", name(args), args.units);
     }
 }
 
