@@ -391,14 +391,17 @@ impl Learner {
     ) -> Result<(), TrainError> {
         if self.agent.uses_ofenet() {
             let mut last = None;
-            for _ in 0..self.cfg.ofenet_pretrain_steps {
+            let steps = self.cfg.ofenet_pretrain_steps;
+            for i in 0..steps {
                 // A stop is honoured between any two steps, not only while a batch is awaited.
                 if self.ended(stop).is_some() || !exp.next_batch(Draw::Pretrain, stop)? {
                     return Ok(());
                 }
+                if i == 0 {
+                    tracing::info!(steps, "pre-training OFENet on the warm-up data");
+                }
                 last = self.agent.aux_update(exp.batch());
             }
-            let steps = self.cfg.ofenet_pretrain_steps;
             tracing::info!(steps, aux_loss = ?last, "OFENet pre-trained");
         }
         self.state.ofenet_pretrained = true;

@@ -896,6 +896,9 @@ struct Writer {
 
 impl Writer {
     fn run(&mut self, rx: mpsc::Receiver<Job>) {
+        // The recovered segments' bytes count from the start, not from the first flush (which
+        // a full disk may hold off for long).
+        self.account();
         let every = Duration::from_secs_f64(self.cfg.flush_every_s);
         let mut last_flush = Instant::now();
         loop {

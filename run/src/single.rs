@@ -65,6 +65,12 @@ impl LocalExperience {
             self.acting = Some(p);
         }
         let warm_up = self.env_steps < self.random_steps;
+        if warm_up && self.env_steps == 0 {
+            tracing::info!(
+                random_steps = self.random_steps,
+                "acting at random until the warm-up is collected"
+            );
+        }
         let policy = if warm_up { None } else { self.acting.as_ref() };
         let t = self.collector.step(policy)?;
         let n = t.len();

@@ -401,18 +401,108 @@ impl Drop for Tmpfs {
     }
 }
 
-/// Fills the filesystem of `path` (a file there, written until the disk is full).
-pub fn fill(path: &Path) {
+/// Holds the filesystem of `path` full while it lives: a file there is written until the disk
+/// refuses, then topped up every 2 ms, so that space a process of the run frees (a failed
+/// checkpoint's partial copy, a replaced checkpoint's `.old`) is taken back before that
+/// process's next write instead of letting it through. Dropping it (or [`DiskFull::release`])
+/// removes the file: room returns.
+pub struct DiskFull {
+    path: PathBuf,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    topper: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl DiskFull {
+    pub fn hold(path: &Path) -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let mut file = std::fs::File::create(path).unwrap();
+        top_up(&mut file);
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let topper = {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut taken_back = 0;
+                while !stop.load(Ordering::Relaxed) {
+                    taken_back += top_up(&mut file);
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                taken_back
+            })
+        };
+        Self {
+            path: path.to_path_buf(),
+            stop,
+            topper: Some(topper),
+        }
+    }
+
+    /// Ends the hold and removes the file. Returns the bytes it took back after the first
+    /// fill: what the run's processes freed while the disk was held full.
+    pub fn release(mut self) -> u64 {
+        self.end()
+    }
+
+    fn end(&mut self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let taken_back = self.topper.take().map_or(0, |t| t.join().unwrap_or(0));
+        let _ = std::fs::remove_file(&self.path);
+        taken_back
+    }
+}
+
+impl Drop for DiskFull {
+    fn drop(&mut self) {
+        self.end();
+    }
+}
+
+/// Appends to `file` until its disk refuses; returns the bytes written.
+fn top_up(file: &mut std::fs::File) -> u64 {
     use std::io::Write;
-    let mut f = std::fs::File::create(path).unwrap();
-    let chunk = vec![0u8; 1 << 16];
-    while f.write_all(&chunk).and_then(|()| f.sync_all()).is_ok() {}
+    let chunk = [0u8; 1 << 16];
+    let mut written = 0;
+    while let Ok(n @ 1..) = file.write(&chunk) {
+        written += n as u64;
+    }
+    // Where blocks are allocated at writeback, the refusal comes here.
+    let _ = file.sync_all();
+    written
+}
+
+/// The address process `pid` serves `/metrics` on, from its listening loopback sockets
+/// (`/proc/<pid>/fd` and `/proc/net/tcp`): for a process that could not record it in the run
+/// directory (a full disk).
+pub fn metrics_of(pid: u32) -> Option<std::net::SocketAddr> {
+    let sockets: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .ok()?
+        .flatten()
+        .filter_map(|fd| {
+            let link = std::fs::read_link(fd.path()).ok()?;
+            let inode = link.to_str()?.strip_prefix("socket:[")?.strip_suffix(']')?;
+            Some(inode.to_string())
+        })
+        .collect();
+    let tcp = std::fs::read_to_string("/proc/net/tcp").ok()?;
+    // Columns: sl, local address (hex ip:port), remote, state (0A = listening), …, inode (9).
+    tcp.lines()
+        .skip(1)
+        .filter_map(|line| {
+            let cols: Vec<&str> = line.split_whitespace().collect();
+            let (ip, port) = cols.get(1)?.split_once(':')?;
+            let listening = cols.get(3) == Some(&"0A") && ip == "0100007F";
+            let own = sockets.iter().any(|s| cols.get(9) == Some(&s.as_str()));
+            let port = u16::from_str_radix(port, 16).ok()?;
+            (listening && own).then(|| std::net::SocketAddr::from(([127, 0, 0, 1], port)))
+        })
+        .find(|&addr| {
+            apex_telemetry::fetch(addr, "/metrics").is_ok_and(|p| p.starts_with("HTTP/1.1 200"))
+        })
 }
 
 /// `apex train ARGS --quiet --config CONFIG` on a run directory in `fs`, with the config file
 /// and stderr (`outside/stderr`) off the tmpfs so that only the run directory's disk fills up.
 /// Returns once the first checkpoint is written, with the run directory and a path on `fs` for
-/// [`fill`].
+/// [`DiskFull::hold`].
 pub fn train_on_tmpfs(
     fs: &Tmpfs,
     outside: &Path,

@@ -477,7 +477,10 @@ fn actors_run_ahead_after_a_warm_up_of_random_steps_and_the_run_ends_at_its_time
 
 #[test]
 fn a_replay_killed_while_the_disk_is_full_comes_back_once_and_the_run_finishes_when_room_returns() {
-    use apex_tests::{Tmpfs, fill, train_on_tmpfs};
+    use apex_tests::{DiskFull, Tmpfs, metrics_of, train_on_tmpfs};
+    const FAILURES: &str = "apex_replay_segment_write_failures_total";
+    const PERSISTED: &str = "apex_replay_persisted_total";
+    const NOT_PERSISTED: &str = "apex_replay_not_persisted_total";
     let fs = Tmpfs::mount("96m");
     let outside = tempfile::tempdir().unwrap();
     let args = ["--actors", "2", "--steps", "12000"];
@@ -485,17 +488,47 @@ fn a_replay_killed_while_the_disk_is_full_comes_back_once_and_the_run_finishes_w
         train_on_tmpfs(&fs, outside.path(), "checkpoint_every = 1000\n", &args);
     let run_s = run.to_str().unwrap().to_string();
     let log = || std::fs::read_to_string(outside.path().join("stderr")).unwrap_or_default();
-    fill(&filler);
+    let full = DiskFull::hold(&filler);
     let old = pid_of(&run_s, "apex-replay").expect("the run's replay server");
     signal(old, "-9");
-    // The new replay starts on the full disk and stays up: what it cannot write (its segments,
-    // its metrics address) is counted or logged, not fatal.
     let new = wait_for("the replay's restart", Duration::from_secs(60), || {
         pid_of(&run_s, "apex-replay").filter(|&p| p != old)
     });
-    std::thread::sleep(Duration::from_secs(3));
-    assert_eq!(pid_of(&run_s, "apex-replay"), Some(new), "{}", log());
-    std::fs::remove_file(&filler).unwrap();
+    let restarted = Instant::now();
+    // The new replay's metrics, from its sockets: on the full disk it cannot record their
+    // address (nor write its log). It must stay up throughout.
+    let scrape = |when: &str| {
+        let now = pid_of(&run_s, "apex-replay");
+        assert_eq!(
+            now,
+            Some(new),
+            "the restarted replay died {when}: {}",
+            log()
+        );
+        fetch(metrics_of(new)?, "/metrics").ok()
+    };
+    let value = |page: &str, series| scrape_value(page, series).unwrap_or(0.0);
+    // It takes the actors' batches on the full disk: its segment writes are refused and
+    // counted, not fatal.
+    let refused = wait_for(
+        "the restarted replay's writes to be refused",
+        Duration::from_secs(120),
+        || {
+            let page = scrape("on the full disk")?;
+            (value(&page, FAILURES) >= 1.0).then_some(page)
+        },
+    );
+    let refused_after = restarted.elapsed();
+    let taken_back = full.release();
+    // Room is back: the writer opens a new segment and persists every row from then on.
+    let resumed = wait_for(
+        "the restarted replay to persist again",
+        Duration::from_secs(120),
+        || {
+            let page = scrape("once room returned")?;
+            (value(&page, PERSISTED) > value(&refused, PERSISTED)).then_some(page)
+        },
+    );
     let status = wait_for("the run to end", Duration::from_secs(300), || {
         launcher.0.try_wait().ok().flatten()
     });
@@ -504,24 +537,49 @@ fn a_replay_killed_while_the_disk_is_full_comes_back_once_and_the_run_finishes_w
     let once = serde_json::json!({"replay": 1, "learner": 0, "actors": 0});
     assert_eq!(summary["restarts"], once, "{summary}");
     let stats = read_json(&run, "replay-stats.json");
-    let failures = stats["persistence"]["write_failures"].as_u64().unwrap();
-    eprintln!("write failures of the restarted replay: {failures}; {summary}");
+    let p = &stats["persistence"];
+    let count = |v: &serde_json::Value| v.as_u64().unwrap() as f64;
+    eprintln!(
+        "the restarted replay's writes were refused {:.1} s after it started; the hold took back \
+         {taken_back} bytes that the run freed; {stats}",
+        refused_after.as_secs_f64()
+    );
+    // Every row it took is persisted or counted as not, and none was refused once room was
+    // back: the counts at the first write after the hold are the final ones.
+    assert_eq!(
+        count(&p["persisted"]) + count(&p["not_persisted"]),
+        count(&stats["transitions_received"]),
+        "{stats}"
+    );
+    assert!(count(&p["not_persisted"]) > 0.0, "{stats}");
+    assert_eq!(
+        count(&p["not_persisted"]),
+        value(&resumed, NOT_PERSISTED),
+        "{stats}"
+    );
+    assert_eq!(
+        count(&p["write_failures"]),
+        value(&resumed, FAILURES),
+        "{stats}"
+    );
+    // The segments grew again.
+    let bytes = value(&refused, "apex_replay_segment_bytes");
     assert!(
-        failures > 0,
-        "the restarted replay wrote onto the full disk: {stats}"
+        count(&p["disk_bytes"]) > bytes,
+        "{bytes} bytes when refused: {stats}"
     );
 }
 
 #[test]
 fn a_final_checkpoint_onto_a_full_disk_ends_the_run_clearly_without_a_learner_restart() {
-    use apex_tests::{Tmpfs, fill, train_on_tmpfs};
+    use apex_tests::{DiskFull, Tmpfs, train_on_tmpfs};
     let fs = Tmpfs::mount("96m");
     let outside = tempfile::tempdir().unwrap();
     let log = outside.path().join("stderr");
     let args = ["--actors", "2", "--steps", "6000"];
     let (mut launcher, run, filler) =
         train_on_tmpfs(&fs, outside.path(), "checkpoint_every = 1000\n", &args);
-    fill(&filler);
+    let _full = DiskFull::hold(&filler);
     let status = wait_for("the run to end", Duration::from_secs(300), || {
         launcher.0.try_wait().ok().flatten()
     });

@@ -3,7 +3,7 @@
 
 use apex_learner::checkpoint::{self, TrainState};
 use apex_learner::metrics;
-use apex_tests::{Child, Tmpfs, apex, fill, short_run, text};
+use apex_tests::{Child, DiskFull, Tmpfs, apex, short_run, text};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -177,7 +177,7 @@ fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() 
     let outside = tempfile::tempdir().unwrap();
     let log = outside.path().join("stderr");
     let (mut child, run, filler) = train_on_tmpfs(&fs, outside.path(), "9000");
-    fill(&filler);
+    let full = DiskFull::hold(&filler);
     apex_tests::wait_for("a checkpoint to fail", LIMIT, || {
         let text = std::fs::read_to_string(&log).ok()?;
         text.contains("checkpoint not written").then_some(())
@@ -190,7 +190,7 @@ fn a_full_disk_fails_checkpoints_but_not_training_and_the_last_good_one_stays() 
     let dir = checkpoint::find(&run).expect("a checkpoint");
     let restored = checkpoint::restore(&dir).expect("the last good checkpoint loads");
     assert!(restored.state.env_steps >= 1500 && restored.state.env_steps < 9000);
-    std::fs::remove_file(&filler).unwrap();
+    full.release();
     let status = apex_tests::wait_for("apex to exit", LIMIT, || child.0.try_wait().ok().flatten());
     let err = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "{status:?}: {err}");
@@ -212,7 +212,7 @@ fn a_final_checkpoint_onto_a_disk_that_stays_full_fails_clearly_and_the_last_goo
     let fs = Tmpfs::mount("64m");
     let outside = tempfile::tempdir().unwrap();
     let (mut child, run, filler) = train_on_tmpfs(&fs, outside.path(), "3000");
-    fill(&filler);
+    let _full = DiskFull::hold(&filler);
     let status = apex_tests::wait_for("apex to exit", LIMIT, || child.0.try_wait().ok().flatten());
     let err = std::fs::read_to_string(outside.path().join("stderr")).unwrap();
     assert!(!status.success(), "{err}");

@@ -107,7 +107,21 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
         },
     );
     hosts.set_link(1, false);
-    std::thread::sleep(Duration::from_secs(10));
+    // Down until both sides have noticed: the actor took its link to be down and sent its
+    // window again, the replay let the actor's lease run out.
+    wait_for(
+        "both sides to notice the cut",
+        Duration::from_secs(120),
+        || {
+            let actor = log_of(dir.path(), "actor-1.log");
+            let replay = log_of(&run, "logs/replay.log");
+            let lease = |l: &str| l.contains("actor's link is down") && l.contains("actor=101");
+            (actor.contains("the link is taken to be down")
+                && actor.contains("sending the window again")
+                && replay.lines().any(lease))
+            .then_some(())
+        },
+    );
     hosts.set_link(1, true);
     let status = wait_for("the run to finish", Duration::from_secs(600), || {
         launcher.0.try_wait().ok().flatten()

@@ -54,10 +54,16 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
     let run = dir.path().join("run");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let id = test_run_id("remote");
-    // One actor is up 30 s before the run: it waits, its backoff at its longest by then,
-    // saying what for, and joins when the run comes.
+    // One actor is up long before the run: it waits, saying what for every 10 s (three
+    // times, its backoff at its longest by then), and joins when the run comes.
     let mut early = remote_actor(dir.path(), &endpoint, &id, 100);
-    std::thread::sleep(Duration::from_secs(30));
+    let early_log =
+        || std::fs::read_to_string(dir.path().join("actor-100.log")).unwrap_or_default();
+    wait_for(
+        "the early actor to say three times what it waits for",
+        Duration::from_secs(60),
+        || (early_log().matches("waiting for the replay of run").count() >= 3).then_some(()),
+    );
     let start = Instant::now();
     let launcher = Child::spawn(
         train_listening(&run, &endpoint, &id)
@@ -89,12 +95,6 @@ fn actors_on_another_host_only_learn_pendulum_and_stop_with_the_run() {
         assert!(log.contains("the run is over"), "actor {id}: {log}");
         assert!(log.contains("joined the run"), "actor {id}: {log}");
     }
-    let early_log = std::fs::read_to_string(dir.path().join("actor-100.log")).unwrap();
-    // Said again every 10 s while it waited.
-    assert!(
-        early_log.matches("waiting for the replay of run").count() >= 3,
-        "{early_log}"
-    );
     assert_eq!(
         std::fs::read_to_string(run.join("run-id")).unwrap().trim(),
         id
@@ -465,11 +465,16 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
     assert!(got_real >= 5, "the learner's weights did not arrive");
     assert_eq!(got_fake, 0, "an actor published weights");
     assert_eq!(peeked, 0, "an actor read another's transitions");
-    let page = fetch(addr, "/metrics").unwrap();
-    let denied = scrape_value(&page, "apex_replay_acl_denied_total").unwrap_or(0.0);
-    // Its subscription and its queryable (its puts may not even leave its host: no one
-    // subscribes to weights).
-    assert!(denied >= 2.0, "{page}");
+    // Its subscription and its queryable are refused and counted (its puts may not even
+    // leave its host: no one subscribes to weights).
+    wait_for(
+        "the intruder's refusals to be counted",
+        Duration::from_secs(20),
+        || {
+            let page = fetch(addr, "/metrics").ok()?;
+            (scrape_value(&page, "apex_replay_acl_denied_total")? >= 2.0).then_some(())
+        },
+    );
     assert!(server.terminate(Duration::from_secs(10)).is_some());
     let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap();
     assert!(

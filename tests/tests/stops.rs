@@ -31,38 +31,44 @@ fn holding(phase: Phase, distributed: bool) -> &'static str {
     }
 }
 
-/// Waits until the run in `run` is in `phase`: updates are seen in the learner's metrics (or, in
-/// one process, in its first evaluation record); the warm-up phases last for as long as the
-/// config holds them, so a few seconds in, the run is in them.
-fn reach(phase: Phase, run: &Path, distributed: bool) {
-    match phase {
-        Phase::RandomSteps | Phase::Pretraining => {
-            if distributed {
-                wait_for("the learner's metrics", LIMIT, || {
-                    apex_process::endpoint(run, "learner")
-                });
-            }
-            std::thread::sleep(Duration::from_secs(3));
-        }
-        Phase::Updates if distributed => {
-            wait_for("updates", LIMIT, || {
-                let learner = apex_process::endpoint(run, "learner")?;
-                let page = fetch(learner, "/metrics").ok()?;
-                (scrape_value(&page, "apex_learner_grad_steps_total")? >= 10.0).then_some(())
-            });
-        }
-        Phase::Updates => {
-            wait_for("updates", LIMIT, || {
-                let records = apex_learner::metrics::read(&run.join("metrics.jsonl")).ok()?;
-                records.iter().any(|r| r.grad_steps >= 10).then_some(())
-            });
-        }
+/// Waits until the run in `run` is in `phase`, as the run shows it: distributed, in the
+/// replay's and the learner's metrics; in one process, in its log (`log`) for the warm-up
+/// phases and its first evaluation record for updates. The config holds the run in `phase`.
+fn reach(phase: Phase, run: &Path, log: &Path, distributed: bool) {
+    let scrape = |role: &str, series: &str| {
+        let page = fetch(apex_process::endpoint(run, role)?, "/metrics").ok()?;
+        scrape_value(&page, series)
+    };
+    let said = |line: &str| std::fs::read_to_string(log).is_ok_and(|l| l.contains(line));
+    match (phase, distributed) {
+        (Phase::RandomSteps, true) => wait_for("the actors' random steps", LIMIT, || {
+            (scrape("replay", "apex_replay_transitions_received_total")? > 0.0).then_some(())
+        }),
+        (Phase::RandomSteps, false) => wait_for("the random steps", LIMIT, || {
+            said("acting at random until the warm-up is collected").then_some(())
+        }),
+        (Phase::Pretraining, true) => wait_for("OFENet's pre-training", LIMIT, || {
+            let pretraining = scrape("replay", "apex_replay_sampled_batches_total")? >= 1.0
+                && scrape("learner", "apex_learner_grad_steps_total")? == 0.0;
+            pretraining.then_some(())
+        }),
+        (Phase::Pretraining, false) => wait_for("OFENet's pre-training", LIMIT, || {
+            said("pre-training OFENet on the warm-up data").then_some(())
+        }),
+        (Phase::Updates, true) => wait_for("updates", LIMIT, || {
+            (scrape("learner", "apex_learner_grad_steps_total")? >= 10.0).then_some(())
+        }),
+        (Phase::Updates, false) => wait_for("updates", LIMIT, || {
+            let records = apex_learner::metrics::read(&run.join("metrics.jsonl")).ok()?;
+            records.iter().any(|r| r.grad_steps >= 10).then_some(())
+        }),
     }
 }
 
 fn stopped_promptly(phase: Phase, distributed: bool) {
     let dir = tempfile::tempdir().unwrap();
     let (run, cfg) = (dir.path().join("run"), dir.path().join("run.toml"));
+    let log = dir.path().join("stderr");
     std::fs::write(&cfg, holding(phase, distributed)).unwrap();
     let mode: &[&str] = match distributed {
         true => &["--actors", "2"],
@@ -76,10 +82,11 @@ fn stopped_promptly(phase: Phase, distributed: bool) {
             .arg(&cfg)
             .arg("--run-dir")
             .arg(&run)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::null()),
+            .env("RUST_LOG", "warn,apex_run=info,apex_learner=info")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap()),
     );
-    reach(phase, &run, distributed);
+    reach(phase, &run, &log, distributed);
     let sent = Instant::now();
     let term = Command::new("kill")
         .args(["-TERM", &launched.0.id().to_string()])
@@ -91,7 +98,8 @@ fn stopped_promptly(phase: Phase, distributed: bool) {
     });
     let took = sent.elapsed();
     let what = format!("{phase:?}, distributed {distributed}");
-    assert!(status.success(), "{what}: {status:?}");
+    let said = || std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "{what}: {status:?}: {}", said());
     eprintln!("{what}: stopped in {took:?}");
     assert!(took <= PROMPT, "{what}: stopped after {took:?}");
     assert_eq!(

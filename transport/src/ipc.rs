@@ -428,24 +428,35 @@ mod tests {
 
     #[test]
     fn a_receiver_that_takes_less_than_arrives_takes_from_every_sender_in_turn() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicU32, Ordering};
         let (run, cfg, _replay, rx) = short_queues("fair");
         const EACH: u32 = 60;
+        let sent: Arc<[AtomicU32; 2]> = Arc::new([AtomicU32::new(0), AtomicU32::new(0)]);
         let senders: Vec<_> = (0u32..2)
             .map(|id| {
-                let (run, cfg) = (run.clone(), cfg.clone());
+                let (run, cfg, sent) = (run.clone(), cfg.clone(), sent.clone());
                 std::thread::spawn(move || {
                     let actor = Link::new(&run, &cfg, &format!("actor-{id}")).unwrap();
                     let tx = actor.sender(Service::Transitions).unwrap();
                     tx.wait_for_receivers(1, Duration::from_secs(5)).unwrap();
                     for i in 0..EACH {
                         tx.send(&[id, i].map(u32::to_le_bytes).concat()).unwrap();
+                        sent[id as usize].fetch_add(1, Ordering::Relaxed);
                     }
                 })
             })
             .collect();
-        // Both senders block on full queues; then one message every 2 ms, far fewer than they
-        // could send (a throttled replay).
-        std::thread::sleep(Duration::from_millis(300));
+        // Both senders block on full queues (each has sent what its queue holds); then one
+        // message every 2 ms, far fewer than they could send (a throttled replay).
+        let full = Instant::now() + Duration::from_secs(20);
+        while sent.iter().any(|n| n.load(Ordering::Relaxed) < 4) {
+            assert!(
+                Instant::now() < full,
+                "the senders did not fill their queues"
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let mut got: Vec<(u32, u32)> = Vec::new();
         let deadline = Instant::now() + Duration::from_secs(20);
         while got.len() < 2 * EACH as usize && Instant::now() < deadline {

@@ -73,6 +73,22 @@ fn start(dir: &Path, capacity: usize, recovered: Option<&Recovered>) -> Persist 
     Persist::start(dir, &persist_cfg(), &cfg(capacity), meta(), recovered, &m).unwrap()
 }
 
+/// Waits (10 s at most) until the writer's counts satisfy `done`; returns them.
+fn writer_until(p: &Persist, done: impl Fn(&PersistStats) -> bool) -> PersistStats {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let stats = p.stats();
+        if done(&stats) {
+            return stats;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the writer did not get there: {stats:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 fn same_rows(a: &PrioritizedReplay, b: &PrioritizedReplay) {
     assert_eq!((a.len(), a.inserted()), (b.len(), b.inserted()));
     same_keys_as(a, b);
@@ -136,9 +152,8 @@ fn a_killed_writer_loses_only_what_it_had_not_flushed() {
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
     let mut p = start(dir.path(), 1000, None);
     feed(&mut reference, &mut p, 10);
-    std::thread::sleep(Duration::from_millis(200));
+    let flushed = writer_until(&p, |s| s.persisted >= 70).persisted;
     // The files as a kill -9 leaves them: the open segment has no summary.
-    let flushed = p.stats().persisted;
     for (_, f) in list(dir.path()).unwrap() {
         std::fs::copy(&f, crashed.path().join(f.file_name().unwrap())).unwrap();
     }
@@ -167,9 +182,9 @@ fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() 
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
     let mut p = start(dir.path(), 1000, None);
     // Flushed a batch at a time: many small chunks.
-    for _ in 0..6 {
+    for i in 1..=6 {
         feed(&mut reference, &mut p, 1);
-        std::thread::sleep(Duration::from_millis(40));
+        writer_until(&p, |s| s.persisted >= 7 * i);
     }
     p.close(reference.priority_state());
     let files = list(dir.path()).unwrap();
@@ -375,12 +390,7 @@ fn a_failing_disk_loses_only_what_it_refused_and_writing_starts_again() {
     let m = Metrics::new();
     let mut p = Persist::start(dir.path(), &persist_cfg(), &cfg(1000), meta(), None, &m).unwrap();
     feed(&mut reference, &mut p, 3);
-    std::thread::sleep(Duration::from_millis(300));
-    let failed = p.stats();
-    assert!(
-        failed.write_failures >= 1 && failed.not_persisted == 21,
-        "{failed:?}"
-    );
+    writer_until(&p, |s| s.write_failures >= 1 && s.not_persisted == 21);
     // Past the pause, the next batches go to a new segment.
     std::thread::sleep(RETRY_AFTER);
     feed(&mut reference, &mut p, 2);
