@@ -1,4 +1,4 @@
-use apex_envs::{EnvError, VecEnv};
+use apex_envs::{BatchEnv, EnvError};
 use apex_nets::Policy;
 use apex_proto::Transitions;
 use rand::rngs::StdRng;
@@ -16,10 +16,10 @@ pub enum Exploration {
     Gaussian { sigma: f32 },
 }
 
-/// Steps a [`VecEnv`] with a policy. Actions are produced in `[-1, 1]` (the networks' space,
+/// Steps a [`BatchEnv`] with a policy. Actions are produced in `[-1, 1]` (the networks' space,
 /// which the replay stores) and rescaled to the env's bounds only to step it.
 pub struct Collector {
-    envs: VecEnv,
+    envs: Box<dyn BatchEnv>,
     exploration: Exploration,
     rng: StdRng,
     obs: Vec<f32>,
@@ -30,7 +30,7 @@ pub struct Collector {
 }
 
 impl Collector {
-    pub fn new(envs: VecEnv, exploration: Exploration, seed: u64) -> Self {
+    pub fn new(envs: Box<dyn BatchEnv>, exploration: Exploration, seed: u64) -> Self {
         let width = envs.len() * envs.spec().act_dim();
         let obs = envs.obs().to_vec();
         Self {
@@ -44,8 +44,8 @@ impl Collector {
         }
     }
 
-    pub fn envs(&self) -> &VecEnv {
-        &self.envs
+    pub fn envs(&self) -> &dyn BatchEnv {
+        &*self.envs
     }
 
     /// The observations the next step acts on.
@@ -60,8 +60,12 @@ impl Collector {
 
     /// One step of every env: uniform random actions without a policy (warm-up), else the
     /// policy with this collector's exploration. Row `i` is env `i`'s transition, read in
-    /// place from the envs' buffers; actions are in `[-1, 1]`.
-    pub fn step(&mut self, policy: Option<&Policy>) -> Result<Transitions<'_>, EnvError> {
+    /// place from the envs' buffers; actions are in `[-1, 1]`. The envs listed beside them
+    /// made no transition this step (their rows are to be left out).
+    pub fn step(
+        &mut self,
+        policy: Option<&Policy>,
+    ) -> Result<(Transitions<'_>, &[usize]), EnvError> {
         match policy {
             None => {
                 for a in &mut self.actions {
@@ -96,13 +100,56 @@ impl Collector {
         }
         self.obs.copy_from_slice(self.envs.obs());
         let step = self.envs.step(&self.env_actions)?;
-        Ok(Transitions {
+        let t = Transitions {
             obs: &self.obs,
             action: &self.actions,
             reward: &step.reward,
             next_obs: &step.next_obs,
             terminated: &step.terminated,
             truncated: &step.truncated,
-        })
+        };
+        Ok((t, &step.failed))
+    }
+}
+
+/// Returns and lengths of evaluation episodes, in the order they ended.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Evaluation {
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+}
+
+impl Collector {
+    /// Starts evaluation episodes: every env anew, env `i` seeded with `seed + i`.
+    pub fn begin_evaluation(&mut self, seed: u64) -> Result<(), EnvError> {
+        self.envs.reset(Some(seed))
+    }
+
+    /// One step of every env with the greedy policy (`tanh(μ)`, the thesis' evaluation); the
+    /// episodes that ended join `done` (an episode whose env failed does not count).
+    pub fn evaluation_step(
+        &mut self,
+        policy: &Policy,
+        done: &mut Evaluation,
+    ) -> Result<(), EnvError> {
+        let space = &self.envs.spec().action_space;
+        let d = space.dim();
+        let actions = policy.act(self.envs.obs(), None);
+        for (u, x) in actions
+            .chunks_exact(d)
+            .zip(self.env_actions.chunks_exact_mut(d))
+        {
+            space.from_unit(u, x);
+        }
+        for &(_, ret, len) in &self.envs.step(&self.env_actions)?.finished {
+            done.returns.push(ret);
+            done.lengths.push(len);
+        }
+        Ok(())
+    }
+
+    /// Ends evaluation episodes: every env starts anew for collection.
+    pub fn end_evaluation(&mut self) -> Result<(), EnvError> {
+        self.envs.reset(None)
     }
 }

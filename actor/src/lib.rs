@@ -6,10 +6,11 @@
 //! [`relay`] can download the weights for all of its actors.
 
 mod collector;
+pub mod ext_env;
 pub mod outbox;
 pub mod process;
 pub mod relay;
 
-pub use collector::{Collector, Exploration};
+pub use collector::{Collector, Evaluation, Exploration};
 pub use outbox::SpoolFull;
 pub use process::{ActorError, ActorProcess, ActorSummary, ActorsConfig};

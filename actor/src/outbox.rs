@@ -78,6 +78,8 @@ pub struct Outbox {
     heard: bool,
     /// Whether the link is taken to be down (silent after it was heard).
     down: bool,
+    /// Whether the replay's newest ack names this actor the one that evaluates.
+    evaluates: bool,
     /// The actor's clock, which heartbeats carry and acks echo.
     epoch: Instant,
     last_echo: u64,
@@ -133,6 +135,7 @@ impl Outbox {
             last_resend: Instant::now(),
             heard: false,
             down: false,
+            evaluates: false,
             epoch: Instant::now(),
             last_echo: 0,
             rtt: None,
@@ -210,6 +213,12 @@ impl Outbox {
         self.spool.len() >= limit
     }
 
+    /// Whether the replay names this actor the one that runs the learner's evaluations (and
+    /// the link is up).
+    pub fn evaluates(&self) -> bool {
+        self.evaluates && !self.silent()
+    }
+
     /// Whether the replay has not acknowledged anything for [`SILENCE`] (the link is down).
     pub fn silent(&self) -> bool {
         self.last_ack.elapsed() >= SILENCE
@@ -238,6 +247,7 @@ impl Outbox {
             );
         }
         self.heard = true;
+        self.evaluates = ack.evaluates;
         self.m.up.set(1.0);
         self.last_ack = Instant::now();
         if ack.echo > self.last_echo {

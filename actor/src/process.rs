@@ -7,18 +7,21 @@
 //! keeps one message per actor and overwrites it, so a slow actor skips versions rather than
 //! queueing stale ones.
 
+use crate::ext_env::{ExtEnv, served_name};
 use crate::outbox::{Outbox, SpoolFull};
-use crate::{Collector, Exploration};
-use apex_envs::{EnvError, VecEnv, make};
+use crate::{Collector, Evaluation, Exploration};
+use apex_envs::{BatchEnv, EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::TransitionBuf;
 use apex_proto::wire::{
-    Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot, WireError,
+    EvalOrder, EvalReport, Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot,
+    WireError,
 };
 use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError};
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -121,6 +124,14 @@ const JOIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// Heartbeats are this far apart: well within the replay's lease on a link.
 const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
 
+/// Who an actor process is, and how long it waits for the replay at its start.
+struct Opening {
+    id: u32,
+    /// Restarts of this actor so far (its seed changes with them).
+    incarnation: u64,
+    connect_timeout: Duration,
+}
+
 /// Connects to `connect` and asks to join until the replay answers, with backoff; returns
 /// the link and the answer, or `Ok(None)` if `stop` is raised first.
 fn join(
@@ -216,11 +227,15 @@ struct ActorRun {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ActorSummary {
     pub actor: u32,
+    /// Envs stepped together (for an `ext:` env, the server's).
+    pub envs: usize,
     pub env_steps: u64,
     /// Made into batches for the replay (all env steps but a last partial batch).
     pub transitions_collected: u64,
     #[serde(flatten)]
     pub outbox: crate::outbox::OutboxStats,
+    #[serde(flatten)]
+    pub faults: apex_envs::EnvFaults,
 }
 
 struct ActorMetrics {
@@ -293,6 +308,9 @@ pub struct ActorProcess {
     hello: Vec<u8>,
     policy: Option<Policy>,
     version: Option<u64>,
+    /// The evaluation the newest weights carry, and the last one this actor ran.
+    order: Option<EvalOrder>,
+    evaluated: Option<u64>,
     /// Of the networks this actor's config describes: weights for others are refused.
     net_hash: u64,
     cfg: ActorsConfig,
@@ -315,22 +333,19 @@ impl ActorProcess {
     pub fn new(
         run_dir: &RunDir,
         run: &RunId,
-        id: u32,
-        incarnation: u64,
+        (id, incarnation): (u32, u64),
         metrics: &Metrics,
         connect_timeout: Duration,
+        stop: &Arc<AtomicBool>,
     ) -> Result<Self, ActorError> {
         let transport: TransportConfig = run_dir.section("transport")?;
         let link = Link::new(run, &transport, &format!("apex-actor-{id}"))?;
-        Self::open(
-            run_dir,
-            link,
-            run,
+        let at = Opening {
             id,
             incarnation,
-            metrics,
             connect_timeout,
-        )
+        };
+        Self::open(run_dir, link, run, at, metrics, stop)
     }
 
     /// Joins the run `run` of another host through its zenoh endpoints `connect` (see
@@ -345,7 +360,7 @@ impl ActorProcess {
         id: u32,
         via_relay: bool,
         metrics: &Metrics,
-        stop: &AtomicBool,
+        stop: &Arc<AtomicBool>,
     ) -> Result<Option<Self>, ActorError> {
         let Some((link, run_dir)) = join_run(connect, transport, run, id, stop)? else {
             return Ok(None);
@@ -360,18 +375,27 @@ impl ActorProcess {
                 link.with_host_relay(run, &limits, &format!("apex-actor-{id}"))?
             }
         };
-        Self::open(&run_dir, link, run, id, 0, metrics, JOIN_TIMEOUT).map(Some)
+        let at = Opening {
+            id,
+            incarnation: 0,
+            connect_timeout: JOIN_TIMEOUT,
+        };
+        Self::open(&run_dir, link, run, at, metrics, stop).map(Some)
     }
 
     fn open(
         run_dir: &RunDir,
         link: Link,
         run: &RunId,
-        id: u32,
-        incarnation: u64,
+        at: Opening,
         metrics: &Metrics,
-        connect_timeout: Duration,
+        stop: &Arc<AtomicBool>,
     ) -> Result<Self, ActorError> {
+        let Opening {
+            id,
+            incarnation,
+            connect_timeout,
+        } = at;
         let cfg: ActorsConfig = run_dir.section("actors")?;
         let run_cfg: ActorRun = run_dir.top_level()?;
         let spec = &run_dir.spec;
@@ -383,14 +407,31 @@ impl ActorProcess {
                 sigma: cfg.sigma(id as usize) as f32,
             },
         };
-        let envs = VecEnv::new(cfg.envs_per_actor.max(1), seed, || make(&env_id))?;
-        // This build's env must be the one the run was started with.
-        if envs.spec() != spec {
-            return Err(ActorError::Mismatch(format!(
-                "this build's {env_id} is {:?}; the run's spec.json says {spec:?}",
-                envs.spec()
-            )));
-        }
+        let envs: Box<dyn BatchEnv> = match served_name(&env_id) {
+            Some(name) => {
+                let envs = ExtEnv::connect(name, seed, stop.clone(), metrics)?;
+                // The server's env must be the one the run was started with.
+                if envs.spec() != spec {
+                    return Err(ActorError::Refused(format!(
+                        "the env server of {env_id} serves {}; the run's env is {}",
+                        serde_json::to_string(envs.spec()).unwrap_or_default(),
+                        serde_json::to_string(spec).unwrap_or_default()
+                    )));
+                }
+                Box::new(envs)
+            }
+            None => {
+                let envs = VecEnv::new(cfg.envs_per_actor.max(1), seed, || make(&env_id))?;
+                // This build's env must be the one the run was started with.
+                if envs.spec() != spec {
+                    return Err(ActorError::Mismatch(format!(
+                        "this build's {env_id} is {:?}; the run's spec.json says {spec:?}",
+                        envs.spec()
+                    )));
+                }
+                Box::new(envs)
+            }
+        };
         let net = PolicySpec {
             kind: run_cfg.algo.into(),
             obs_dim: spec.obs_dim(),
@@ -440,7 +481,7 @@ impl ActorProcess {
         let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
         tracing::info!(
             actor = id,
-            envs = cfg.envs_per_actor,
+            envs = envs.len(),
             ?exploration,
             "actor connected"
         );
@@ -455,6 +496,8 @@ impl ActorProcess {
             hello: hello_bytes,
             policy: None,
             version: None,
+            order: None,
+            evaluated: None,
             batch: TransitionBuf::default(),
             net_hash: net.hash(),
             buf,
@@ -474,9 +517,11 @@ impl ActorProcess {
     pub fn summary(&self) -> ActorSummary {
         ActorSummary {
             actor: self.id,
+            envs: self.collector.envs().len(),
             env_steps: self.m.env_steps.get(),
             transitions_collected: self.m.sent.get(),
             outbox: self.outbox.stats(TransitionBatch::rows_in),
+            faults: self.collector.envs().faults(),
         }
     }
 
@@ -489,8 +534,16 @@ impl ActorProcess {
                 break;
             }
             self.refresh_weights();
-            match self.step() {
-                Err(ActorError::Transport(_)) if stopping() => return Ok(()),
+            let acted = match self.due_evaluation() {
+                Some(order) => self.evaluate(order, stop),
+                None => self.step(),
+            };
+            match acted {
+                Err(ActorError::Transport(_) | ActorError::Env(EnvError::Stopped(_)))
+                    if stopping() =>
+                {
+                    return Ok(());
+                }
                 r => r?,
             }
             if !self.make_room(stop)? {
@@ -570,7 +623,7 @@ impl ActorProcess {
             bytes += b.len() as u64;
             newest = Some(
                 WeightSnapshot::view(b, run, Some(net_hash))
-                    .map(|w| (w.version, w.safetensors.to_vec())),
+                    .map(|w| (w.version, w.safetensors.to_vec(), w.eval)),
             )
         });
         self.bytes_in += bytes;
@@ -579,21 +632,22 @@ impl ActorProcess {
         }
         let Some(snapshot) = newest else { return };
         // A late joiner's first snapshot can race a newer one (see apex_transport::net).
-        if let (Ok((v, _)), Some(held)) = (&snapshot, self.version)
+        if let (Ok((v, _, _)), Some(held)) = (&snapshot, self.version)
             && *v < held
         {
             return;
         }
         let loaded = snapshot
             .map_err(|e| e.to_string())
-            .and_then(|(version, bytes)| {
+            .and_then(|(version, bytes, order)| {
                 let device = apex_nets::burn::tensor::Device::flex();
                 let (policy, _) =
                     Policy::from_bytes(bytes, &device).map_err(|e: PolicyError| e.to_string())?;
-                Ok((version, policy))
+                Ok((version, policy, order))
             });
         match loaded {
-            Ok((version, policy)) => {
+            Ok((version, policy, order)) => {
+                self.order = order;
                 if self.version.is_none() {
                     tracing::info!(
                         actor = self.id,
@@ -615,9 +669,17 @@ impl ActorProcess {
     }
 
     fn step(&mut self) -> Result<(), ActorError> {
-        let t = self.collector.step(self.policy.as_ref())?;
+        let (t, failed) = self.collector.step(self.policy.as_ref())?;
         let n = t.len();
-        self.batch.extend(&t);
+        // Rows of envs that failed are no transitions: the runs between them are.
+        let mut from = 0;
+        for to in failed.iter().copied().chain([n]) {
+            if to > from {
+                self.batch
+                    .extend(&t.slice(from, to, self.obs_dim, self.act_dim));
+            }
+            from = to + 1;
+        }
         let finished = self.collector.finished();
         for &(_, ret, _) in finished {
             self.m.episode_return.set(ret);
@@ -629,6 +691,58 @@ impl ActorProcess {
             self.flush()?;
         }
         self.heartbeat()
+    }
+
+    /// The evaluation this actor is to run now: the order its newest weights carry, when the
+    /// replay names this actor the evaluating one and it has not run that order yet.
+    fn due_evaluation(&self) -> Option<EvalOrder> {
+        self.order.filter(|o| {
+            self.outbox.evaluates() && self.policy.is_some() && self.evaluated < Some(o.id)
+        })
+    }
+
+    /// Runs `order`'s episodes with the greedy policy of the weights held, keeping its link
+    /// alive meanwhile, and reports their returns to the learner (through the replay).
+    fn evaluate(&mut self, order: EvalOrder, stop: &AtomicBool) -> Result<(), ActorError> {
+        let (Some(policy), Some(version)) = (self.policy.clone(), self.version) else {
+            return Ok(());
+        };
+        self.flush()?;
+        tracing::debug!(actor = self.id, id = order.id, version, "evaluating");
+        let started = Instant::now();
+        self.collector.begin_evaluation(order.seed)?;
+        let mut done = Evaluation::default();
+        while done.returns.len() < order.episodes as usize {
+            if stop.load(Ordering::Relaxed) || self.run_over()? {
+                return Ok(());
+            }
+            self.collector.evaluation_step(&policy, &mut done)?;
+            self.pump()?;
+            self.heartbeat()?;
+        }
+        self.collector.end_evaluation()?;
+        self.evaluated = Some(order.id);
+        let n = order.episodes as usize;
+        let report = EvalReport {
+            actor: self.id,
+            id: order.id,
+            version,
+            returns: done.returns[..n].to_vec(),
+            lengths: done.lengths[..n].iter().map(|&l| l as u32).collect(),
+        };
+        let mean = report.returns.iter().sum::<f64>() / n as f64;
+        tracing::info!(
+            actor = self.id,
+            id = order.id,
+            version,
+            episodes = n,
+            mean_return = format!("{mean:.1}"),
+            took_s = format!("{:.1}", started.elapsed().as_secs_f64()),
+            "evaluated"
+        );
+        report.encode(self.run, &mut self.buf)?;
+        self.control.send(&self.buf)?;
+        Ok(())
     }
 
     /// Says how this actor and its link are, once every [`HEARTBEAT_EVERY`]; and hello again

@@ -42,6 +42,13 @@ pub enum EnvError {
     Unavailable { id: String, reason: String },
     #[error("unknown environment id `{id}`; available: {available}")]
     UnknownId { id: String, available: String },
+    /// An env served by another process that cannot go on as it is (its protocol, a server
+    /// that came back serving another env): the actor must not go on with it.
+    #[error("env server {env}: {reason}")]
+    Served { env: String, reason: String },
+    /// A stop came while waiting for an env (a server that is gone, a reset that takes long).
+    #[error("stopped while waiting for {0}")]
+    Stopped(String),
 }
 
 /// One environment with gymnasium's `reset`/`step` semantics.

@@ -34,11 +34,17 @@ pub fn evaluate(
             returns[i].get_or_insert(ret);
         }
     }
-    let returns: Vec<f64> = returns.into_iter().flatten().collect();
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    Ok(EvalResult { mean, std, returns })
+    Ok(EvalResult::of(returns.into_iter().flatten().collect()))
+}
+
+impl EvalResult {
+    /// The mean and (population) standard deviation of `returns`, one or more.
+    pub fn of(returns: Vec<f64>) -> Self {
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+        Self { mean, std, returns }
+    }
 }
 
 #[cfg(test)]

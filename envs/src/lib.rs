@@ -3,7 +3,8 @@
 //! - [`Env`]: reset with a seed, step to `(reward, terminated, truncated)` writing the observation
 //!   into the caller's buffer (no allocation per step).
 //! - [`TimeLimit`]: gymnasium's `TimeLimit` wrapper; [`make`] applies it from the registry.
-//! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on.
+//! - [`VecEnv`]: N envs stepped together with auto-reset, the layout actors batch inference on;
+//!   [`BatchEnv`] is what an actor steps, a `VecEnv` or envs another process serves.
 //! - [`registry`]: gymnasium ids to constructors, and the catalogue `apex envs` prints.
 //! - [`evaluate`]: the deterministic evaluation episodes of a policy.
 //! - classic control (plain equations), [`rapier`]: pure-Rust tasks (a planar runner, the
@@ -26,4 +27,4 @@ pub use env::{Env, EnvError, Outcome, RewardTerm};
 pub use evaluate::{EvalResult, evaluate};
 pub use registry::make;
 pub use time_limit::TimeLimit;
-pub use vec_env::{VecEnv, VecStep};
+pub use vec_env::{BatchEnv, EnvFaults, VecEnv, VecStep};

@@ -14,6 +14,64 @@ pub struct VecStep {
     pub truncated: Vec<u8>,
     /// Return and length of the episodes that ended on this step, with the env index.
     pub finished: Vec<(usize, f64, usize)>,
+    /// Envs whose step made no transition (an env served by another process that failed, or
+    /// whose server was lost): their rows are to be left out; their episodes are over.
+    pub failed: Vec<usize>,
+}
+
+impl VecStep {
+    /// The step of `n` envs of `obs_dim` before their first: zeros.
+    pub fn zeros(n: usize, obs_dim: usize) -> Self {
+        Self {
+            next_obs: vec![0.0; n * obs_dim],
+            reward: vec![0.0; n],
+            terminated: vec![0; n],
+            truncated: vec![0; n],
+            finished: Vec::new(),
+            failed: Vec::new(),
+        }
+    }
+}
+
+/// N envs stepped together, as an actor batches them: the built-in [`VecEnv`], or the envs
+/// another process serves (`apex_actor::ext_env`).
+pub trait BatchEnv {
+    fn len(&self) -> usize;
+
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn spec(&self) -> &RunSpec;
+
+    /// The observations to act on, `len() × obs_dim`.
+    fn obs(&self) -> &[f32];
+
+    /// Steps env `i` with row `i` of `actions` (`len() × act_dim`, in the env's bounds).
+    fn step(&mut self, actions: &[f32]) -> Result<&VecStep, EnvError>;
+
+    /// What the last step returned (zeros before the first).
+    fn last(&self) -> &VecStep;
+
+    /// Starts a new episode in every env, env `i` seeded with `seed + i` (`None`: each goes on
+    /// with its own generator): the fixed starts of evaluation episodes.
+    fn reset(&mut self, seed: Option<u64>) -> Result<(), EnvError>;
+
+    /// What went wrong so far (envs of this process never fail on their own).
+    fn faults(&self) -> EnvFaults {
+        EnvFaults::default()
+    }
+}
+
+/// The faults of envs another process serves, as an actor's summary counts them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct EnvFaults {
+    /// Steps that failed (raised, NaN, a wrong shape): no transition, the episode ended.
+    pub env_failures: u64,
+    /// Episodes the env ended for safety.
+    pub safety_stops: u64,
+    /// Times the env's server went away and another took its place.
+    pub servers_lost: u64,
 }
 
 /// N copies of one env stepped together. An env whose episode ends is reset in the same step
@@ -43,24 +101,25 @@ impl VecEnv {
         let mut v = Self {
             envs,
             obs: vec![0.0; n * d],
-            step: VecStep {
-                next_obs: vec![0.0; n * d],
-                reward: vec![0.0; n],
-                terminated: vec![0; n],
-                truncated: vec![0; n],
-                finished: Vec::new(),
-            },
+            step: VecStep::zeros(n, d),
             returns: vec![0.0; n],
             lengths: vec![0; n],
             spec,
         };
-        for (i, env) in v.envs.iter_mut().enumerate() {
-            env.reset(
-                Some(seed.wrapping_add(i as u64)),
-                &mut v.obs[i * d..(i + 1) * d],
-            )?;
-        }
+        v.reset_all(Some(seed))?;
         Ok(v)
+    }
+
+    /// Starts a new episode in every env, env `i` seeded with `seed + i`.
+    pub fn reset_all(&mut self, seed: Option<u64>) -> Result<(), EnvError> {
+        let d = self.spec.obs_dim();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let seed = seed.map(|s| s.wrapping_add(i as u64));
+            env.reset(seed, &mut self.obs[i * d..(i + 1) * d])?;
+            self.returns[i] = 0.0;
+            self.lengths[i] = 0;
+        }
+        Ok(())
     }
 
     pub fn len(&self) -> usize {
@@ -130,6 +189,32 @@ impl VecEnv {
             }
         }
         Ok(&self.step)
+    }
+}
+
+impl BatchEnv for VecEnv {
+    fn len(&self) -> usize {
+        VecEnv::len(self)
+    }
+
+    fn spec(&self) -> &RunSpec {
+        VecEnv::spec(self)
+    }
+
+    fn obs(&self) -> &[f32] {
+        VecEnv::obs(self)
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<&VecStep, EnvError> {
+        VecEnv::step(self, actions)
+    }
+
+    fn last(&self) -> &VecStep {
+        VecEnv::last(self)
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<(), EnvError> {
+        self.reset_all(seed)
     }
 }
 

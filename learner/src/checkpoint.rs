@@ -183,10 +183,19 @@ pub fn read_state(dir: &Path) -> Result<TrainState, CheckpointError> {
     serde_json::from_str(&text).map_err(|e| invalid(&path, e))
 }
 
-/// Restores a checkpoint with the config, env spec and device it records.
+/// Restores a checkpoint with the config and device it records, for the env spec of its run
+/// (`spec.json` of the run directory it lies in; for a checkpoint elsewhere, the spec of the
+/// built-in env it names).
 pub fn restore(dir: &Path) -> Result<Restored, CheckpointError> {
     let cfg = config(dir)?;
-    let spec = apex_envs::make(&cfg.env_id)?.spec().clone();
+    let run_spec = dir.parent().map(|run| run.join("spec.json"));
+    let spec = match run_spec.filter(|p| p.exists()) {
+        Some(path) => {
+            let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+            serde_json::from_str::<apex_proto::RunSpec>(&text).map_err(|e| invalid(&path, e))?
+        }
+        None => apex_envs::make(&cfg.env_id)?.spec().clone(),
+    };
     let data = apex_nets::device(cfg.device)?;
     load(dir, &cfg, spec.obs_dim(), spec.act_dim(), data)
 }

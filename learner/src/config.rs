@@ -30,6 +30,19 @@ mod human_duration {
     }
 }
 
+/// Where evaluation episodes run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalOn {
+    /// On a thread of the learner, on envs of its own (built-in envs only).
+    #[default]
+    Learner,
+    /// On an actor, on its envs: the one the replay names (the lowest id whose link is up)
+    /// runs each evaluation the learner orders with its weights, and reports the returns. An
+    /// env the learner's host cannot build (`ext:NAME`, a real robot) is evaluated this way.
+    Actor,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearningRates {
@@ -131,6 +144,9 @@ pub struct LearnerConfig {
     /// seconds, and each evaluation (`eval_episodes` episodes and the critic's srank) takes the
     /// cores that training shares.
     pub eval_min_interval_s: f64,
+    /// Where evaluation episodes run (`learner` or `actor`; the distributed mode only may
+    /// take `actor`).
+    pub eval_on: EvalOn,
     /// δ of the effective rank `srank_δ` of the critic's penultimate features.
     pub srank_delta: f64,
     /// Env steps between checkpoints; 0 = none by steps.
@@ -173,6 +189,7 @@ impl Default for LearnerConfig {
             eval_every: 5_000,
             eval_episodes: 10,
             eval_min_interval_s: 0.0,
+            eval_on: EvalOn::Learner,
             srank_delta: 0.01,
             checkpoint_every: 0,
             checkpoint_every_s: 300.0,

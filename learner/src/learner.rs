@@ -20,10 +20,10 @@
 
 use crate::agent::{Agent, UpdateStats};
 use crate::checkpoint::{self, CheckpointError, Probe, TrainState};
-use crate::config::{ConfigError, LearnerConfig};
+use crate::config::{ConfigError, EvalOn, LearnerConfig};
 use crate::evaluator::{Evaluator, Job};
 use crate::metrics::{MetricsWriter, Record};
-use apex_proto::wire::Progress;
+use apex_proto::wire::{EvalOrder, EvalReport, Progress};
 use apex_proto::{Batch, Draw};
 use apex_replay::{ReplayBuffer, ReplayError};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -70,6 +70,9 @@ pub enum TrainError {
 /// checkpoint: the launcher ends the run rather than restart it into the same full disk.
 pub const EXIT_FINAL_CHECKPOINT: u8 = 3;
 
+/// How long the end of a run waits for the report of its final evaluation on an actor.
+const FINAL_EVAL_WAIT: Duration = Duration::from_secs(120);
+
 /// How long the end of a run keeps trying to write its final checkpoint (a full disk may be
 /// freed meanwhile); a stopped run tries for a second only, so that the stop stays prompt.
 const FINAL_RETRY: Duration = Duration::from_secs(30);
@@ -100,11 +103,16 @@ pub trait Experience {
     /// The replay to keep in the checkpoint, where this process owns it; the replay server
     /// keeps its own.
     fn replay(&self) -> Option<&ReplayBuffer>;
+    /// The reports of evaluations run on actors that came since the last call.
+    fn eval_reports(&mut self) -> Result<Vec<EvalReport>, TrainError> {
+        Ok(Vec::new())
+    }
 }
 
-/// Where the policy goes after updates.
+/// Where the policy goes after updates, with the evaluation actors are to run, if one is due
+/// ([`crate::config::EvalOn::Actor`]).
 pub trait WeightSink {
-    fn publish(&mut self, agent: &Agent) -> Result<(), TrainError>;
+    fn publish(&mut self, agent: &Agent, eval: Option<EvalOrder>) -> Result<(), TrainError>;
 }
 
 /// Why a run ended.
@@ -136,6 +144,9 @@ pub struct TrainSummary {
     /// Distributed runs: the processes the launcher restarted after they crashed.
     #[serde(default)]
     pub restarts: Restarts,
+    /// Where the evaluations ran.
+    #[serde(default)]
+    pub evaluated_on: EvalOn,
 }
 
 /// Restarts of a distributed run's processes, by role.
@@ -297,7 +308,7 @@ impl Learner {
         if !self.state.ofenet_pretrained {
             self.pretrain_ofenet(exp, stop)?;
         }
-        sink.publish(&self.agent)?;
+        sink.publish(&self.agent, self.evaluator.order())?;
         let total = self.cfg.total_steps as u64;
         let every = self.cfg.eval_every as u64;
         let next = |steps: u64, every: u64| match every {
@@ -330,11 +341,11 @@ impl Learner {
                 .grad_steps
                 .is_multiple_of(self.cfg.publish_weights_every as u64)
             {
-                sink.publish(&self.agent)?;
+                sink.publish(&self.agent, self.evaluator.order())?;
             }
             let env_steps = self.sync(exp);
             if env_steps >= next_eval && last_eval.is_none_or(|t| t.elapsed() >= eval_gap) {
-                self.submit_eval(exp);
+                self.submit_eval(exp, sink)?;
                 last_eval = Some(Instant::now());
                 next_eval = next(env_steps, every);
             }
@@ -346,7 +357,7 @@ impl Learner {
                 next_ckpt = next(env_steps, self.cfg.checkpoint_every as u64);
                 last_ckpt = Instant::now();
             }
-            self.collect_evals(false)?;
+            self.collect_evals(exp, None)?;
             self.report();
         }
         match end {
@@ -360,11 +371,16 @@ impl Learner {
                 "stopped: evaluating, checkpointing"
             ),
         }
-        sink.publish(&self.agent)?;
         if self.evaluated_at != Some(self.agent.grad_steps) {
-            self.submit_eval(exp);
+            self.submit_eval(exp, sink)?;
         }
-        self.collect_evals(true)?;
+        sink.publish(&self.agent, self.evaluator.order())?;
+        // An actor's evaluation may never come (its host is gone): waited for, not for ever.
+        let wait = match end {
+            End::Stopped => Duration::from_secs(1),
+            End::Steps | End::Time => FINAL_EVAL_WAIT,
+        };
+        self.collect_evals(exp, Some(wait))?;
         self.final_checkpoint(exp, end)?;
         let summary = TrainSummary {
             run_dir: self.run_dir.clone(),
@@ -376,6 +392,7 @@ impl Learner {
             wall_s: self.wall_s(),
             write_failures: self.write_failures,
             restarts: Restarts::default(),
+            evaluated_on: self.cfg.eval_on,
         };
         let path = self.run_dir.join("summary.json");
         let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
@@ -445,7 +462,11 @@ impl Learner {
         }
     }
 
-    fn submit_eval(&mut self, exp: &mut dyn Experience) {
+    fn submit_eval(
+        &mut self,
+        exp: &mut dyn Experience,
+        sink: &mut dyn WeightSink,
+    ) -> Result<(), TrainError> {
         self.evaluated_at = Some(self.agent.grad_steps);
         let batch = exp.batch();
         let srank = if batch.n > 0 {
@@ -457,16 +478,26 @@ impl Learner {
         let returns = exp.finished_returns();
         self.state.episodes += returns.len() as u64;
         self.train_returns.extend(returns);
-        self.evaluator.submit(Job {
-            policy: self.agent.policy(),
+        let job = Job {
             env_steps: self.state.env_steps,
             grad_steps: self.agent.grad_steps,
             srank,
-        });
+        };
+        let before = self.evaluator.order();
+        self.evaluator.submit(job, || self.agent.policy());
+        // A new order goes out with these weights at once, not at the next broadcast.
+        if self.evaluator.order() != before {
+            sink.publish(&self.agent, self.evaluator.order())?;
+        }
+        Ok(())
     }
 
-    fn collect_evals(&mut self, block: bool) -> Result<(), TrainError> {
-        for e in self.evaluator.poll(block) {
+    fn collect_evals(
+        &mut self,
+        exp: &mut dyn Experience,
+        wait: Option<Duration>,
+    ) -> Result<(), TrainError> {
+        for e in self.evaluator.poll(exp, wait)? {
             let result = match e.result {
                 Ok(r) => r,
                 Err(err) => {
@@ -481,12 +512,12 @@ impl Learner {
                 train_return,
                 episodes: self.state.episodes,
                 ..Record::new(
-                    e.env_steps,
-                    e.grad_steps,
+                    e.job.env_steps,
+                    e.job.grad_steps,
                     self.agent.aux_steps,
                     self.wall_s(),
                     &result,
-                    e.srank,
+                    e.job.srank,
                     self.last_stats.as_ref(),
                 )
             };
@@ -502,10 +533,10 @@ impl Learner {
                 .map_or(result.mean, |b| b.max(result.mean));
             self.state.best_eval_return = Some(best);
             tracing::info!(
-                env_steps = e.env_steps,
-                grad_steps = e.grad_steps,
+                env_steps = e.job.env_steps,
+                grad_steps = e.job.grad_steps,
                 eval_return = format!("{:.1} ± {:.1}", result.mean, result.std),
-                srank = e.srank,
+                srank = e.job.srank,
                 env_steps_per_s = format!("{:.0}", record.env_steps_per_s),
                 "evaluation"
             );

@@ -6,8 +6,8 @@
 use crate::agent::Agent;
 use crate::learner::{Experience, TrainError, WeightSink};
 use apex_proto::wire::{
-    Expect, PriorityUpdate, Progress, ReplayStatus, Role, SampleReply, SampleRequest,
-    WeightSnapshot,
+    EvalOrder, EvalReport, Expect, PriorityUpdate, Progress, ReplayStatus, Role, SampleReply,
+    SampleRequest, WeightSnapshot,
 };
 use apex_proto::{Batch, Draw, PrioritizedBatch};
 use apex_proto::{RunId, Service};
@@ -57,6 +57,7 @@ pub fn connect(
     let client = ReplayClient {
         replies: link.receiver(Service::SampleReply)?,
         status: link.receiver(Service::ReplayStatus)?,
+        eval_reports: link.receiver(Service::EvalReports)?,
         wake: link.wake(Role::Learner)?,
         requests,
         priorities,
@@ -100,6 +101,8 @@ pub struct ReplayClient {
     requests: Sender,
     replies: Receiver,
     status: Receiver,
+    /// The actors' evaluation reports, through the replay.
+    eval_reports: Receiver,
     priorities: Sender,
     wake: Wake,
     expect: Expect,
@@ -190,6 +193,16 @@ impl Experience for ReplayClient {
     fn replay(&self) -> Option<&ReplayBuffer> {
         None
     }
+
+    fn eval_reports(&mut self) -> Result<Vec<EvalReport>, TrainError> {
+        let mut reports = Vec::new();
+        self.eval_reports
+            .drain(|b| match EvalReport::decode(b, self.expect.run) {
+                Ok(r) => reports.push(r),
+                Err(e) => tracing::error!(error = %e, "bad evaluation report dropped"),
+            })?;
+        Ok(reports)
+    }
 }
 
 impl ReplayClient {
@@ -279,7 +292,7 @@ pub struct Broadcast {
 }
 
 impl WeightSink for Broadcast {
-    fn publish(&mut self, agent: &Agent) -> Result<(), TrainError> {
+    fn publish(&mut self, agent: &Agent, eval: Option<EvalOrder>) -> Result<(), TrainError> {
         let spec = agent.policy_spec();
         let bytes = agent
             .policy()
@@ -289,6 +302,7 @@ impl WeightSink for Broadcast {
             version: agent.grad_steps,
             config_hash: spec.hash(),
             safetensors: bytes,
+            eval,
         }
         .encode(self.run, &mut self.buf);
         self.weights.refresh()?;

@@ -1,11 +1,13 @@
 //! Everything that crosses an apex process boundary: the spaces of an environment, the run
 //! spec that every process and checkpoint agrees on, the wire format of the messages between
 //! processes ([`wire`]), the names of the services that carry them ([`services`]), the run
-//! directory every process reads ([`run_dir`]), and the versioned tensor files that on-disk
-//! state is written in. No transport code lives here.
+//! directory every process reads ([`run_dir`]), the versioned tensor files that on-disk
+//! state is written in, and the env protocol between an actor and an env served from another
+//! process ([`env_protocol`]). No transport code lives here.
 
 mod atomic;
 mod batch;
+pub mod env_protocol;
 pub mod run_dir;
 pub mod services;
 mod space;

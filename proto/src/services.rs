@@ -100,6 +100,9 @@ pub enum Service {
     /// remote actor → replay, a question with an answer: a [`crate::wire::Hello`] asks to
     /// join, the answer is the run's [`crate::wire::RunInfo`] or a refusal naming what differs.
     Join,
+    /// replay → learner: [`crate::wire::EvalReport`]s of evaluations run on actors, as the
+    /// actors sent them (on [`Service::Control`]).
+    EvalReports,
 }
 
 impl Service {
@@ -117,6 +120,7 @@ impl Service {
             Self::Stop => "stop",
             Self::Acks => "acks",
             Self::Join => "join",
+            Self::EvalReports => "eval-reports",
         }
     }
 }

@@ -156,6 +156,15 @@ impl Links {
         self.link(actor).m.bytes_out.inc(len as u64);
     }
 
+    /// The actor that runs the evaluations the learner orders: the lowest id whose link is up.
+    pub(crate) fn evaluator(&self) -> Option<u32> {
+        self.actors
+            .iter()
+            .filter(|(_, l)| l.up)
+            .map(|(&a, _)| a)
+            .min()
+    }
+
     /// The `sent_us` of `actor`'s newest heartbeat, for its next ack (0: none yet).
     pub(crate) fn echo(&self, actor: u32) -> u64 {
         self.actors.get(&actor).map_or(0, |l| l.echo)

@@ -24,7 +24,7 @@ use crate::{
     ReplayError,
 };
 use apex_proto::wire::{
-    Ack, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role, RunInfo,
+    Ack, EvalReport, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role, RunInfo,
     SampleReplyRef, SampleRequest, Stop, TransitionBatch, WireError,
 };
 use apex_proto::{Draw, RunDir, RunId, Service};
@@ -132,6 +132,8 @@ struct Io {
     acks: Sender,
     /// Tells the run's output of actors joining and of their links.
     actors: Sender,
+    /// Passes the actors' evaluation reports to the learner.
+    eval_reports: Sender,
     wake: Wake,
     /// Answers remote actors' join questions while the run listens for them.
     _join: Option<Served>,
@@ -226,6 +228,8 @@ struct State {
     persist: Option<segments::Persist>,
     recovery: Option<RecoveryReport>,
     lost_at_restart: Counter,
+    /// Evaluation reports taken from actors, to pass to the learner.
+    eval_reports: Vec<Vec<u8>>,
     m: ServerMetrics,
 }
 
@@ -310,6 +314,7 @@ impl Server {
             stop: link.sender(Service::Stop)?,
             acks: link.sender(Service::Acks)?,
             actors: link.sender(Service::Actors)?,
+            eval_reports: link.sender(Service::EvalReports)?,
             wake: link.wake(Role::Replay)?,
             _join: link.serve(Service::Join, answer)?,
             weights: link.relay(Service::Weights)?,
@@ -355,6 +360,7 @@ impl Server {
             persist,
             recovery,
             lost_at_restart,
+            eval_reports: Vec::new(),
             m: ServerMetrics::new(metrics),
         };
         Ok(Self { io, state })
@@ -438,6 +444,11 @@ impl Server {
         io.priorities.drain(|b| st.update_priorities(b))?;
         io.requests.drain(|b| st.request(b))?;
         io.control.drain(|b| st.control(b))?;
+        for report in st.eval_reports.drain(..) {
+            if let Err(e) = io.eval_reports.send(&report) {
+                tracing::warn!(error = %e, "an evaluation report was not passed to the learner");
+            }
+        }
         while st.serve_one(&io.replies)? {}
         st.publish_status(&io.status);
         if let Some(p) = st.persist.as_mut().filter(|p| p.priorities_due()) {
@@ -611,6 +622,7 @@ impl State {
     /// once a second (so an actor tells a throttled replay from a lost link).
     fn acknowledge(&mut self, acks: &Sender) {
         let due = |s: &Stream| s.ack_due || s.last_ack.elapsed() >= ACK_EVERY;
+        let evaluator = self.links.evaluator();
         for (&actor, s) in self.streams.iter_mut().filter(|(_, s)| due(s)) {
             s.ack_due = false;
             s.last_ack = Instant::now();
@@ -620,6 +632,7 @@ impl State {
                 next: s.next,
                 resend: s.resend(),
                 echo: self.links.echo(actor),
+                evaluates: evaluator == Some(actor),
             }
             .encode(self.expect.run, &mut self.buf);
             if let Err(e) = acks.send(&self.buf) {
@@ -769,6 +782,14 @@ impl State {
                     if let Some(s) = self.streams.get_mut(&hb.actor) {
                         s.ack_due = true;
                     }
+                }
+                Err(e) => self.reject(Service::Control, &e),
+            },
+            // Checked here, passed on to the learner as it came.
+            Ok(Kind::EvalReport) => match EvalReport::decode(bytes, self.expect.run) {
+                Ok(r) => {
+                    tracing::debug!(actor = r.actor, id = r.id, "evaluation report");
+                    self.eval_reports.push(bytes.to_vec());
                 }
                 Err(e) => self.reject(Service::Control, &e),
             },

@@ -9,7 +9,7 @@
 //! sets the keys it names; tables merge key by key.
 
 use apex_actor::{ActorsConfig, Exploration};
-use apex_learner::config::invalid;
+use apex_learner::config::{EvalOn, invalid};
 use apex_learner::{ConfigError, LearnerConfig};
 use apex_process::MetricsConfig;
 use apex_proto::{Algo, Mode};
@@ -91,6 +91,8 @@ const APEX_ONLY: &[&str] = &[
 
 /// The MuJoCo tasks' setting, shared by their presets.
 const MUJOCO: &str = include_str!("../presets/mujoco-v5.toml");
+/// Every env served by another process (`ext:NAME`).
+const EXT: &str = include_str!("../presets/ext.toml");
 
 /// Presets shipped in the binary, picked by env id: layers of TOML merged in order, then the
 /// env id. Sizes that learn the classic-control tasks in minutes on two cores, and the
@@ -209,13 +211,14 @@ impl TrainConfig {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# unserialisable config: {e}\n"))
     }
 
-    /// Fills in what the env decides where the config leaves it open: OFENet predicts
-    /// `env.aux_target_dims()` (the paper leaves out Ant's and Humanoid's contact forces) unless
-    /// `ofenet.target_dims` names dims. A new run calls this before writing its `config.toml`.
-    pub fn apply_env_defaults(&mut self, env: &dyn apex_envs::Env) {
+    /// Fills in what the env decides where the config leaves it open: OFENet predicts the
+    /// env's `aux_target_dims` (the paper leaves out Ant's and Humanoid's contact forces; a
+    /// served env's spec may name them) unless `ofenet.target_dims` names dims. A new run
+    /// calls this before writing its `config.toml`.
+    pub fn apply_env_defaults(&mut self, aux_target_dims: Option<Vec<usize>>) {
         let ofenet = &mut self.learner.ofenet;
         if ofenet.target_dims.is_empty()
-            && let Some(dims) = env.aux_target_dims()
+            && let Some(dims) = aux_target_dims
         {
             ofenet.target_dims = dims;
         }
@@ -234,16 +237,39 @@ impl TrainConfig {
     /// Rejects impossible values, naming the key. The env id is checked when the env is built.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.learner.validate()?;
+        let served = apex_actor::ext_env::served_name(&self.learner.env_id).is_some();
+        match (served, self.mode, self.learner.eval_on) {
+            (true, Mode::Single, _) => {
+                return Err(invalid(
+                    "mode",
+                    "an ext: env is served to actors of the distributed mode (leave out --no-apex)",
+                ));
+            }
+            (true, _, EvalOn::Learner) => {
+                return Err(invalid(
+                    "eval_on",
+                    "an ext: env is evaluated where it is served: eval_on = \"actor\"",
+                ));
+            }
+            (false, Mode::Single, EvalOn::Actor) => {
+                return Err(invalid(
+                    "eval_on",
+                    "the single-process mode has no actors: eval_on = \"learner\"",
+                ));
+            }
+            _ => {}
+        }
         let positive = [
             ("num_envs", self.num_envs),
             ("replay_capacity", self.replay_capacity),
             ("updates_per_step", self.updates_per_step),
-            // No local actors is a run whose actors are all on other hosts.
+            // No local actors is a run whose actors are all on other hosts, or (an ext: env)
+            // one actor per server found at the start.
             (
                 "actors.count",
                 self.actors
                     .count
-                    .max(!self.transport.listen.is_empty() as usize),
+                    .max((served || !self.transport.listen.is_empty()) as usize),
             ),
             ("actors.envs_per_actor", self.actors.envs_per_actor),
             ("actors.flush_rows", self.actors.flush_rows),
@@ -293,12 +319,33 @@ impl TrainConfig {
     }
 }
 
+/// The name of the preset `env_id` takes (`None`: the thesis defaults alone).
+pub fn preset_name(env_id: &str) -> Option<&'static str> {
+    if apex_actor::ext_env::served_name(env_id).is_some() {
+        return Some("ext");
+    }
+    PRESETS
+        .iter()
+        .find(|(id, _)| *id == env_id)
+        .map(|(id, _)| *id)
+}
+
 fn preset_table(env_id: &str) -> Result<toml::Table, ConfigError> {
     let mut table = toml::Table::new();
-    if let Some((id, layers)) = PRESETS.iter().find(|(id, _)| *id == env_id) {
-        for layer in *layers {
-            merge(&mut table, parse_table(layer, &format!("the {id} preset"))?);
-        }
+    let layers: &[&str] = match preset_name(env_id) {
+        Some("ext") => &[EXT],
+        Some(id) => PRESETS
+            .iter()
+            .find(|(p, _)| *p == id)
+            .map_or(&[], |(_, l)| l),
+        None => &[],
+    };
+    for layer in layers {
+        let name = preset_name(env_id).unwrap_or_default();
+        merge(
+            &mut table,
+            parse_table(layer, &format!("the {name} preset"))?,
+        );
     }
     table.insert("env_id".into(), toml::Value::String(env_id.to_string()));
     Ok(table)
@@ -324,6 +371,12 @@ pub fn resolve(
     check_mode_keys(&layer, mode, &origin)?;
     merge(&mut table, layer);
     let mut cfg = TrainConfig::from_table(table, &origin)?;
+    tracing::info!(
+        env = %env_id,
+        preset = preset_name(&env_id).unwrap_or("none (the thesis defaults)"),
+        config = file.map_or("none".into(), |p| p.display().to_string()),
+        "the run's config: the preset, the config file on it, the flags on top"
+    );
     cfg.learner.env_id = env_id;
     cfg.mode = mode;
     flags(&mut cfg);
@@ -481,13 +534,13 @@ mod tests {
             max_episode_steps: 10,
         });
         let mut cfg = TrainConfig::default();
-        cfg.apply_env_defaults(&env);
+        cfg.apply_env_defaults(apex_envs::Env::aux_target_dims(&env));
         assert_eq!(cfg.learner.ofenet.target_dims, vec![0, 1]);
         cfg.learner.ofenet.target_dims = vec![3];
-        cfg.apply_env_defaults(&env);
+        cfg.apply_env_defaults(apex_envs::Env::aux_target_dims(&env));
         assert_eq!(cfg.learner.ofenet.target_dims, vec![3]);
         let mut pendulum = TrainConfig::preset("Pendulum-v1").unwrap();
-        pendulum.apply_env_defaults(&*apex_envs::make("Pendulum-v1").unwrap());
+        pendulum.apply_env_defaults(apex_envs::make("Pendulum-v1").unwrap().aux_target_dims());
         assert!(pendulum.learner.ofenet.target_dims.is_empty());
     }
 

@@ -51,9 +51,7 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
 /// Returns the env spec.
 pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<RunSpec, RunError> {
     cfg.validate()?;
-    let env = apex_envs::make(&cfg.learner.env_id)?;
-    cfg.apply_env_defaults(&*env);
-    let spec = env.spec().clone();
+    let spec = env_spec(cfg)?;
     cfg.learner.validate_for(&spec)?;
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
     if let Some(what) = earlier_run(run_dir) {
@@ -64,6 +62,26 @@ pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<RunSpec, RunError
     let json = serde_json::to_string_pretty(&spec).unwrap_or_default();
     apex_proto::write_atomic(&path, json).map_err(io(&path))?;
     Ok(spec)
+}
+
+/// The spec of the run's env, with the env's defaults applied to `cfg`: a built-in env is
+/// built here; an `ext:NAME` env is asked by one of its servers on this host (waited for, and
+/// said), and with `actors.count = 0` the run gets one actor per server found.
+fn env_spec(cfg: &mut TrainConfig) -> Result<RunSpec, RunError> {
+    let id = cfg.learner.env_id.clone();
+    let Some(name) = apex_actor::ext_env::served_name(&id) else {
+        let env = apex_envs::make(&id)?;
+        cfg.apply_env_defaults(env.aux_target_dims());
+        return Ok(env.spec().clone());
+    };
+    let stop = apex_process::stop_flag().map_err(io(Path::new("signal handlers")))?;
+    let (served, servers) = apex_actor::ext_env::probe(name, &stop)?;
+    cfg.apply_env_defaults(served.aux_target_dims.clone());
+    if cfg.actors.count == 0 {
+        cfg.actors.count = servers;
+    }
+    tracing::info!(env = %id, serves = %served.description, envs = served.num_envs, servers, actors = cfg.actors.count, "the env's spec, from its server");
+    Ok(served.run_spec(&id))
 }
 
 /// Writes `cfg` as the run's `config.toml`.

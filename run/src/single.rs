@@ -11,7 +11,7 @@ use apex_envs::{VecEnv, make};
 use apex_learner::checkpoint::{self, TrainState};
 use apex_learner::{Agent, Experience, Learner, TrainError, TrainSummary, WeightSink};
 use apex_nets::Policy;
-use apex_proto::wire::Progress;
+use apex_proto::wire::{EvalOrder, Progress};
 use apex_proto::{Batch, Draw};
 use apex_replay::ReplayBuffer;
 use apex_telemetry::Metrics;
@@ -32,7 +32,7 @@ impl LocalPolicy {
 }
 
 impl WeightSink for LocalPolicy {
-    fn publish(&mut self, agent: &Agent) -> Result<(), TrainError> {
+    fn publish(&mut self, agent: &Agent, _: Option<EvalOrder>) -> Result<(), TrainError> {
         if let Ok(mut slot) = self.0.lock() {
             *slot = Some(agent.policy());
         }
@@ -72,7 +72,8 @@ impl LocalExperience {
             );
         }
         let policy = if warm_up { None } else { self.acting.as_ref() };
-        let t = self.collector.step(policy)?;
+        // Built-in envs: every row is a transition.
+        let (t, _) = self.collector.step(policy)?;
         let n = t.len();
         self.replay.insert_batch(&t)?;
         self.returns
@@ -194,7 +195,7 @@ impl SingleRun {
         let seed = cfg.learner.seed.wrapping_add(state.env_steps);
         let envs = VecEnv::new(cfg.num_envs, seed, || make(&cfg.learner.env_id))?;
         let experience = LocalExperience {
-            collector: Collector::new(envs, cfg.exploration(), seed ^ 0xac70),
+            collector: Collector::new(Box::new(envs), cfg.exploration(), seed ^ 0xac70),
             rng: StdRng::seed_from_u64(seed ^ 0x4e91a7),
             batch: Batch::default(),
             batch_size: cfg.learner.batch_size,

@@ -593,6 +593,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
             version,
             config_hash,
             safetensors: payload.clone(),
+            eval: None,
         }
         .encode(run.hash(), &mut buf);
         let (mut held, start) = (0, Instant::now());
@@ -614,6 +615,7 @@ pub fn broadcast(args: &BenchArgs) -> Result<()> {
                 version,
                 config_hash,
                 safetensors: payload.clone(),
+                eval: None,
             }
             .encode(run.hash(), &mut buf);
             let t0 = now_ns();

@@ -231,6 +231,24 @@ pub fn read_json(run: &std::path::Path, name: &str) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The tests' Python (`scripts/setup-mujoco --venv`): gymnasium, mujoco, the `mcap` reader,
+/// iceoryx2 for `apexrl`.
+pub fn python() -> String {
+    let home = std::env::var("APEX_MUJOCO_HOME").unwrap_or("/var/tmp/apex-mujoco".into());
+    format!("{home}/venv/bin/python")
+}
+
+/// `python` with the repository's `apexrl` package (`python/`) importable, as `pip install
+/// ./python` makes it.
+pub fn python_with_apexrl() -> Command {
+    let mut c = Command::new(python());
+    c.env(
+        "PYTHONPATH",
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../python"),
+    );
+    c
+}
+
 /// A TCP port of loopback that was free a moment ago (bound, then released).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

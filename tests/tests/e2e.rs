@@ -4,6 +4,7 @@
 mod apex_mode;
 mod checkpoint;
 mod cli;
+mod env_bridge;
 mod learning;
 mod mujoco_envs;
 mod multi_host;

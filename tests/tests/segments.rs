@@ -6,6 +6,7 @@ use apex_proto::TransitionBuf;
 use apex_replay::segments::{self, Persist, PersistConfig, SegmentMeta};
 use apex_replay::{PrioritizedConfig, PrioritizedReplay};
 use apex_telemetry::Metrics;
+use apex_tests::python;
 use std::path::Path;
 use std::process::Command;
 
@@ -20,11 +21,6 @@ fn snippet() -> String {
         .expect("the README's segments snippet");
     let code = after.split("```python\n").nth(1).expect("its python block");
     code.split("\n```").next().unwrap().to_string()
-}
-
-fn python() -> String {
-    let home = std::env::var("APEX_MUJOCO_HOME").unwrap_or("/var/tmp/apex-mujoco".into());
-    format!("{home}/venv/bin/python")
 }
 
 #[test]

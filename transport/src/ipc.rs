@@ -69,6 +69,8 @@ fn qos(service: Service, c: &TransportConfig) -> Qos {
         Service::Stop => q(2, c.max_actors + 2, 1, 0, true, None),
         // Cumulative: a lost ack is covered by the next one.
         Service::Acks => q(2, c.max_actors + 2, 16, 0, true, None),
+        // Few and each awaited: queued, never overwritten.
+        Service::EvalReports => q(2, 2, 16, 0, false, Some(Role::Learner)),
         Service::Join => unreachable!("not carried by iceoryx2 (see `carried`)"),
     }
 }

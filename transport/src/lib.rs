@@ -36,6 +36,7 @@
 pub mod acl;
 pub mod certs;
 mod config;
+pub mod env_port;
 mod handshake;
 mod ipc;
 pub mod net;

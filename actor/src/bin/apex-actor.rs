@@ -104,10 +104,10 @@ fn main() -> Result<ExitCode> {
     let mut actor = ActorProcess::new(
         &run,
         &run_id,
-        id,
-        args.incarnation,
+        (id, args.incarnation),
         &metrics,
         Duration::from_secs(args.connect_timeout),
+        &stop,
     )
     .context("starting the actor")?;
     actor.run(&stop)?;
@@ -133,7 +133,11 @@ fn write_summary(dir: &std::path::Path, actor: &ActorProcess) -> Result<()> {
     Ok(())
 }
 
-fn remote(args: Args, metrics: &Metrics, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+fn remote(
+    args: Args,
+    metrics: &Metrics,
+    stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<()> {
     let run_id = RunId::new(args.run_id.as_deref().unwrap_or_default())?;
     let id = args.actor_id.unwrap_or_else(|| {
         let host = apex_proto::wire::hostname();

@@ -72,6 +72,25 @@ impl<'a> Reader<'a> {
         Ok(a)
     }
 
+    /// The start of every message of a protocol: its `magic`, then its `version` (u16),
+    /// then the kind byte (returned) and a reserved byte.
+    pub(crate) fn preamble(&mut self, magic: [u8; 4], version: u16) -> Result<u8, WireError> {
+        let got = self.array::<4>("magic")?;
+        if got != magic {
+            return Err(WireError::BadMagic(got));
+        }
+        let v = self.u16("version")?;
+        if v != version {
+            return Err(WireError::Version {
+                got: v,
+                speaks: version,
+            });
+        }
+        let kind = self.u8("kind")?;
+        self.u8("reserved")?;
+        Ok(kind)
+    }
+
     /// A [`Writer::text`] of at most `max` bytes.
     pub(crate) fn text(&mut self, field: &'static str, max: usize) -> Result<String, WireError> {
         let n = self.u32(field)? as usize;

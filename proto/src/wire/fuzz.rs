@@ -232,9 +232,10 @@ fn write_corpus() {
         next: 3,
         resend: true,
         echo: 4,
+        evaluates: false,
     }
     .encode(RUN, &mut ack);
-    ack[HEADER_LEN + 4] = 2;
+    ack[HEADER_LEN + 4] = 4;
     cases.push(("ack-flags-unknown", ack));
     let mut status = Vec::new();
     ReplayStatus {

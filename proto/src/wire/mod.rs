@@ -18,8 +18,9 @@
 //! length is exactly what the body declares, dims against the run, counts against limits, that
 //! every float is finite and every flag 0 or 1; it returns a [`WireError`] and never panics.
 
-mod codec;
+pub(crate) mod codec;
 mod control;
+mod eval;
 mod join;
 mod priorities;
 mod progress;
@@ -28,6 +29,7 @@ mod transitions;
 mod weights;
 
 pub use control::{ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, Role, hostname};
+pub use eval::{EvalOrder, EvalReport, MAX_EVAL_EPISODES};
 pub use join::{RunInfo, Stop};
 pub use priorities::PriorityUpdate;
 pub use progress::{Progress, ReplayStatus};
@@ -45,8 +47,9 @@ pub const MAGIC: [u8; 4] = *b"APXW";
 /// host; [`ActorEvent`] is new. 5: a [`SampleRequest`] says what the batch is for (its
 /// [`crate::Draw`]). 6: [`ReplayStatus`] is new and carries the run's env steps, which a
 /// [`SampleReply`] no longer does; an [`Ack`] asks for a resend with a flag instead of a
-/// `seen` count.
-pub const VERSION: u16 = 6;
+/// `seen` count. 7: a [`WeightSnapshot`] may carry an [`EvalOrder`], an [`Ack`] names the
+/// actor that evaluates, [`EvalReport`] is new (evaluations where the env is).
+pub const VERSION: u16 = 7;
 pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.
@@ -70,6 +73,7 @@ pub enum Kind {
     Ack = 11,
     ActorEvent = 12,
     ReplayStatus = 13,
+    EvalReport = 14,
 }
 
 impl Kind {
@@ -88,6 +92,7 @@ impl Kind {
             11 => Self::Ack,
             12 => Self::ActorEvent,
             13 => Self::ReplayStatus,
+            14 => Self::EvalReport,
             _ => return None,
         })
     }
@@ -103,12 +108,19 @@ pub enum WireError {
     },
     #[error("not an apex message (magic {0:02x?})")]
     BadMagic([u8; 4]),
-    #[error("wire format version {got}, this build speaks {VERSION}")]
-    Version { got: u16 },
+    #[error("protocol version {got}, this build speaks {speaks}")]
+    Version { got: u16, speaks: u16 },
     #[error("unknown message kind {0}")]
     UnknownKind(u8),
     #[error("expected a {expected:?} message, got {got:?}")]
     WrongKind { expected: Kind, got: Kind },
+    #[error("expected an env protocol {expected:?} message, got {got:?}")]
+    WrongEnvKind {
+        expected: crate::env_protocol::Kind,
+        got: crate::env_protocol::Kind,
+    },
+    #[error("the env server's spec is refused: {0}")]
+    BadSpec(String),
     #[error("message belongs to another run (run hash {got:#x}, this run {expected:#x})")]
     WrongRun { expected: u64, got: u64 },
     #[error("{field} is {got}, this run has {expected}")]
@@ -157,7 +169,8 @@ impl WireError {
             Self::BadMagic(_) => "bad_magic",
             Self::Version { .. } => "version",
             Self::UnknownKind(_) => "unknown_kind",
-            Self::WrongKind { .. } => "wrong_kind",
+            Self::WrongKind { .. } | Self::WrongEnvKind { .. } => "wrong_kind",
+            Self::BadSpec(_) => "bad_spec",
             Self::WrongRun { .. } => "wrong_run",
             Self::WrongDim { .. } => "wrong_dim",
             Self::Insane { .. } => "out_of_range",
@@ -209,19 +222,8 @@ impl Header {
     /// Reads and checks the header of any message.
     pub fn peek(bytes: &[u8]) -> Result<Self, WireError> {
         let mut r = Reader::new(bytes, 0);
-        let magic = r.take(4, "magic")?;
-        if magic != MAGIC {
-            let mut m = [0u8; 4];
-            m.copy_from_slice(magic);
-            return Err(WireError::BadMagic(m));
-        }
-        let version = r.u16("version")?;
-        if version != VERSION {
-            return Err(WireError::Version { got: version });
-        }
-        let k = r.u8("kind")?;
+        let k = r.preamble(MAGIC, VERSION)?;
         let kind = Kind::from_u8(k).ok_or(WireError::UnknownKind(k))?;
-        r.u8("reserved")?;
         let run = r.u64("run")?;
         let sender = r.u32("sender")?;
         r.u32("reserved")?;

@@ -84,9 +84,52 @@ fn every_message_round_trips() {
         version: 9,
         config_hash: 77,
         safetensors: vec![1, 2, 3],
+        eval: None,
     };
     w.encode(RUN, &mut buf);
     assert_eq!(WeightSnapshot::decode(&buf, RUN, Some(77)).unwrap(), w);
+    // With the evaluation an actor is to run, and one no actor could run.
+    let ordered = WeightSnapshot {
+        eval: Some(EvalOrder {
+            id: 4,
+            episodes: 10,
+            seed: u64::MAX,
+        }),
+        ..w.clone()
+    };
+    let mut with_order = Vec::new();
+    ordered.encode(RUN, &mut with_order);
+    assert_eq!(
+        WeightSnapshot::decode(&with_order, RUN, None).unwrap(),
+        ordered
+    );
+    let episodes = with_order.len() - 12;
+    with_order[episodes..episodes + 4].copy_from_slice(&0u32.to_le_bytes());
+    assert_eq!(
+        WeightSnapshot::decode(&with_order, RUN, None).unwrap_err(),
+        WireError::Insane {
+            field: "eval episodes",
+            value: 0
+        }
+    );
+    let report = EvalReport {
+        actor: 3,
+        id: 4,
+        version: 9,
+        returns: vec![-150.5, -120.25],
+        lengths: vec![200, 200],
+    };
+    let mut r = Vec::new();
+    report.encode(RUN, &mut r).unwrap();
+    assert_eq!(EvalReport::decode(&r, RUN).unwrap(), report);
+    r[HEADER_LEN + 20..HEADER_LEN + 28].copy_from_slice(&f64::NAN.to_le_bytes());
+    assert_eq!(
+        EvalReport::decode(&r, RUN).unwrap_err(),
+        WireError::NotFinite {
+            field: "returns",
+            index: 0
+        }
+    );
     assert_eq!(WeightSnapshot::decode(&buf, RUN, None).unwrap(), w);
     assert_eq!(
         WeightSnapshot::decode(&buf, RUN, Some(78)).unwrap_err(),
@@ -217,16 +260,17 @@ fn every_message_round_trips() {
         next: 17,
         resend: true,
         echo: 1_500_000,
+        evaluates: true,
     };
     ack.encode(RUN, &mut buf);
     assert_eq!(Ack::decode(&buf, RUN).unwrap(), ack);
     let flags = HEADER_LEN + 4;
-    buf[flags] = 2;
+    buf[flags] = 4;
     assert_eq!(
         Ack::decode(&buf, RUN).unwrap_err(),
         WireError::Insane {
             field: "flags",
-            value: 2
+            value: 4
         }
     );
     let status = ReplayStatus {

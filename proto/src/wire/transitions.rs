@@ -220,9 +220,11 @@ impl TransitionView<'_> {
 /// still holds (a batch was lost on the way, or the replay restarted and lost what it took in
 /// its last flush interval). Sent when the stream moves, on each heartbeat, and about once a
 /// second without: silence means the link is down. `echo` is the `sent_us` of the actor's
-/// newest heartbeat (0: none yet), which times the round trip on the actor's own clock. Body:
-/// stream u32, flags u32 (bit 0: resend), next u64, echo u64; the header's sender is the actor
-/// addressed.
+/// newest heartbeat (0: none yet), which times the round trip on the actor's own clock;
+/// `evaluates` names the actor that runs the evaluations the learner orders while they run
+/// where the env is (one at a time: the lowest id whose link is up). Body: stream u32, flags
+/// u32 (bit 0: resend, bit 1: evaluates), next u64, echo u64; the header's sender is the
+/// actor addressed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Ack {
     pub actor: u32,
@@ -230,6 +232,7 @@ pub struct Ack {
     pub next: u64,
     pub resend: bool,
     pub echo: u64,
+    pub evaluates: bool,
 }
 
 impl Ack {
@@ -242,7 +245,7 @@ impl Ack {
         };
         let mut w = start(buf, &header);
         w.u32(self.stream);
-        w.u32(self.resend as u32);
+        w.u32(self.resend as u32 | (self.evaluates as u32) << 1);
         w.u64(self.next);
         w.u64(self.echo);
     }
@@ -251,7 +254,7 @@ impl Ack {
         let (h, mut r) = open(bytes, Kind::Ack, run)?;
         let stream = r.u32("stream")?;
         let flags = r.u32("flags")?;
-        if flags > 1 {
+        if flags > 3 {
             return Err(WireError::Insane {
                 field: "flags",
                 value: flags as u64,
@@ -264,8 +267,9 @@ impl Ack {
             actor: h.sender,
             stream,
             next,
-            resend: flags == 1,
+            resend: flags & 1 == 1,
             echo,
+            evaluates: flags & 2 == 2,
         })
     }
 }

@@ -1,13 +1,15 @@
-use super::{Header, Kind, MAX_WEIGHT_BYTES, WireError, open, start};
+use super::{EvalOrder, Header, Kind, MAX_WEIGHT_BYTES, WireError, open, start};
 
 /// The learner's current weights. Body: version u64 (the learner's grad step), config hash
 /// u64 (of the network config, so an actor never loads weights for other networks), length
-/// u64, then that many bytes of a safetensors file (parsed by the receiver).
+/// u64, then that many bytes of a safetensors file (parsed by the receiver), then the
+/// evaluation due: u8 0, or 1 and an [`EvalOrder`] (id u64, episodes u32, seed u64).
 #[derive(Clone, Debug, PartialEq)]
 pub struct WeightSnapshot {
     pub version: u64,
     pub config_hash: u64,
     pub safetensors: Vec<u8>,
+    pub eval: Option<EvalOrder>,
 }
 
 impl WeightSnapshot {
@@ -23,6 +25,7 @@ impl WeightSnapshot {
         w.u64(self.config_hash);
         w.u64(self.safetensors.len() as u64);
         w.bytes(&self.safetensors);
+        EvalOrder::write(self.eval.as_ref(), &mut w);
     }
 
     /// Decodes a snapshot; with `config_hash`, one for other networks is refused.
@@ -32,6 +35,7 @@ impl WeightSnapshot {
             version: v.version,
             config_hash: v.config_hash,
             safetensors: v.safetensors.to_vec(),
+            eval: v.eval,
         })
     }
 
@@ -60,11 +64,13 @@ impl WeightSnapshot {
             });
         }
         let safetensors = r.take(len as usize, "safetensors")?;
+        let eval = EvalOrder::read(&mut r)?;
         r.finish()?;
         Ok(WeightView {
             version,
             config_hash: hash,
             safetensors,
+            eval,
         })
     }
 }
@@ -75,4 +81,5 @@ pub struct WeightView<'a> {
     pub version: u64,
     pub config_hash: u64,
     pub safetensors: &'a [u8],
+    pub eval: Option<EvalOrder>,
 }

@@ -1,0 +1,56 @@
+"""A test's env server: gymnasium's ENV_ID served as ext:NAME by apexrl.
+
+usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail]
+
+--fail spoils two of the envs: env 0 raises at step 37 of every episode, env 1 returns a NaN
+observation at step 50 of every episode; the others are gymnasium's own.
+"""
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+
+import apexrl
+
+
+class Spoiled(gym.Wrapper):
+    def __init__(self, env, index):
+        super().__init__(env)
+        self.index, self.t = index, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.t += 1
+        if self.index == 0 and self.t == 37:
+            raise RuntimeError("the gripper jammed")
+        obs, r, term, trunc, info = self.env.step(action)
+        if self.index == 1 and self.t == 50:
+            obs = np.full_like(obs, np.nan)
+        return obs, r, term, trunc, info
+
+
+def main():
+    a = argparse.ArgumentParser()
+    a.add_argument("name")
+    a.add_argument("env_id")
+    a.add_argument("num_envs", type=int)
+    a.add_argument("--max-episode-steps", type=int)
+    a.add_argument("--fail", action="store_true")
+    args = a.parse_args()
+    made = iter(range(args.num_envs))
+
+    def make_env():
+        kw = {} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}
+        env = gym.make(args.env_id, **kw)
+        i = next(made)
+        return Spoiled(env, i) if args.fail else env
+
+    apexrl.serve(make_env, num_envs=args.num_envs, name=args.name)
+
+
+if __name__ == "__main__":
+    main()

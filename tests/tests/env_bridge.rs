@@ -1,0 +1,403 @@
+//! Your own env: gymnasium envs served from Python by `apexrl.serve` (the repository's
+//! `python/` package) to apex actors over the env protocol, on this host's iceoryx2.
+
+use apex_envs::BatchEnv;
+use apex_proto::BoxSpace;
+use apex_proto::env_protocol::{
+    self as ep, Dims, EnvFailure, Observations, Reset, ServedSpec, Status, Step, Stepped,
+};
+use apex_tests::{Child, apex, python_with_apexrl, read_json, test_run_id, text, wait_for};
+use std::io::Write;
+use std::path::Path;
+use std::process::Stdio;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+const TARGET: f64 = -250.0;
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Vec<u8> {
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+/// What `tests/python/SCRIPT`, given `input` as JSON on its stdin, prints as JSON.
+fn python_json(script: &str, input: &serde_json::Value) -> serde_json::Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("python")
+        .join(script);
+    let mut child = python_with_apexrl()
+        .arg(script)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("the tests' python (scripts/setup-mujoco --venv)");
+    let mut stdin = child.stdin.take().unwrap();
+    stdin.write_all(input.to_string().as_bytes()).unwrap();
+    drop(stdin);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
+    let dims = Dims {
+        envs: 2,
+        obs: 3,
+        act: 1,
+        terms: 1,
+    };
+    let spec = ServedSpec {
+        protocol: ep::VERSION,
+        description: "Pendulum-v1 (gymnasium), ü".into(),
+        num_envs: 2,
+        observation_space: BoxSpace {
+            low: vec![-1.0, -1.0, f32::NEG_INFINITY],
+            high: vec![1.0, 1.0, f32::INFINITY],
+        },
+        action_space: BoxSpace::uniform(1, -2.0, 2.0),
+        max_episode_steps: 200,
+        reward_terms: vec!["cost".into()],
+        aux_target_dims: Some(vec![0, 2]),
+        pid: 4242,
+    };
+    let stepped = Stepped {
+        obs: vec![0.5, -0.25, 3.0, 1.0, 0.0, -7.5],
+        next_obs: vec![0.5, -0.25, 3.0, 0.125, 0.75, 8.0],
+        reward: vec![-1.5, -0.0625],
+        terms: vec![1.5, 0.0625],
+        terminated: vec![0, 0],
+        truncated: vec![0, 1],
+        status: vec![Status::Failed, Status::SafetyStop],
+        failures: vec![EnvFailure {
+            env: 0,
+            step: 37,
+            message: "RuntimeError: the gripper jammed".into(),
+        }],
+    };
+    let (actions, obs) = (vec![0.5, -2.0], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    let mut b = Vec::new();
+    let mut messages = serde_json::Map::new();
+    let mut add = |name: &str, bytes: &[u8], values: serde_json::Value| {
+        messages.insert(
+            name.into(),
+            serde_json::json!({"hex": hex(bytes), "values": values}),
+        );
+    };
+    ep::encode_spec_request(1, &mut b);
+    add("spec_request", &b, serde_json::json!({"seq": 1}));
+    ep::encode_spec(2, &spec, &mut b);
+    let spec_json: serde_json::Value = serde_json::from_str(&spec.to_json()).unwrap();
+    add("spec", &b, serde_json::json!({"seq": 2, "spec": spec_json}));
+    Reset { seed: None }.encode(3, &mut b);
+    add(
+        "reset_unseeded",
+        &b,
+        serde_json::json!({"seq": 3, "seed": null}),
+    );
+    Reset {
+        seed: Some(u64::MAX),
+    }
+    .encode(4, &mut b);
+    add(
+        "reset_seeded",
+        &b,
+        serde_json::json!({"seq": 4, "seed": u64::MAX}),
+    );
+    Step::encode(5, &actions, &dims, &mut b).unwrap();
+    add(
+        "step",
+        &b,
+        serde_json::json!({"seq": 5, "actions": actions}),
+    );
+    Observations { obs: obs.clone() }
+        .encode(6, &dims, &mut b)
+        .unwrap();
+    add(
+        "observations",
+        &b,
+        serde_json::json!({"seq": 6, "obs": obs}),
+    );
+    stepped.encode(7, &dims, &mut b).unwrap();
+    let status: Vec<u8> = stepped.status.iter().map(|&s| s as u8).collect();
+    add(
+        "stepped",
+        &b,
+        serde_json::json!({
+            "seq": 7, "obs": stepped.obs, "next_obs": stepped.next_obs, "reward": stepped.reward,
+            "terms": stepped.terms, "terminated": stepped.terminated, "truncated": stepped.truncated,
+            "status": status, "failures": [[0, 37, "RuntimeError: the gripper jammed"]],
+        }),
+    );
+    ep::encode_failure(8, "reset raised: RuntimeError: no block", &mut b);
+    add(
+        "failure",
+        &b,
+        serde_json::json!({"seq": 8, "message": "reset raised: RuntimeError: no block"}),
+    );
+    let cases = serde_json::json!({
+        "dims": {"envs": 2, "obs": 3, "act": 1, "terms": 1},
+        "messages": messages,
+    });
+    let got = python_json("protocol_drift.py", &cases);
+    assert_eq!(got["problems"], serde_json::json!([]), "{got}");
+    // And what apexrl wrote, apex reads back to the same values.
+    let of = |name: &str| unhex(got["encoded"][name].as_str().unwrap());
+    assert_eq!(ep::decode_spec(&of("spec")), Ok((2, spec)));
+    assert_eq!(
+        Stepped::decode(&of("stepped"), &dims),
+        Ok((7, stepped.clone()))
+    );
+    assert_eq!(
+        Reset::decode(&of("reset_seeded")),
+        Ok((
+            4,
+            Reset {
+                seed: Some(u64::MAX)
+            }
+        ))
+    );
+    assert_eq!(Step::decode(&of("step"), &dims).unwrap().1.actions, actions);
+    assert_eq!(
+        Observations::decode(&of("observations"), &dims)
+            .unwrap()
+            .1
+            .obs,
+        obs
+    );
+}
+
+/// An env server of a test, stopped with SIGTERM when dropped (it then removes its
+/// shared-memory files), killed if it does not stop.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.0.terminate(Duration::from_secs(10));
+    }
+}
+
+/// `tests/python/serve_gym.py NAME ENV N ARGS`, up once its server is listed on this host.
+fn serve(name: &str, env: &str, n: usize, args: &[&str], log: &Path) -> Server {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/serve_gym.py");
+    let server = Child::spawn(
+        python_with_apexrl()
+            .arg(script)
+            .args([name, env, &n.to_string()])
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(log).unwrap()),
+    );
+    wait_for("the env server", Duration::from_secs(60), || {
+        let up = apex_transport::env_port::env_servers(name).ok()?;
+        (!up.is_empty()).then_some(())
+    });
+    Server(server)
+}
+
+#[test]
+fn gymnasium_pendulum_served_from_python_trains_a_distributed_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = test_run_id("pendulum");
+    let id = format!("ext:{name}");
+    // The learner's host builds no such env: it only knows it from the server's spec.
+    assert!(apex_envs::make(&id).is_err());
+    let _server = serve(&name, "Pendulum-v1", 4, &[], &dir.path().join("server.log"));
+    let run = dir.path().join("run");
+    let out = apex(
+        &[
+            "train",
+            "--env",
+            &id,
+            "--steps",
+            "15000",
+            "--quiet",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        Duration::from_secs(600),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["evaluated_on"], "actor", "{summary}");
+    let best = summary["best_eval_return"].as_f64().expect("an evaluation");
+    assert!(
+        best >= TARGET,
+        "best eval return {best} < {TARGET}: {summary}"
+    );
+    let spec = read_json(&run, "spec.json");
+    assert_eq!(spec["env_id"], id.as_str());
+    // One actor for the one server, which took its four envs, and none of them failed.
+    let actor = read_json(&run, "actor-0.json");
+    assert_eq!(actor["envs"], 4, "{actor}");
+    assert!(
+        actor["transitions_collected"].as_u64() >= Some(15000),
+        "{actor}"
+    );
+    assert_eq!(actor["env_failures"], 0, "{actor}");
+    assert!(!run.join("actor-1.json").exists());
+}
+
+#[test]
+fn a_served_env_that_raises_or_returns_nan_is_counted_and_its_episode_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = test_run_id("faults");
+    let args = ["--fail", "--max-episode-steps", "100"];
+    let _server = serve(
+        &name,
+        "Pendulum-v1",
+        3,
+        &args,
+        &dir.path().join("server.log"),
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let m = apex_telemetry::Metrics::new();
+    let mut envs = apex_actor::ext_env::ExtEnv::connect(&name, 1, stop, &m).unwrap();
+    assert_eq!(envs.len(), 3);
+    let (mut failed, mut finished, mut rows) = (vec![0; 3], vec![0; 3], 0);
+    for _ in 0..300 {
+        let step = envs.step(&[0.5, -0.5, 0.0]).unwrap();
+        for &i in &step.failed {
+            failed[i] += 1;
+        }
+        for &(i, _, len) in &step.finished {
+            finished[i] += 1;
+            assert_eq!(len, 100, "env {i} ran to its time limit");
+        }
+        rows += 3 - step.failed.len();
+    }
+    // Env 0 fails at its 37th step, env 1 at its 50th: episodes of 37 and 50 steps, cut short
+    // and never counted as finished; env 2 runs its three episodes of 100 steps.
+    assert_eq!(failed, vec![300 / 37, 300 / 50, 0]);
+    assert_eq!(finished, vec![0, 0, 3]);
+    assert_eq!(rows, 900 - 300 / 37 - 300 / 50);
+    let page = m.render();
+    let failures = apex_telemetry::scrape_value(&page, "apex_actor_env_failures_total");
+    assert_eq!(failures, Some((300 / 37 + 300 / 50) as f64), "{page}");
+}
+
+#[test]
+fn half_cheetah_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = test_run_id("cheetah");
+    let (steps, limit, seed) = (70, 30, 7u64);
+    let args = ["--max-episode-steps", "30"];
+    let _server = serve(
+        &name,
+        "HalfCheetah-v5",
+        1,
+        &args,
+        &dir.path().join("server.log"),
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let m = apex_telemetry::Metrics::new();
+    let mut envs = apex_actor::ext_env::ExtEnv::connect(&name, seed, stop, &m).unwrap();
+    let actions: Vec<Vec<f32>> = (0..steps)
+        .map(|t| {
+            (0..6)
+                .map(|j| ((t * 7 + j * 3) as f32 * 0.37).sin())
+                .collect()
+        })
+        .collect();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let mut seen = vec![serde_json::json!(bits(envs.obs()))];
+    for a in &actions {
+        let s = envs.step(a).unwrap();
+        seen.push(serde_json::json!({
+            "next_obs": bits(&s.next_obs), "reward": s.reward[0].to_bits(),
+            "terminated": s.terminated[0] == 1, "truncated": s.truncated[0] == 1,
+        }));
+        let obs = bits(envs.obs());
+        seen.last_mut().unwrap()["obs"] = serde_json::json!(obs);
+    }
+    let ask = serde_json::json!({
+        "env_id": "HalfCheetah-v5", "max_episode_steps": limit, "seed": seed, "actions": actions,
+    });
+    let reference = python_json("reference_steps.py", &ask);
+    assert_eq!(seen[0], reference["first"], "the first observation");
+    let truncations = (1..=steps)
+        .filter(|t| reference["steps"][t - 1]["truncated"] == true)
+        .count();
+    assert_eq!(
+        truncations,
+        steps / limit,
+        "two truncations, each with its auto-reset"
+    );
+    for t in 1..=steps {
+        assert_eq!(seen[t], reference["steps"][t - 1], "step {t}");
+    }
+}
+
+#[test]
+fn an_env_server_killed_mid_run_is_waited_for_and_the_run_goes_on_with_its_successor() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = test_run_id("killed");
+    let server_log = dir.path().join("server.log");
+    let mut first = serve(&name, "Pendulum-v1", 2, &[], &server_log);
+    let run = dir.path().join("run");
+    let mut launcher = Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args(["train", "--env", &format!("ext:{name}"), "--steps", "8000"])
+            .args(["--quiet", "--run-dir"])
+            .arg(&run)
+            .env("RUST_LOG", "warn,apex_actor=info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    );
+    let actor_log = || std::fs::read_to_string(run.join("logs/actor-0.log")).unwrap_or_default();
+    let value = |role: &str, series: &str| {
+        let page = apex_telemetry::fetch(apex_process::endpoint(&run, role)?, "/metrics").ok()?;
+        apex_telemetry::scrape_value(&page, series)
+    };
+    let stepped = || value("actor-0", "apex_actor_env_steps_total");
+    wait_for(
+        "transitions from the first server",
+        Duration::from_secs(120),
+        || (value("replay", "apex_replay_transitions_received_total")? >= 2000.0).then_some(()),
+    );
+    apex_tests::signal(first.0.0.id(), "-9");
+    let _ = first.0.0.wait();
+    wait_for("the actor to notice", Duration::from_secs(30), || {
+        actor_log().contains("the env server is gone").then_some(())
+    });
+    // It waits, stepping nothing (what it collected still goes out), until a server of the
+    // name is back.
+    let before = stepped();
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(stepped(), before, "env steps without a server");
+    let _second = serve(&name, "Pendulum-v1", 2, &[], &server_log);
+    let status = wait_for("the run to end", Duration::from_secs(300), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{}", actor_log());
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["restarts"]["actors"], 0, "{summary}");
+    assert_eq!(summary["ended"], "steps", "{summary}");
+    let actor = read_json(&run, "actor-0.json");
+    assert_eq!(actor["servers_lost"], 1, "{actor}");
+    assert!(
+        actor_log().contains("env server claimed again"),
+        "{}",
+        actor_log()
+    );
+    // Nothing the actor collected went missing: the replay holds it, or it was never
+    // acknowledged at the end.
+    let stats = read_json(&run, "replay-stats.json");
+    let (got, collected) = (
+        stats["transitions_received"].as_u64().unwrap(),
+        actor["transitions_collected"].as_u64().unwrap(),
+    );
+    let held = actor["unacknowledged"].as_u64().unwrap();
+    assert!(
+        got <= collected && got + held >= collected,
+        "{stats} {actor}"
+    );
+}
