@@ -55,18 +55,30 @@ class Batch:
         self.dims = p.Dims(num_envs, self.d, self.a, len(self.terms))
         self.steps = [0] * num_envs
         self.obs = np.zeros((num_envs, self.d), np.float32)
+        # One answer's columns, filled in place at every step (the answer's bytes are a copy).
+        k = len(self.terms)
+        self.out = {
+            "obs": np.zeros((num_envs, self.d), np.float32), "next_obs": np.zeros((num_envs, self.d), np.float32),
+            "reward": np.zeros(num_envs, np.float32), "terms": np.zeros((num_envs, k), np.float32),
+            "terminated": np.zeros(num_envs, np.uint8), "truncated": np.zeros(num_envs, np.uint8),
+            "status": np.zeros(num_envs, np.uint8), "failures": [],
+        }
 
-    def _observation(self, o, i, when):
+    def _observation(self, o, i, step=None):
+        """``o`` as a flat float32 row, or a ValueError naming env ``i`` and its step (``None``:
+        its reset)."""
         o = np.asarray(o, dtype=np.float32).reshape(-1)
+        when = lambda: "reset" if step is None else f"step {step}"
         if o.size != self.d:
-            raise ValueError(f"env {i} {when} returned an observation of {o.size} values, its space has {self.d}")
-        if not np.isfinite(o).all():
-            raise ValueError(f"env {i} {when} returned a non-finite observation {o.tolist()}")
+            raise ValueError(f"env {i} {when()} returned an observation of {o.size} values, its space has {self.d}")
+        # A sum is NaN or infinite when an element is (and, short of 1e38, only then).
+        if not math.isfinite(o.sum()) and not np.isfinite(o).all():
+            raise ValueError(f"env {i} {when()} returned a non-finite observation {o.tolist()}")
         return o
 
     def _reset_one(self, i, seed):
         o, _ = self.envs[i].reset(seed=seed)
-        self.obs[i] = self._observation(o, i, "reset")
+        self.obs[i] = self._observation(o, i)
         self.steps[i] = 0
 
     def reset(self, seed):
@@ -75,40 +87,44 @@ class Batch:
         return self.obs.copy()
 
     def step(self, actions):
-        n, d, k = self.dims.envs, self.d, len(self.terms)
-        out = {
-            "obs": np.zeros((n, d), np.float32), "next_obs": np.zeros((n, d), np.float32),
-            "reward": np.zeros(n, np.float32), "terms": np.zeros((n, k), np.float32),
-            "terminated": np.zeros(n, np.uint8), "truncated": np.zeros(n, np.uint8),
-            "status": np.zeros(n, np.uint8), "failures": [],
-        }
+        out, steps, shape = self.out, self.steps, self.act_shape
+        next_obs, obs, reward = out["next_obs"], out["obs"], out["reward"]
+        for column in ("reward", "terms", "terminated", "truncated", "status"):
+            out[column].fill(0)
+        out["failures"] = []
         for i, env in enumerate(self.envs):
-            self.steps[i] += 1
+            steps[i] += 1
             try:
-                o, r, terminated, truncated, info = env.step(actions[i].reshape(self.act_shape))
-                o = self._observation(o, i, f"step {self.steps[i]}")
+                o, r, terminated, truncated, info = env.step(actions[i].reshape(shape))
+                next_obs[i] = self._observation(o, i, steps[i])
                 r = float(r)
                 if not math.isfinite(r):
                     raise ValueError(f"reward {r} is not finite")
-                terms = [float(info.get(f"reward_{t}", 0.0)) for t in self.terms]
-                if not all(math.isfinite(t) for t in terms):
-                    raise ValueError(f"a reward term is not finite: {dict(zip(self.terms, terms))}")
+                if self.terms:
+                    terms = [float(info.get(f"reward_{t}", 0.0)) for t in self.terms]
+                    if not all(math.isfinite(t) for t in terms):
+                        raise ValueError(f"a reward term is not finite: {dict(zip(self.terms, terms))}")
+                    out["terms"][i] = terms
             except Exception as e:  # the env's own error, whatever it is: that env's episode ends
                 out["status"][i] = p.FAILED
-                out["failures"].append((i, self.steps[i], f"{type(e).__name__}: {e}"))
+                out["failures"].append((i, steps[i], f"{type(e).__name__}: {e}"))
                 self._reset_one(i, None)
-                out["obs"][i] = out["next_obs"][i] = self.obs[i]
+                obs[i] = next_obs[i] = self.obs[i]
                 continue
-            safety = bool(info.get("safety_stop", False)) and not terminated
-            truncated = bool(truncated) or safety or (not terminated and self.steps[i] >= self.limit)
-            out["next_obs"][i], out["reward"][i], out["terms"][i] = o, r, terms
-            out["terminated"][i], out["truncated"][i] = bool(terminated), truncated
-            out["status"][i] = p.SAFETY_STOP if safety else p.OK
+            safety = not terminated and bool(info.get("safety_stop", False))
+            truncated = bool(truncated) or safety or (not terminated and steps[i] >= self.limit)
+            reward[i] = r
+            if terminated:
+                out["terminated"][i] = 1
+            if truncated:
+                out["truncated"][i] = 1
+            if safety:
+                out["status"][i] = p.SAFETY_STOP
             if terminated or truncated:
                 self._reset_one(i, None)
             else:
-                self.obs[i] = o
-            out["obs"][i] = self.obs[i]
+                self.obs[i] = next_obs[i]
+            obs[i] = self.obs[i]
         return out
 
     def close(self):

@@ -2,6 +2,7 @@
 //! lines in the same shape as the peers' scripts, so a driver (`scripts/bench-*`) can
 //! interleave apex with the peer and compare medians.
 
+mod env_bridge;
 mod envs;
 mod nets;
 mod replay;
@@ -30,6 +31,9 @@ pub enum What {
     Broadcast,
     /// Steps per second of one --env on one core: random actions, auto-reset.
     Envs,
+    /// The envs of a server of `--env ext:NAME` on this host, driven as an actor drives them:
+    /// steps per second and the cycle observation → action → observation.
+    EnvBridge,
 }
 
 /// zenoh's link for `--remote`.
@@ -100,7 +104,7 @@ pub struct BenchArgs {
     /// Snapshot size (broadcast).
     #[arg(long, default_value_t = 20_000_000)]
     bytes: usize,
-    /// The env to step (envs; ingest with --rollouts).
+    /// The env to step (envs; ingest with --rollouts; env-bridge: `ext:NAME`).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
     /// Ingest, broadcast: the actors are remote, over zenoh (plain TCP unless named), not
@@ -139,5 +143,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
         What::Recover => segments::recover(&args),
         What::Broadcast => transport::broadcast(&args),
         What::Envs => envs::run(&args),
+        What::EnvBridge => env_bridge::run(&args),
     }
 }

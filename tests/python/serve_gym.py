@@ -1,10 +1,14 @@
 """A test's env server: gymnasium's ENV_ID served as ext:NAME by apexrl.
 
-usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail]
+usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail] [--slow]
 
 --fail spoils two of the envs: env 0 raises at step 37 of every episode, env 1 returns a NaN
 observation at step 50 of every episode; the others are gymnasium's own.
+--slow paces them as a robot: every step takes 50 ms, and the second reset of each env 20 s
+(a person puts the blocks back).
 """
+
+import time
 
 import argparse
 
@@ -33,6 +37,22 @@ class Spoiled(gym.Wrapper):
         return obs, r, term, trunc, info
 
 
+class Slow(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.resets = 0
+
+    def reset(self, **kwargs):
+        self.resets += 1
+        if self.resets == 2:
+            time.sleep(20)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        time.sleep(0.05)
+        return self.env.step(action)
+
+
 def main():
     a = argparse.ArgumentParser()
     a.add_argument("name")
@@ -40,6 +60,7 @@ def main():
     a.add_argument("num_envs", type=int)
     a.add_argument("--max-episode-steps", type=int)
     a.add_argument("--fail", action="store_true")
+    a.add_argument("--slow", action="store_true")
     args = a.parse_args()
     made = iter(range(args.num_envs))
 
@@ -47,7 +68,8 @@ def main():
         kw = {} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}
         env = gym.make(args.env_id, **kw)
         i = next(made)
-        return Spoiled(env, i) if args.fail else env
+        env = Spoiled(env, i) if args.fail else env
+        return Slow(env) if args.slow else env
 
     apexrl.serve(make_env, num_envs=args.num_envs, name=args.name)
 

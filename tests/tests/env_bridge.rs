@@ -401,3 +401,73 @@ fn an_env_server_killed_mid_run_is_waited_for_and_the_run_goes_on_with_its_succe
         "{stats} {actor}"
     );
 }
+
+/// User and system CPU seconds process `pid` has used (`/proc/<pid>/stat`, in clock ticks of
+/// 10 ms).
+fn cpu_s(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
+}
+
+#[test]
+fn an_actor_waits_for_a_robots_slow_steps_and_long_reset_without_spinning() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = test_run_id("slow");
+    let args = ["--slow", "--max-episode-steps", "10"];
+    let _server = serve(
+        &name,
+        "Pendulum-v1",
+        1,
+        &args,
+        &dir.path().join("server.log"),
+    );
+    let (run, cfg) = (dir.path().join("run"), dir.path().join("slow.toml"));
+    std::fs::write(
+        &cfg,
+        "ofenet_pretrain_steps = 10\neval_every = 1000000\neval_episodes = 1\n\
+         [actors]\nflush_rows = 5\n[rate_limiter]\nmin_size = 20\ntolerance = 2560.0\n",
+    )
+    .unwrap();
+    let mut launcher = Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args(["train", "--env", &format!("ext:{name}"), "--steps", "60"])
+            .args(["--quiet", "--config"])
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "warn,apex_actor=info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    );
+    let waited = || {
+        let actor = apex_process::endpoint(&run, "actor-0")?;
+        let page = apex_telemetry::fetch(actor, "/metrics").ok()?;
+        apex_telemetry::scrape_value(&page, "apex_actor_env_wait_seconds")
+    };
+    // The second episode's reset: the step that ends the first waits 20 s for its answer.
+    wait_for("the long reset", Duration::from_secs(60), || {
+        (waited()? >= 1.0).then_some(())
+    });
+    let run_s = run.to_str().unwrap();
+    let actor = apex_tests::pid_of(run_s, "apex-actor").expect("the actor");
+    let (t0, c0) = (std::time::Instant::now(), cpu_s(actor).unwrap());
+    std::thread::sleep(Duration::from_secs(12));
+    let (wall, cpu) = (t0.elapsed().as_secs_f64(), cpu_s(actor).unwrap() - c0);
+    assert!(waited().unwrap() >= 12.0, "still waiting");
+    eprintln!("the actor used {cpu:.2} s of CPU in {wall:.1} s of waiting");
+    assert!(cpu < 0.05 * wall, "{cpu} s of CPU in {wall} s");
+    let status = wait_for("the run to end", Duration::from_secs(120), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    let log = std::fs::read_to_string(run.join("logs/actor-0.log")).unwrap_or_default();
+    assert!(status.success(), "{log}");
+    assert!(
+        log.contains("waiting for the env server to answer its step"),
+        "{log}"
+    );
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["ended"], "steps", "{summary}");
+}
