@@ -81,6 +81,8 @@ pub struct ExtEnv {
     returns: Vec<f64>,
     lengths: Vec<usize>,
     stop: Arc<AtomicBool>,
+    /// Called at every tick of a wait ([`BatchEnv::while_waiting`]).
+    hook: Option<Box<dyn FnMut()>>,
     m: ExtMetrics,
 }
 
@@ -135,6 +137,7 @@ impl ExtEnv {
             returns: vec![0.0; n],
             lengths: vec![0; n],
             stop,
+            hook: None,
             m: ExtMetrics::new(metrics),
         }
     }
@@ -153,9 +156,13 @@ impl ExtEnv {
         let (pid, stop, waiting) = (self.spec.pid, self.stop.clone(), &self.m.waiting);
         let (env, server) = (self.env(), self.port.id().to_string());
         let mut said = Instant::now();
+        let hook = &mut self.hook;
         let answer = self.port.ask(&self.buf, TICK, |waited| {
             if waited >= TICK {
                 waiting.set(waited.as_secs_f64());
+                if let Some(h) = hook.as_mut() {
+                    h();
+                }
             }
             if waited >= SAY_EVERY && said.elapsed() >= SAY_EVERY {
                 said = Instant::now();
@@ -332,6 +339,10 @@ impl BatchEnv for ExtEnv {
 
     fn reset(&mut self, seed: Option<u64>) -> Result<(), EnvError> {
         self.start(seed)
+    }
+
+    fn while_waiting(&mut self, hook: Box<dyn FnMut()>) {
+        self.hook = Some(hook);
     }
 
     fn faults(&self) -> EnvFaults {

@@ -21,6 +21,8 @@ use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{Link, Receiver, Sender, TransportConfig, TransportError};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
+use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -297,7 +299,9 @@ pub struct ActorProcess {
     run: u64,
     collector: Collector,
     weights: Receiver,
-    control: Sender,
+    control: Rc<Sender>,
+    /// The newest heartbeat sent, encoded: said again while the envs keep the actor waiting.
+    last_beat: Rc<RefCell<Vec<u8>>>,
     /// The replay's word that the run is over.
     stop: Receiver,
     /// Batches on their way to the replay, until it acknowledges them.
@@ -440,7 +444,7 @@ impl ActorProcess {
             actor: run_cfg.actor,
         };
         let transitions = link.sender(Service::Transitions)?;
-        let control = link.sender(Service::Control)?;
+        let control = Rc::new(link.sender(Service::Control)?);
         let weights = link.receiver(Service::Weights)?;
         let stop = link.receiver(Service::Stop)?;
         let acks = link.receiver(Service::Acks)?;
@@ -485,12 +489,27 @@ impl ActorProcess {
             ?exploration,
             "actor connected"
         );
+        // While a server's envs keep this actor waiting (a robot's reset), its newest heartbeat
+        // is said again, so the replay does not take its link to be down.
+        let last_beat = Rc::new(RefCell::new(Vec::new()));
+        let (beat, to_replay, mut said) = (last_beat.clone(), control.clone(), Instant::now());
+        let mut envs = envs;
+        envs.while_waiting(Box::new(move || {
+            let beat = beat.borrow();
+            if said.elapsed() >= HEARTBEAT_EVERY && !beat.is_empty() {
+                said = Instant::now();
+                if let Err(e) = to_replay.send(&beat) {
+                    tracing::debug!(error = %e, "heartbeat not sent");
+                }
+            }
+        }));
         Ok(Self {
             id,
             run: run.hash(),
             collector: Collector::new(envs, exploration, seed ^ 0xac70),
             weights,
             control,
+            last_beat,
             stop,
             outbox,
             hello: hello_bytes,
@@ -768,6 +787,7 @@ impl ActorProcess {
         };
         hb.encode(self.run, &mut self.buf);
         self.control.send(&self.buf)?;
+        self.last_beat.borrow_mut().clone_from(&self.buf);
         if !self.outbox.acknowledged() || self.outbox.silent() {
             self.control.send(&self.hello)?;
         }

@@ -61,6 +61,13 @@ pub trait BatchEnv {
     fn faults(&self) -> EnvFaults {
         EnvFaults::default()
     }
+
+    /// `hook` is called about every 250 ms while a step or reset waits for envs another
+    /// process steps (a robot's long reset): the actor keeps its link alive meanwhile. Envs of
+    /// this process never wait.
+    fn while_waiting(&mut self, hook: Box<dyn FnMut()>) {
+        drop(hook);
+    }
 }
 
 /// The faults of envs another process serves, as an actor's summary counts them.

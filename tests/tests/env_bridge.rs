@@ -468,6 +468,9 @@ fn an_actor_waits_for_a_robots_slow_steps_and_long_reset_without_spinning() {
         log.contains("waiting for the env server to answer its step"),
         "{log}"
     );
+    // A waiting actor is not a lost one: it kept saying so to the replay.
+    let replay = std::fs::read_to_string(run.join("logs/replay.log")).unwrap_or_default();
+    assert!(!replay.contains("link is down"), "{replay}");
     let summary = read_json(&run, "summary.json");
     assert_eq!(summary["ended"], "steps", "{summary}");
 }
