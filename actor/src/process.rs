@@ -183,22 +183,26 @@ fn join(
 
 /// Joins the run `run` of another host through its zenoh endpoints `connect` as `id`: asks
 /// the replay for the run's spec and config (so this host needs no copy of them), waiting
-/// with backoff while nobody answers and saying what it waits for. `Ok(None)`: `stop` was
-/// raised first.
+/// with backoff while nobody answers and saying what it waits for; `brings`: the spec of the
+/// env this actor steps (served on this host), which a run of that env without a spec of its
+/// own adopts, and any other refuses. `Ok(None)`: `stop` was raised first.
 pub(crate) fn join_run(
     connect: &[String],
     transport: &TransportConfig,
     run: &RunId,
-    id: u32,
+    (id, brings): (u32, Option<&apex_proto::RunSpec>),
     stop: &AtomicBool,
 ) -> Result<Option<(Link, RunDir)>, ActorError> {
     let ask = Hello {
         role: Role::Actor,
         id,
         pid: std::process::id(),
-        spec_hash: 0,
+        spec_hash: brings.map_or(0, |s| s.hash()),
         net_hash: 0,
         stream: 0,
+        spec_json: brings.map_or(String::new(), |s| {
+            serde_json::to_string(s).unwrap_or_default()
+        }),
         host: apex_proto::wire::hostname(),
     };
     let at = format!("run {} at {}", run.as_str(), connect.join(", "));
@@ -349,7 +353,7 @@ impl ActorProcess {
             incarnation,
             connect_timeout,
         };
-        Self::open(run_dir, link, run, at, metrics, stop)
+        Self::open(run_dir, link, run, at, (metrics, stop), None)
     }
 
     /// Joins the run `run` of another host through its zenoh endpoints `connect` (see
@@ -361,12 +365,31 @@ impl ActorProcess {
         connect: &[String],
         transport: &TransportConfig,
         run: &RunId,
-        id: u32,
+        (id, env): (u32, Option<&str>),
         via_relay: bool,
         metrics: &Metrics,
         stop: &Arc<AtomicBool>,
     ) -> Result<Option<Self>, ActorError> {
-        let Some((link, run_dir)) = join_run(connect, transport, run, id, stop)? else {
+        // An env served on this host is claimed first: the run may learn its spec from it.
+        let served = match env {
+            None => None,
+            Some(env) => {
+                let name = served_name(env).ok_or_else(|| {
+                    ActorError::Mismatch(format!(
+                        "--env takes ext:NAME (an env served on this host), not {env}"
+                    ))
+                })?;
+                let seed = ActorsConfig::seed(0, id, 0);
+                match ExtEnv::connect(name, seed, stop.clone(), metrics) {
+                    Ok(envs) => Some(envs),
+                    Err(EnvError::Stopped(_)) => return Ok(None),
+                    Err(e) => return Err(e.into()),
+                }
+            }
+        };
+        let brings = served.as_ref().map(|e| e.spec().clone());
+        let Some((link, run_dir)) = join_run(connect, transport, run, (id, brings.as_ref()), stop)?
+        else {
             return Ok(None);
         };
         let link = match via_relay {
@@ -382,18 +405,22 @@ impl ActorProcess {
         let at = Opening {
             id,
             incarnation: 0,
-            connect_timeout: JOIN_TIMEOUT,
+            // A run that took its spec from this actor starts its replay just now.
+            connect_timeout: JOIN_TIMEOUT * 6,
         };
-        Self::open(&run_dir, link, run, at, metrics, stop).map(Some)
+        let served = served.map(|e| Box::new(e) as Box<dyn BatchEnv>);
+        Self::open(&run_dir, link, run, at, (metrics, stop), served).map(Some)
     }
 
+    /// The actor of `run_dir`'s run on `link`, stepping `served` (envs claimed already) or the
+    /// run's own env, built here.
     fn open(
         run_dir: &RunDir,
         link: Link,
         run: &RunId,
         at: Opening,
-        metrics: &Metrics,
-        stop: &Arc<AtomicBool>,
+        (metrics, stop): (&Metrics, &Arc<AtomicBool>),
+        served: Option<Box<dyn BatchEnv>>,
     ) -> Result<Self, ActorError> {
         let Opening {
             id,
@@ -411,9 +438,15 @@ impl ActorProcess {
                 sigma: cfg.sigma(id as usize) as f32,
             },
         };
-        let envs: Box<dyn BatchEnv> = match served_name(&env_id) {
-            Some(name) => {
-                let envs = ExtEnv::connect(name, seed, stop.clone(), metrics)?;
+        let served = match (served, served_name(&env_id)) {
+            (Some(envs), _) => Some(envs),
+            (None, Some(name)) => Some(
+                Box::new(ExtEnv::connect(name, seed, stop.clone(), metrics)?) as Box<dyn BatchEnv>,
+            ),
+            (None, None) => None,
+        };
+        let envs: Box<dyn BatchEnv> = match served {
+            Some(envs) => {
                 // The server's env must be the one the run was started with.
                 if envs.spec() != spec {
                     return Err(ActorError::Refused(format!(
@@ -422,7 +455,7 @@ impl ActorProcess {
                         serde_json::to_string(spec).unwrap_or_default()
                     )));
                 }
-                Box::new(envs)
+                envs
             }
             None => {
                 let envs = VecEnv::new(cfg.envs_per_actor.max(1), seed, || make(&env_id))?;
@@ -469,6 +502,7 @@ impl ActorProcess {
             spec_hash: envs.spec().hash(),
             net_hash: net.hash(),
             stream,
+            spec_json: String::new(),
             host: apex_proto::wire::hostname(),
         };
         let mut buf = Vec::new();
@@ -612,8 +646,13 @@ impl ActorProcess {
             }
             std::thread::sleep(Duration::from_millis(5));
             self.pump()?;
-            // Waiting is not dead: the replay keeps this actor's lease.
+            // Waiting is not dead: the replay keeps this actor's lease, and an evaluation the
+            // learner orders (its last one, once it has stopped sampling) needs no room.
             self.heartbeat()?;
+            self.refresh_weights();
+            if let Some(order) = self.due_evaluation() {
+                self.evaluate(order, stop)?;
+            }
         }
         Ok(true)
     }

@@ -60,7 +60,7 @@ pub fn relay_weights(
         "This host's actors connected to the relay.",
         &[],
     );
-    let Some((link, run_dir)) = join_run(connect, transport, run, RELAY_ID, stop)? else {
+    let Some((link, run_dir)) = join_run(connect, transport, run, (RELAY_ID, None), stop)? else {
         return Ok(());
     };
     let limits = run_dir.section("transport")?;

@@ -24,7 +24,7 @@ use crate::{
     ReplayError,
 };
 use apex_proto::wire::{
-    Ack, EvalReport, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role, RunInfo,
+    Ack, EvalReport, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role,
     SampleReplyRef, SampleRequest, Stop, TransitionBatch, WireError,
 };
 use apex_proto::{Draw, RunDir, RunId, Service};
@@ -303,7 +303,7 @@ impl Server {
             "Actors of other hosts refused at their join question (another protocol version, env or networks).",
             &[],
         );
-        let answer = join_answer(run.hash(), spec.hash(), run_dir.info(), refusals);
+        let answer = crate::join::join_answer(run.hash(), spec, run_dir.info(), refusals);
         let io = Io {
             transitions: link.receiver(Service::Transitions)?,
             priorities: link.receiver(Service::Priorities)?,
@@ -482,33 +482,6 @@ fn report_recovery(r: &RecoveryReport, dir: &Path) {
             damaged = ?r.damaged,
             "part of the replay's segments could not be restored"
         );
-    }
-}
-
-/// The answer to a remote actor's join question (a [`Hello`]): the run's spec and config
-/// while it says nothing of its env (spec hash 0: it asks what the run is), the same once its
-/// env matches the run's, and a refusal naming what differs otherwise. Runs on zenoh's threads.
-fn join_answer(
-    run: u64,
-    spec_hash: u64,
-    info: RunInfo,
-    refusals: Counter,
-) -> impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static {
-    let mut answer = Vec::new();
-    info.encode(run, &mut answer);
-    move |asked| {
-        let checked = Hello::decode(asked, run).and_then(|h| match h.spec_hash {
-            0 => Ok(h),
-            _ => h.check(spec_hash, None).map(|()| h),
-        });
-        match checked {
-            Ok(_) => Ok(answer.clone()),
-            Err(e) => {
-                refusals.inc(1);
-                tracing::warn!(error = %e, "an actor of another host was refused");
-                Err(e.to_string())
-            }
-        }
     }
 }
 

@@ -292,13 +292,29 @@ fn supervise(
     };
 
     l.spawn("apex-replay", "replay", resume)?;
+    // A run whose env is served on other hosts only: its replay comes up once the first actor
+    // has brought the env's spec, however long that takes.
+    let awaiting = !run_dir.join("spec.json").exists();
+    if awaiting {
+        tracing::info!(
+            env = %cfg.learner.env_id,
+            "waiting for the first actor to bring the env's spec: apex-actor --connect {} --run-id {} --env {}",
+            cfg.transport.listen.join(" --connect "),
+            l.run_id.as_str(),
+            cfg.learner.env_id
+        );
+    }
     let started = Instant::now();
     while process::endpoint(&run_dir, "replay").is_none() {
         if let Some(status) = l.find("replay").and_then(exited) {
             let what = format!("the replay server exited ({status})");
             return Err(failed(&run_dir, "replay", what));
         }
-        if started.elapsed() > Duration::from_secs(30) {
+        if stop.load(Ordering::Relaxed) {
+            let what = "stopped before the run started".to_string();
+            return Err(failed(&run_dir, "replay", what));
+        }
+        if !awaiting && started.elapsed() > Duration::from_secs(30) {
             let what = "the replay server did not come up".to_string();
             return Err(failed(&run_dir, "replay", what));
         }

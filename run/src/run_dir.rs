@@ -34,6 +34,10 @@ pub enum RunError {
         "the run has used {0:.0} s of its time limit already; pass a longer --time to extend it"
     )]
     OutOfTime(f64),
+    #[error(
+        "the single-process mode builds its env here, so it needs one whose spec is known here"
+    )]
+    NoSpec,
     /// A process of a distributed run failed; `log` is the end of its log.
     #[error("{what}:\n{log}")]
     Process { what: String, log: String },
@@ -48,32 +52,49 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
 
 /// Validates `cfg` against its env, fills in the env's defaults and writes the run's files
 /// into `run_dir` (created; a directory with a checkpoint or replay segments is refused).
-/// Returns the env spec.
-pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<RunSpec, RunError> {
+/// Returns the env spec; `None` for a run whose env is served on other hosts only (`ext:NAME`
+/// with no local actors, listening for remote ones), whose replay takes the spec from its
+/// first actor and writes `spec.json` then.
+pub fn create(cfg: &mut TrainConfig, run_dir: &Path) -> Result<Option<RunSpec>, RunError> {
     cfg.validate()?;
     let spec = env_spec(cfg)?;
-    cfg.learner.validate_for(&spec)?;
+    if let Some(spec) = &spec {
+        cfg.learner.validate_for(spec)?;
+    }
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
     if let Some(what) = earlier_run(run_dir) {
         return Err(RunError::Exists(run_dir.display().to_string(), what));
     }
     write_config(cfg, run_dir)?;
-    let path = run_dir.join("spec.json");
-    let json = serde_json::to_string_pretty(&spec).unwrap_or_default();
-    apex_proto::write_atomic(&path, json).map_err(io(&path))?;
+    if let Some(spec) = &spec {
+        let path = run_dir.join("spec.json");
+        let json = serde_json::to_string_pretty(spec).unwrap_or_default();
+        apex_proto::write_atomic(&path, json).map_err(io(&path))?;
+    }
     Ok(spec)
+}
+
+/// Whether the run's env is served on other hosts only: its spec comes with the first actor.
+pub fn spec_from_first_actor(cfg: &TrainConfig) -> bool {
+    apex_actor::ext_env::served_name(&cfg.learner.env_id).is_some()
+        && cfg.actors.count == 0
+        && !cfg.transport.listen.is_empty()
 }
 
 /// The spec of the run's env, with the env's defaults applied to `cfg`: a built-in env is
 /// built here; an `ext:NAME` env is asked by one of its servers on this host (waited for, and
-/// said), and with `actors.count = 0` the run gets one actor per server found.
-fn env_spec(cfg: &mut TrainConfig) -> Result<RunSpec, RunError> {
+/// said), and with `actors.count = 0` the run gets one actor per server found; `None` when
+/// its servers are on other hosts only ([`spec_from_first_actor`]).
+fn env_spec(cfg: &mut TrainConfig) -> Result<Option<RunSpec>, RunError> {
     let id = cfg.learner.env_id.clone();
     let Some(name) = apex_actor::ext_env::served_name(&id) else {
         let env = apex_envs::make(&id)?;
         cfg.apply_env_defaults(env.aux_target_dims());
-        return Ok(env.spec().clone());
+        return Ok(Some(env.spec().clone()));
     };
+    if spec_from_first_actor(cfg) {
+        return Ok(None);
+    }
     let stop = apex_process::stop_flag().map_err(io(Path::new("signal handlers")))?;
     let (served, servers) = apex_actor::ext_env::probe(name, &stop)?;
     cfg.apply_env_defaults(served.aux_target_dims.clone());
@@ -81,7 +102,7 @@ fn env_spec(cfg: &mut TrainConfig) -> Result<RunSpec, RunError> {
         cfg.actors.count = servers;
     }
     tracing::info!(env = %id, serves = %served.description, envs = served.num_envs, servers, actors = cfg.actors.count, "the env's spec, from its server");
-    Ok(served.run_spec(&id))
+    Ok(Some(served.run_spec(&id)))
 }
 
 /// Writes `cfg` as the run's `config.toml`.

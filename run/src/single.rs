@@ -146,7 +146,8 @@ pub struct SingleRun {
 impl SingleRun {
     /// A fresh run of `cfg` in `run_dir` (created; must not hold a checkpoint already).
     pub fn new(mut cfg: TrainConfig, run_dir: &Path) -> Result<Self, RunError> {
-        let spec = run_dir::create(&mut cfg, run_dir)?;
+        // Its env is built in this process, so its spec is known here.
+        let spec = run_dir::create(&mut cfg, run_dir)?.ok_or(RunError::NoSpec)?;
         let agent = Agent::new(
             &cfg.learner,
             spec.obs_dim(),

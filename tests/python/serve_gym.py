@@ -1,11 +1,13 @@
 """A test's env server: gymnasium's ENV_ID served as ext:NAME by apexrl.
 
-usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail] [--slow]
+usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail] [--slow] [--vector]
 
 --fail spoils two of the envs: env 0 raises at step 37 of every episode, env 1 returns a NaN
 observation at step 50 of every episode; the others are gymnasium's own.
 --slow paces them as a robot: every step takes 50 ms, and the second reset of each env 20 s
 (a person puts the blocks back).
+--vector serves them as one gymnasium.vector.SyncVectorEnv that resets an env in the step
+its episode ends.
 """
 
 import time
@@ -61,6 +63,7 @@ def main():
     a.add_argument("--max-episode-steps", type=int)
     a.add_argument("--fail", action="store_true")
     a.add_argument("--slow", action="store_true")
+    a.add_argument("--vector", action="store_true")
     args = a.parse_args()
     made = iter(range(args.num_envs))
 
@@ -71,7 +74,12 @@ def main():
         env = Spoiled(env, i) if args.fail else env
         return Slow(env) if args.slow else env
 
-    apexrl.serve(make_env, num_envs=args.num_envs, name=args.name)
+    if args.vector:
+        same_step = gym.vector.AutoresetMode.SAME_STEP
+        vector = lambda: gym.vector.SyncVectorEnv([make_env] * args.num_envs, autoreset_mode=same_step)
+        apexrl.serve(vector, name=args.name)
+    else:
+        apexrl.serve(make_env, num_envs=args.num_envs, name=args.name)
 
 
 if __name__ == "__main__":

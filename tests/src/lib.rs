@@ -357,6 +357,7 @@ pub fn actor_hello(run: u64, id: u32, spec_hash: u64) -> Vec<u8> {
         spec_hash,
         net_hash: 0,
         stream: 1,
+        spec_json: String::new(),
         host: "test-host".into(),
     }
     .encode(run, &mut buf);

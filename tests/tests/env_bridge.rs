@@ -235,6 +235,9 @@ fn gymnasium_pendulum_served_from_python_trains_a_distributed_run() {
     );
     let spec = read_json(&run, "spec.json");
     assert_eq!(spec["env_id"], id.as_str());
+    // The last evaluation came too: the learner did not wait for it in vain.
+    let learner = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
+    assert!(!learner.contains("no actor reported"), "{learner}");
     // One actor for the one server, which took its four envs, and none of them failed.
     let actor = read_json(&run, "actor-0.json");
     assert_eq!(actor["envs"], 4, "{actor}");
@@ -286,20 +289,36 @@ fn a_served_env_that_raises_or_returns_nan_is_counted_and_its_episode_ends() {
 
 #[test]
 fn half_cheetah_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets() {
+    bridged_half_cheetah_is_gymnasiums_own(1, false);
+}
+
+#[test]
+fn a_gymnasium_vector_env_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets() {
+    bridged_half_cheetah_is_gymnasiums_own(2, true);
+}
+
+/// `n` HalfCheetah envs served (`vector`: as one `gymnasium.vector.SyncVectorEnv` that resets
+/// in the same step), stepped through the bridge with one action sequence for all: env `i`
+/// sees exactly what gymnasium's own env seeded `seed + i` sees, across two truncations.
+fn bridged_half_cheetah_is_gymnasiums_own(n: usize, vector: bool) {
     let dir = tempfile::tempdir().unwrap();
     let name = test_run_id("cheetah");
     let (steps, limit, seed) = (70, 30, 7u64);
-    let args = ["--max-episode-steps", "30"];
+    let mut args = vec!["--max-episode-steps", "30"];
+    if vector {
+        args.push("--vector");
+    }
     let _server = serve(
         &name,
         "HalfCheetah-v5",
-        1,
+        n,
         &args,
         &dir.path().join("server.log"),
     );
     let stop = Arc::new(AtomicBool::new(false));
     let m = apex_telemetry::Metrics::new();
     let mut envs = apex_actor::ext_env::ExtEnv::connect(&name, seed, stop, &m).unwrap();
+    assert_eq!(envs.len(), n);
     let actions: Vec<Vec<f32>> = (0..steps)
         .map(|t| {
             (0..6)
@@ -308,31 +327,38 @@ fn half_cheetah_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets()
         })
         .collect();
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
-    let mut seen = vec![serde_json::json!(bits(envs.obs()))];
+    let row = |v: &[f32], i: usize| bits(&v[i * 17..(i + 1) * 17]);
+    let mut seen: Vec<Vec<serde_json::Value>> = (0..n)
+        .map(|i| vec![serde_json::json!(row(envs.obs(), i))])
+        .collect();
     for a in &actions {
-        let s = envs.step(a).unwrap();
-        seen.push(serde_json::json!({
-            "next_obs": bits(&s.next_obs), "reward": s.reward[0].to_bits(),
-            "terminated": s.terminated[0] == 1, "truncated": s.truncated[0] == 1,
-        }));
-        let obs = bits(envs.obs());
-        seen.last_mut().unwrap()["obs"] = serde_json::json!(obs);
+        let s = envs.step(&a.repeat(n)).unwrap().clone();
+        for (i, seen) in seen.iter_mut().enumerate() {
+            seen.push(serde_json::json!({
+                "next_obs": row(&s.next_obs, i), "reward": s.reward[i].to_bits(),
+                "terminated": s.terminated[i] == 1, "truncated": s.truncated[i] == 1,
+                "obs": row(envs.obs(), i),
+            }));
+        }
     }
-    let ask = serde_json::json!({
-        "env_id": "HalfCheetah-v5", "max_episode_steps": limit, "seed": seed, "actions": actions,
-    });
-    let reference = python_json("reference_steps.py", &ask);
-    assert_eq!(seen[0], reference["first"], "the first observation");
-    let truncations = (1..=steps)
-        .filter(|t| reference["steps"][t - 1]["truncated"] == true)
-        .count();
-    assert_eq!(
-        truncations,
-        steps / limit,
-        "two truncations, each with its auto-reset"
-    );
-    for t in 1..=steps {
-        assert_eq!(seen[t], reference["steps"][t - 1], "step {t}");
+    for (i, seen) in seen.iter().enumerate() {
+        let ask = serde_json::json!({
+            "env_id": "HalfCheetah-v5", "max_episode_steps": limit, "seed": seed + i as u64,
+            "actions": actions,
+        });
+        let reference = python_json("reference_steps.py", &ask);
+        assert_eq!(seen[0], reference["first"], "env {i}'s first observation");
+        let truncations = (1..=steps)
+            .filter(|t| reference["steps"][t - 1]["truncated"] == true)
+            .count();
+        assert_eq!(
+            truncations,
+            steps / limit,
+            "two truncations, each with its auto-reset"
+        );
+        for t in 1..=steps {
+            assert_eq!(seen[t], reference["steps"][t - 1], "env {i}, step {t}");
+        }
     }
 }
 
@@ -473,4 +499,68 @@ fn an_actor_waits_for_a_robots_slow_steps_and_long_reset_without_spinning() {
     assert!(!replay.contains("link is down"), "{replay}");
     let summary = read_json(&run, "summary.json");
     assert_eq!(summary["ended"], "steps", "{summary}");
+}
+
+#[test]
+fn a_remote_actor_whose_server_serves_another_env_is_refused_with_both_specs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (name, id) = (test_run_id("two-envs"), test_run_id("two-envs-run"));
+    let env = format!("ext:{name}");
+    let endpoint = format!("tcp/127.0.0.1:{}", apex_tests::free_port());
+    let _pendulum = serve(&name, "Pendulum-v1", 1, &[], &dir.path().join("a.log"));
+    // A run with no env of its own, all of its actors remote: the first brings Pendulum.
+    let run = dir.path().join("run");
+    let _launcher = Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args(["train", "--env", &env, "--actors", "0", "--quiet"])
+            .args(["--listen", &endpoint, "--run-id", &id, "--run-dir"])
+            .arg(&run)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    );
+    let actor = |n: u32, log: &str| {
+        Child::spawn(
+            std::process::Command::new(apex_tests::bin("apex-actor"))
+                .args(["--connect", &endpoint, "--run-id", &id, "--env", &env])
+                .args(["--actor-id", &n.to_string(), "--run-dir"])
+                .arg(dir.path().join(format!("actor-{n}")))
+                .env("RUST_LOG", "warn")
+                .stdout(Stdio::null())
+                .stderr(std::fs::File::create(dir.path().join(log)).unwrap()),
+        )
+    };
+    let _first = actor(100, "first.log");
+    wait_for(
+        "the run's spec, from its first actor",
+        Duration::from_secs(60),
+        || run.join("spec.json").exists().then_some(()),
+    );
+    assert_eq!(
+        read_json(&run, "spec.json")["observation_space"]["low"]
+            .as_array()
+            .map(Vec::len),
+        Some(3)
+    );
+    // A second server of the name serves MountainCarContinuous: its actor brings another env.
+    let _other = serve(
+        &name,
+        "MountainCarContinuous-v0",
+        1,
+        &[],
+        &dir.path().join("b.log"),
+    );
+    let mut second = actor(101, "second.log");
+    let status = wait_for("the second actor to exit", Duration::from_secs(60), || {
+        second.0.try_wait().ok().flatten()
+    });
+    let err = std::fs::read_to_string(dir.path().join("second.log")).unwrap();
+    assert_eq!(status.code(), Some(78), "{err}");
+    assert!(
+        err.contains("this actor's env is") && err.contains("the run's is"),
+        "{err}"
+    );
+    // Both specs, whole: the second's 2-dim observation and the run's 3-dim one.
+    let (this, run_s) = err.split_once("the run's is").unwrap();
+    assert!(this.contains(&env) && run_s.contains(&env), "{err}");
 }

@@ -53,13 +53,14 @@ fn certs(dir: &Path, hosts: usize) -> impl Fn(&str) -> [String; 6] {
 }
 
 /// `apex train` on the learner's host with no actors of its own, listening for remote ones
-/// over TLS; its output goes to `dir/train.log`.
-fn learner(hosts: &Hosts, dir: &Path, id: &str, tls: [String; 6]) -> Child {
+/// over TLS, `extra` flags after its own; its output goes to `dir/train.log`.
+fn learner(hosts: &Hosts, dir: &Path, id: &str, tls: [String; 6], extra: &[&str]) -> Child {
     Child::spawn(
         Hosts::command(&hosts.learner, &apex_bin())
             .args(["train", "--actors", "0", "--quiet"])
             .args(["--listen", &format!("tls/0.0.0.0:{PORT}"), "--run-id", id])
             .args(tls)
+            .args(extra)
             .arg("--run-dir")
             .arg(dir.join("run"))
             .env("RUST_LOG", "warn")
@@ -76,7 +77,7 @@ fn remote_actors_survive_a_cut_link_and_the_counts_add_up() {
     let run = dir.path().join("run");
     let id = test_run_id("multi");
     let start = Instant::now();
-    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"));
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"), &[]);
     let mut actors: Vec<Child> = hosts
         .actors
         .iter()
@@ -262,7 +263,7 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
     let dir = tempfile::tempdir().unwrap();
     let tls = certs(dir.path(), 1);
     let id = test_run_id("relay");
-    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"));
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"), &[]);
     let endpoint = format!("tls/{}:{PORT}", Hosts::learner_addr(1));
     let on_host = |name: &str, args: &[&str]| {
         Child::spawn(
@@ -355,4 +356,117 @@ fn the_actors_of_a_host_behind_its_relay_share_one_download_of_each_policy() {
         "{answers} answers for {relayed} relayed versions: {stats}"
     );
     eprintln!("two actors behind one relay: {relayed} versions, {answers} downloads");
+}
+
+/// An env server of `apexrl` in network namespace `ns`: gymnasium's Pendulum-v1 × 4 as
+/// `ext:NAME`, up once it is listed (shared memory is the host's, whichever namespace).
+fn pendulum_server(ns: &str, name: &str, log: &Path) -> Child {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/serve_gym.py");
+    let server = Child::spawn(
+        std::process::Command::new("ip")
+            .args(["netns", "exec", ns])
+            .arg(apex_tests::python())
+            .arg(script)
+            .args([name, "Pendulum-v1", "4"])
+            .env(
+                "PYTHONPATH",
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../python"),
+            )
+            .stdout(Stdio::null())
+            .stderr(
+                std::fs::File::options()
+                    .create(true)
+                    .append(true)
+                    .open(log)
+                    .unwrap(),
+            ),
+    );
+    wait_for("the env server", Duration::from_secs(60), || {
+        let servers = apex_transport::env_port::env_servers(name).ok()?;
+        servers
+            .iter()
+            .any(|s| s.starts_with(&format!("{}-", server.0.id())))
+            .then_some(())
+    });
+    server
+}
+
+#[test]
+fn a_python_env_on_another_host_trains_over_tls_and_outlives_its_server_killed_mid_run() {
+    let hosts = Hosts::new("ext", 1);
+    let dir = tempfile::tempdir().unwrap();
+    let tls = certs(dir.path(), 1);
+    let (id, name) = (test_run_id("ext"), test_run_id("robot"));
+    let env = format!("ext:{name}");
+    let server_log = dir.path().join("server.log");
+    let mut server = pendulum_server(&hosts.actors[0], &name, &server_log);
+    // The learner's host has no such env: the run takes its spec from its actor.
+    let steps = ["--env", env.as_str(), "--steps", "15000"];
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"), &steps);
+    let run = dir.path().join("run");
+    let endpoint = format!("tls/{}:{PORT}", Hosts::learner_addr(1));
+    let mut actor = Child::spawn(
+        Hosts::command(&hosts.actors[0], &bin("apex-actor"))
+            .args(["--connect", &endpoint, "--run-id", &id, "--env", &env])
+            .args(tls("robot-1"))
+            .args(["--actor-id", "101", "--run-dir"])
+            .arg(dir.path().join("actor"))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.path().join("actor.log")).unwrap()),
+    );
+    let actor_log = || log_of(dir.path(), "actor.log");
+    // Mid-run, the env server is killed and another started: the actor waits, and goes on.
+    // (The replay's metrics are on the learner's host's loopback: the actor's log says it.)
+    wait_for(
+        "the run's second evaluation",
+        Duration::from_secs(120),
+        || {
+            actor_log()
+                .contains("evaluated actor=101 id=2")
+                .then_some(())
+        },
+    );
+    apex_tests::signal(server.0.id(), "-9");
+    let _ = server.0.wait();
+    wait_for("the actor to notice", Duration::from_secs(30), || {
+        actor_log().contains("the env server is gone").then_some(())
+    });
+    let _again = pendulum_server(&hosts.actors[0], &name, &server_log);
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(
+        status.success(),
+        "apex train: {}",
+        log_of(dir.path(), "train.log")
+    );
+    let status = wait_for("the actor to exit", Duration::from_secs(30), || {
+        actor.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{}", actor_log());
+    let spec = read_json(&run, "spec.json");
+    assert_eq!(spec["env_id"], env.as_str(), "{spec}");
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["evaluated_on"], "actor", "{summary}");
+    let learner_log = log_of(&run, "logs/learner.log");
+    assert!(!learner_log.contains("no actor reported"), "{learner_log}");
+    let best = summary["best_eval_return"]
+        .as_f64()
+        .expect("an evaluation ran");
+    assert!(
+        best >= TARGET,
+        "best eval return {best} < {TARGET}: {summary}"
+    );
+    // The accounts add up across the server's death: every transition the actor collected is
+    // in the replay, or counted on its side.
+    let s = read_json(&dir.path().join("actor"), "actor-101.json");
+    assert_eq!(s["servers_lost"], 1, "{s}");
+    let collected = s["transitions_collected"].as_u64().unwrap();
+    let not_taken = s["dropped"].as_u64().unwrap() + s["unacknowledged"].as_u64().unwrap();
+    let stats = read_json(&run, "replay-stats.json");
+    let received = stats["transitions_received"].as_u64().unwrap();
+    assert!(received <= collected, "{received} > {collected}: {stats}");
+    assert!(received + not_taken >= collected, "{stats} {s}");
+    assert_eq!(stats["acl_denied"], 0, "{stats}");
 }

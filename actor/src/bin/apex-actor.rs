@@ -57,6 +57,12 @@ struct Args {
     /// With --connect: a zenoh config file (JSON5) for what apex leaves at zenoh's defaults.
     #[arg(long, requires = "connect")]
     zenoh_config: Option<PathBuf>,
+    /// With --connect: the env this actor steps, `ext:NAME`: the envs of a server of NAME on
+    /// this host (`apexrl.serve`). A run of that env started without one (`apex train --env
+    /// ext:NAME --actors 0 --listen …`) takes the env's spec from the first actor that joins.
+    /// Without it: the run's own env, built here.
+    #[arg(long, requires = "connect", conflicts_with = "relay")]
+    env: Option<String>,
     /// This actor's id. On the run's host: its index, 0-based (required). With --connect:
     /// distinct per remote actor of the run (default: from this host's name and the pid).
     #[arg(long)]
@@ -174,7 +180,7 @@ fn remote(
         &args.connect,
         &transport,
         &run_id,
-        id,
+        (id, args.env.as_deref()),
         args.via_relay,
         metrics,
         stop,

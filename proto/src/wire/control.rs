@@ -24,8 +24,10 @@ impl Role {
 /// reserved u8 × 3, pid u32, env spec hash u64 ([`crate::RunSpec::hash`]), network spec hash
 /// u64 (of the policy it loads weights into; 0 = says nothing about networks), stream u32 (of
 /// its transition batches, so the replay acknowledges it before its first batch is taken),
-/// host (u32 length + UTF-8, at most [`MAX_HOST`] bytes: the machine it runs on, for the
-/// run's output).
+/// env spec (u32 length + UTF-8, at most [`MAX_SPEC_JSON`] bytes: the [`crate::RunSpec`] of
+/// the env it brings as JSON, for a run whose env is served where its actors are; empty: it
+/// asks what the run's is), host (u32 length + UTF-8, at most [`MAX_HOST`] bytes: the machine
+/// it runs on, for the run's output).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Hello {
     pub role: Role,
@@ -34,8 +36,12 @@ pub struct Hello {
     pub spec_hash: u64,
     pub net_hash: u64,
     pub stream: u32,
+    pub spec_json: String,
     pub host: String,
 }
+
+/// The longest env spec a [`Hello`] carries.
+pub const MAX_SPEC_JSON: usize = 1 << 20;
 
 /// The longest host name a [`Hello`] or [`ActorEvent`] carries (a DNS name is at most 253).
 pub const MAX_HOST: usize = 255;
@@ -69,6 +75,7 @@ impl Hello {
         w.u64(self.spec_hash);
         w.u64(self.net_hash);
         w.u32(self.stream);
+        w.text(&self.spec_json);
         w.text(&self.host);
     }
 
@@ -112,6 +119,7 @@ impl Hello {
         let spec_hash = r.u64("spec_hash")?;
         let net_hash = r.u64("net_hash")?;
         let stream = r.u32("stream")?;
+        let spec_json = r.text("spec_json", MAX_SPEC_JSON)?;
         let host = r.text("host", MAX_HOST)?;
         r.finish()?;
         Ok(Self {
@@ -122,6 +130,7 @@ impl Hello {
             net_hash,
             host,
             stream,
+            spec_json,
         })
     }
 }

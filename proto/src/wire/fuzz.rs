@@ -214,6 +214,7 @@ fn write_corpus() {
         spec_hash: 3,
         net_hash: 4,
         stream: 5,
+        spec_json: String::new(),
         host: "robot".into(),
     }
     .encode(RUN, &mut hello);

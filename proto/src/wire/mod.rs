@@ -28,7 +28,9 @@ mod sample;
 mod transitions;
 mod weights;
 
-pub use control::{ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, Role, hostname};
+pub use control::{
+    ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, MAX_SPEC_JSON, Role, hostname,
+};
 pub use eval::{EvalOrder, EvalReport, MAX_EVAL_EPISODES};
 pub use join::{RunInfo, Stop};
 pub use priorities::PriorityUpdate;
@@ -48,7 +50,8 @@ pub const MAGIC: [u8; 4] = *b"APXW";
 /// [`crate::Draw`]). 6: [`ReplayStatus`] is new and carries the run's env steps, which a
 /// [`SampleReply`] no longer does; an [`Ack`] asks for a resend with a flag instead of a
 /// `seen` count. 7: a [`WeightSnapshot`] may carry an [`EvalOrder`], an [`Ack`] names the
-/// actor that evaluates, [`EvalReport`] is new (evaluations where the env is).
+/// actor that evaluates, [`EvalReport`] is new (evaluations where the env is), a [`Hello`]
+/// may bring the actor's env spec (an env served where the actor is).
 pub const VERSION: u16 = 7;
 pub const HEADER_LEN: usize = 32;
 

@@ -180,6 +180,7 @@ fn every_message_round_trips() {
         spec_hash: 5,
         net_hash: 6,
         stream: 1,
+        spec_json: "{\"env_id\":\"ext:arm\"}".into(),
         host: "robot-pc".into(),
     };
     h.encode(RUN, &mut buf);
