@@ -101,14 +101,16 @@ pub enum ActorError {
     Mismatch(String),
     #[error("the run refused this actor: {0}")]
     Refused(String),
+    #[error("stopped before the run answered")]
+    Stopped,
 }
 
 impl ActorError {
-    /// Whether the run refused this actor ([`TransportError::is_refusal`]): started again
-    /// unchanged, it would be refused again.
+    /// Whether the run refused this actor ([`TransportError::is_refusal`]), or its env is not
+    /// the run's: started again unchanged, it would be refused again.
     pub fn is_refusal(&self) -> bool {
         match self {
-            Self::Refused(_) => true,
+            Self::Refused(_) | Self::Mismatch(_) => true,
             Self::Transport(e) => e.is_refusal(),
             _ => false,
         }
@@ -134,6 +136,63 @@ struct Opening {
     connect_timeout: Duration,
 }
 
+/// Waiting for the run with backoff (0.25 s doubling to 5 s), saying every 10 s why.
+struct Patience {
+    pause: Duration,
+    said: Option<Instant>,
+}
+
+impl Patience {
+    fn new() -> Self {
+        Self {
+            pause: Duration::from_millis(250),
+            said: None,
+        }
+    }
+
+    /// Says `why` (at most every 10 s) and waits the next pause; `false`: `stop` was raised.
+    fn wait(&mut self, why: &str, what: &str, stop: &AtomicBool) -> bool {
+        if self
+            .said
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs(10))
+        {
+            tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
+            self.said = Some(Instant::now());
+        }
+        let until = Instant::now() + self.pause;
+        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        self.pause = (self.pause * 2).min(Duration::from_secs(5));
+        !stop.load(Ordering::Relaxed)
+    }
+}
+
+/// Asks the join question `question` on `link` until the replay answers: one that times out
+/// (a link that dropped, a replay still starting) is asked again, with backoff; only the
+/// replay's refusal is final. `Ok(None)`: `stop` first, or the link does not carry the
+/// question (this host's shared memory: the replay takes the Hello as a control message).
+fn ask_join(
+    link: &Link,
+    question: &[u8],
+    what: &str,
+    stop: &AtomicBool,
+) -> Result<Option<Vec<u8>>, ActorError> {
+    let mut patience = Patience::new();
+    loop {
+        match link.ask(Service::Join, question, JOIN_TIMEOUT) {
+            Ok(Some(reply)) => return Ok(Some(reply)),
+            Err(TransportError::NotCarried { .. }) => return Ok(None),
+            Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
+            Err(e) => return Err(e.into()),
+            Ok(None) => {}
+        }
+        if !patience.wait("no answer to the join question", what, stop) {
+            return Err(ActorError::Stopped);
+        }
+    }
+}
+
 /// Connects to `connect` and asks to join until the replay answers, with backoff; returns
 /// the link and the answer, or `Ok(None)` if `stop` is raised first.
 fn join(
@@ -146,39 +205,22 @@ fn join(
 ) -> Result<Option<(Link, Vec<u8>)>, ActorError> {
     let mut buf = Vec::new();
     hello.encode(run.hash(), &mut buf);
-    let mut pause = Duration::from_millis(250);
-    let mut said: Option<Instant> = None;
-    let mut link = None;
-    while !stop.load(Ordering::Relaxed) {
-        // zenoh refuses to open a client session while its router is unreachable.
-        let why = match &link {
-            None => match Link::remote(run, transport, connect) {
-                Ok(l) => {
-                    link = Some(l);
-                    continue;
-                }
-                // A certificate the run refuses stays refused: waiting would not help.
-                Err(e) if e.is_refusal() => return Err(e.into()),
-                Err(e) => e.to_string(),
-            },
-            Some(l) => match l.ask(Service::Join, &buf, JOIN_TIMEOUT) {
-                Ok(Some(reply)) => return Ok(link.map(|l| (l, reply))),
-                Ok(None) => "no answer to the join question".to_string(),
-                Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
-                Err(e) => return Err(e.into()),
-            },
-        };
-        if said.is_none_or(|t| t.elapsed() >= Duration::from_secs(10)) {
-            tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
-            said = Some(Instant::now());
+    let mut patience = Patience::new();
+    // zenoh refuses to open a client session while its router is unreachable.
+    let link = loop {
+        match Link::remote(run, transport, connect) {
+            Ok(l) => break l,
+            // A certificate the run refuses stays refused: waiting would not help.
+            Err(e) if e.is_refusal() => return Err(e.into()),
+            Err(e) if patience.wait(&e.to_string(), what, stop) => {}
+            Err(_) => return Ok(None),
         }
-        let until = Instant::now() + pause;
-        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        pause = (pause * 2).min(Duration::from_secs(5));
+    };
+    match ask_join(&link, &buf, what, stop) {
+        Ok(Some(reply)) => Ok(Some((link, reply))),
+        Ok(None) | Err(ActorError::Stopped) => Ok(None),
+        Err(e) => Err(e),
     }
-    Ok(None)
 }
 
 /// Joins the run `run` of another host through its zenoh endpoints `connect` as `id`: asks
@@ -409,7 +451,11 @@ impl ActorProcess {
             connect_timeout: JOIN_TIMEOUT * 6,
         };
         let served = served.map(|e| Box::new(e) as Box<dyn BatchEnv>);
-        Self::open(&run_dir, link, run, at, (metrics, stop), served).map(Some)
+        match Self::open(&run_dir, link, run, at, (metrics, stop), served) {
+            Ok(actor) => Ok(Some(actor)),
+            Err(ActorError::Stopped) => Ok(None),
+            Err(e) => Err(e),
+        }
     }
 
     /// The actor of `run_dir`'s run on `link`, stepping `served` (envs claimed already) or the
@@ -479,7 +525,7 @@ impl ActorProcess {
         let transitions = link.sender(Service::Transitions)?;
         let control = Rc::new(link.sender(Service::Control)?);
         let weights = link.receiver(Service::Weights)?;
-        let stop = link.receiver(Service::Stop)?;
+        let run_stop = link.receiver(Service::Stop)?;
         let acks = link.receiver(Service::Acks)?;
         transitions.wait_for_receivers(1, connect_timeout)?;
         let transport: TransportConfig = run_dir.section("transport")?;
@@ -508,12 +554,12 @@ impl ActorProcess {
         let mut buf = Vec::new();
         hello.encode(run.hash(), &mut buf);
         // Across hosts the replay answers: a refusal reaches this actor with its reason.
-        match link.ask(Service::Join, &buf, JOIN_TIMEOUT) {
-            Err(TransportError::NotCarried { .. }) | Ok(Some(_)) => {}
-            Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
-            Err(e) => return Err(e.into()),
-            Ok(None) => return Err(ActorError::Refused("the replay did not answer".into())),
-        }
+        ask_join(
+            &link,
+            &buf,
+            &format!("the replay of run {}", run.as_str()),
+            stop,
+        )?;
         control.send(&buf)?;
         let hello_bytes = buf.clone();
         let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
@@ -544,7 +590,7 @@ impl ActorProcess {
             weights,
             control,
             last_beat,
-            stop,
+            stop: run_stop,
             outbox,
             hello: hello_bytes,
             policy: None,

@@ -124,26 +124,42 @@ class Envs(_Columns):
         return self.obs.copy()
 
     def step(self, actions):
-        out, steps, d, limit = self._clear(), self.steps, self.d, self.limit
+        out, n, steps, limit, terms = self._clear(), len(self.envs), self.steps, self.limit, self.terms
         next_obs, reward, terminated, truncated = out["next_obs"], out["reward"], out["terminated"], out["truncated"]
-        acts = actions.reshape((len(self.envs),) + tuple(self.act_shape))
-        stepped = [True] * len(self.envs)
-        for i, env in enumerate(self.envs):
+        rows, rewards, failed, special = [None] * n, [0.0] * n, {}, []
+        # The loop does what a plain loop over the envs would, and notes the rows that need more:
+        # the columns are filled and checked once for the batch below.
+        for i, (env, a) in enumerate(zip(self.envs, actions.reshape((n,) + tuple(self.act_shape)))):
             steps[i] += 1
             try:
-                o, r, term, trunc, info = env.step(acts[i])
-                if getattr(o, "size", None) == d:
-                    next_obs[i] = o.reshape(-1)
-                else:
-                    next_obs[i] = self._observation(o, i, steps[i])
-                reward[i] = r
-                if self.terms:
-                    out["terms"][i] = [float(info.get(f"reward_{t}", 0.0)) for t in self.terms]
+                o, r, term, trunc, info = env.step(a)
             except Exception as e:  # the env's own error, whatever it is: that env's episode ends
-                stepped[i] = False
-                self._fail(i, f"{type(e).__name__}: {e}")
-                self._reset_one(i, None)
-                next_obs[i] = self.obs[i]
+                failed[i] = f"{type(e).__name__}: {e}"
+                continue
+            rows[i], rewards[i] = o, r
+            if term or trunc or steps[i] >= limit or terms or info.get("safety_stop"):
+                special.append((i, term, trunc, info))
+        try:
+            if failed:
+                raise ValueError("rows of failed steps")
+            next_obs[:] = rows
+            reward[:] = rewards
+        except (ValueError, TypeError):  # a failed step or an odd row: each row on its own
+            for i in range(n):
+                if i not in failed:
+                    try:
+                        next_obs[i] = self._observation(rows[i], i, steps[i])
+                        reward[i] = float(rewards[i])
+                    except Exception as e:
+                        failed[i] = f"{type(e).__name__}: {e}"
+        for i, term, trunc, info in special:
+            if i in failed:
+                continue
+            try:
+                if terms:
+                    out["terms"][i] = [float(info.get(f"reward_{t}", 0.0)) for t in terms]
+            except Exception as e:
+                failed[i] = f"{type(e).__name__}: a reward term: {e}"
                 continue
             safety = not term and bool(info.get("safety_stop", False))
             if term:
@@ -152,25 +168,21 @@ class Envs(_Columns):
                 truncated[i] = 1
             if safety:
                 out["status"][i] = p.SAFETY_STOP
-        for i in self._non_finite(stepped):
-            stepped[i] = False
-            self._fail(i, f"ValueError: env {i} step {steps[i]} returned a non-finite observation or reward "
-                          f"(reward {float(reward[i])}, observation {next_obs[i].tolist()})")
-            self._reset_one(i, None)
-        if self.terms and not np.isfinite(out["terms"]).all():
+        for i in self._non_finite([i not in failed for i in range(n)]):
+            failed[i] = (f"ValueError: env {i} step {steps[i]} returned a non-finite observation or reward "
+                         f"(reward {float(reward[i])}, observation {next_obs[i].tolist()})")
+        if terms and not np.isfinite(out["terms"]).all():
             for i in np.flatnonzero(~np.isfinite(out["terms"]).all(axis=1)).tolist():
-                if stepped[i]:
-                    stepped[i] = False
-                    self._fail(i, f"ValueError: a reward term is not finite: {dict(zip(self.terms, out['terms'][i].tolist()))}")
-                    self._reset_one(i, None)
+                failed.setdefault(i, f"ValueError: a reward term is not finite: {dict(zip(terms, out['terms'][i].tolist()))}")
             out["terms"][~np.isfinite(out["terms"])] = 0.0
-        for i in range(len(self.envs)):
-            if not stepped[i]:
-                next_obs[i] = self.obs[i]
-            elif terminated[i] or truncated[i]:
+        for i in sorted(failed):
+            self._fail(i, failed[i])
+            self._reset_one(i, None)
+            next_obs[i] = self.obs[i]
+        self.obs[:] = next_obs
+        for i, term, trunc, _ in special:
+            if i not in failed and (terminated[i] or truncated[i]):
                 self._reset_one(i, None)
-            else:
-                self.obs[i] = next_obs[i]
         out["obs"][:] = self.obs
         return out
 

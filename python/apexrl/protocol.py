@@ -36,6 +36,8 @@ KIND_NAMES = {
 OK, FAILED, SAFETY_STOP = 0, 1, 2
 
 _HEADER = struct.Struct("<4sHBBQ")
+# The body's fixed-size fields, compiled once each.
+_STRUCTS = {}
 
 
 class ProtocolError(ValueError):
@@ -68,19 +70,28 @@ class _Reader:
         self.data, self.pos = data, HEADER_LEN
 
     def take(self, n, field):
-        end = self.pos + n
-        if end > len(self.data):
-            raise ProtocolError(f"truncated message: {field} needs {end} bytes, message has {len(self.data)}")
+        end = self._end(n, field)
         out = self.data[self.pos:end]
         self.pos = end
         return out
 
+    def _end(self, n, field):
+        end = self.pos + n
+        if end > len(self.data):
+            raise ProtocolError(f"truncated message: {field} needs {end} bytes, message has {len(self.data)}")
+        return end
+
     def unpack(self, fmt, field):
-        s = struct.Struct("<" + fmt)
-        return s.unpack(self.take(s.size, field))
+        s = _STRUCTS.get(fmt) or _STRUCTS.setdefault(fmt, struct.Struct("<" + fmt))
+        end = self._end(s.size, field)
+        values = s.unpack_from(self.data, self.pos)
+        self.pos = end
+        return values
 
     def floats(self, n, field):
-        v = np.frombuffer(self.take(4 * n, field), dtype="<f4")
+        end = self._end(4 * n, field)
+        v = np.frombuffer(self.data, dtype="<f4", count=n, offset=self.pos)
+        self.pos = end
         if not np.isfinite(v).all():
             raise ProtocolError(f"{field} holds a non-finite value at index {int(np.argmin(np.isfinite(v)))}")
         return v

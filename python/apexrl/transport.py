@@ -2,7 +2,7 @@
 server, ``apex/env/<name>/<server-id>``, with one client at most (the actor that claimed it),
 and two event services beside it that wake the side waiting for the other
 (``…/to-server``, ``…/to-actor``), so neither spins. The Rust side is
-``actor/src/ext_env/port.rs``; the limits below must match its."""
+``transport/src/env_port.rs``; the limits below must match its."""
 
 import ctypes
 import os

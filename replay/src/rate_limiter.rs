@@ -11,6 +11,10 @@
 //! **Training.** From the first update batch on, the update batches sampled are kept within
 //! `tolerance` of `samples_per_insert × (transitions inserted since)`, blocking whichever side
 //! runs ahead. It bounds the replay ratio whatever the relative speed of actors and learner.
+//! With `max_samples_per_insert` the ratio is a band instead: inserts still wait for the
+//! learner to keep `samples_per_insert`, but the learner may sample up to
+//! `max_samples_per_insert` per insert before it waits, so a slow env (a robot) gets more
+//! updates from a learner that would otherwise sit idle.
 
 use crate::ReplayError;
 use apex_proto::Draw;
@@ -25,6 +29,9 @@ pub struct RateLimiterConfig {
     pub samples_per_insert: f64,
     /// Allowed drift from the target, in sampled transitions.
     pub tolerance: f64,
+    /// The most sampled transitions per inserted one that the learner may run up to while the
+    /// actors are slower (0 = `samples_per_insert`: a fixed ratio).
+    pub max_samples_per_insert: f64,
     /// Past `min_size`, inserts wait for the learner's first update batch (see the module doc).
     /// Off for a replay that no learner samples.
     pub hold_warm_up: bool,
@@ -36,6 +43,7 @@ impl Default for RateLimiterConfig {
             min_size: 10_000,
             samples_per_insert: 0.0,
             tolerance: 0.0,
+            max_samples_per_insert: 0.0,
             hold_warm_up: true,
         }
     }
@@ -63,6 +71,19 @@ impl RateLimiter {
         if !(cfg.tolerance >= 0.0 && cfg.tolerance.is_finite()) {
             return Err(bad("tolerance", "must be a non-negative number"));
         }
+        let max = cfg.max_samples_per_insert;
+        if max != 0.0 && !(max >= cfg.samples_per_insert && max.is_finite()) {
+            return Err(bad(
+                "max_samples_per_insert",
+                "must be 0 (a fixed ratio) or a number of at least samples_per_insert",
+            ));
+        }
+        if max > 0.0 && cfg.samples_per_insert == 0.0 {
+            return Err(bad(
+                "max_samples_per_insert",
+                "bounds a ratio: set samples_per_insert too",
+            ));
+        }
         if cfg.samples_per_insert > 0.0 && cfg.tolerance < cfg.samples_per_insert.max(1.0) {
             return Err(bad(
                 "tolerance",
@@ -81,10 +102,17 @@ impl RateLimiter {
         self.cfg.samples_per_insert > 0.0
     }
 
-    /// `samples_per_insert × inserted − sampled` since training started (or would, now).
-    fn drift(&self, inserted: u64, sampled: u64) -> f64 {
+    /// `ratio × inserted − sampled` since training started (or would, now).
+    fn drift(&self, ratio: f64, inserted: u64, sampled: u64) -> f64 {
         let base = self.trained_from.unwrap_or(self.inserted);
-        inserted.saturating_sub(base) as f64 * self.cfg.samples_per_insert - sampled as f64
+        inserted.saturating_sub(base) as f64 * ratio - sampled as f64
+    }
+
+    /// The ratio the learner may sample up to.
+    fn max_ratio(&self) -> f64 {
+        self.cfg
+            .max_samples_per_insert
+            .max(self.cfg.samples_per_insert)
     }
 
     /// Whether `n` more transitions may be sampled now, for `draw`.
@@ -94,7 +122,7 @@ impl RateLimiter {
         }
         draw == Draw::Pretrain
             || !self.ratio_on()
-            || self.drift(self.inserted, self.sampled + n) >= -self.cfg.tolerance
+            || self.drift(self.max_ratio(), self.inserted, self.sampled + n) >= -self.cfg.tolerance
     }
 
     /// Whether `n` more transitions may be inserted now. Inserts while the replay is below
@@ -107,7 +135,9 @@ impl RateLimiter {
         if self.trained_from.is_none() {
             return !self.cfg.hold_warm_up;
         }
-        !self.ratio_on() || self.drift(self.inserted + n, self.sampled) <= self.cfg.tolerance
+        !self.ratio_on()
+            || self.drift(self.cfg.samples_per_insert, self.inserted + n, self.sampled)
+                <= self.cfg.tolerance
     }
 
     /// Counts `inserted` transitions as done, as for a replay restored from a snapshot: they
@@ -148,7 +178,7 @@ mod tests {
             min_size,
             samples_per_insert,
             tolerance,
-            hold_warm_up: true,
+            ..RateLimiterConfig::default()
         })
         .unwrap()
     }
@@ -230,9 +260,55 @@ mod tests {
             min_size: 10,
             samples_per_insert: 4.0,
             tolerance: 1.0,
-            hold_warm_up: true,
+            ..RateLimiterConfig::default()
         })
         .unwrap_err();
         assert!(err.to_string().contains("tolerance"), "{err}");
+        for (spi, max) in [(4.0, 2.0), (0.0, 8.0), (4.0, f64::NAN)] {
+            let err = RateLimiter::new(RateLimiterConfig {
+                min_size: 10,
+                samples_per_insert: spi,
+                tolerance: 64.0,
+                max_samples_per_insert: max,
+                ..RateLimiterConfig::default()
+            })
+            .unwrap_err();
+            assert!(err.to_string().contains("max_samples_per_insert"), "{err}");
+        }
+    }
+
+    #[test]
+    fn with_a_band_the_learner_runs_up_to_the_maximum_and_the_actors_keep_the_minimum() {
+        let (spi, max, tol) = (1.0, 4.0, 64.0);
+        let mut r = RateLimiter::new(RateLimiterConfig {
+            min_size: 100,
+            samples_per_insert: spi,
+            tolerance: tol,
+            max_samples_per_insert: max,
+            ..RateLimiterConfig::default()
+        })
+        .unwrap();
+        r.inserted(100);
+        r.sampled(1, Draw::Update);
+        // A slow env: 100 inserts, then the learner samples as long as it may.
+        r.inserted(100);
+        let mut smp = 1u64;
+        while r.can_sample(1, Draw::Update) {
+            r.sampled(1, Draw::Update);
+            smp += 1;
+        }
+        assert_eq!(smp as f64, 100.0 * max + tol, "up to the maximum ratio");
+        // A slow learner: the actors insert only while it keeps the minimum ratio.
+        let mut ins = 0u64;
+        while r.can_insert(1) {
+            r.inserted(1);
+            ins += 1;
+        }
+        let inserted = 100 + ins;
+        assert_eq!(
+            inserted as f64 * spi - smp as f64,
+            tol,
+            "held at the minimum"
+        );
     }
 }

@@ -377,6 +377,12 @@ pub fn start_replay(dir: &Path, id: &str, extra: &str) -> (Child, std::net::Sock
         "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\nhold_warm_up = false\n{extra}"
     );
     std::fs::write(dir.join("config.toml"), config).expect("write config.toml");
+    spawn_replay(dir, id)
+}
+
+/// An `apex-replay` of the run files in `dir` (run id `id`), its log in `dir/replay.log`;
+/// returns it and its metrics address.
+pub fn spawn_replay(dir: &Path, id: &str) -> (Child, std::net::SocketAddr) {
     let server = Child::spawn(
         Command::new(bin("apex-replay"))
             .arg("--run-dir")

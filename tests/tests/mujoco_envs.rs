@@ -93,3 +93,68 @@ fn without_mujoco_files_the_error_names_the_setup_command() {
     );
     assert!(!dir.path().join("run").join("checkpoint").exists());
 }
+
+/// Runs `program args` with nothing of this machine's MuJoCo: an empty environment (no
+/// `LD_LIBRARY_PATH`, no `APEX_MUJOCO_HOME`) and, in a mount namespace of its own, an empty
+/// folder over the MuJoCo home that `scripts/setup-mujoco` filled: as on a robot PC.
+fn without_this_machines_mujoco(program: &std::path::Path, args: &[&str]) -> std::process::Output {
+    let home = apex_envs::mujoco::mujoco_home();
+    Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "--", "sh", "-c"])
+        .arg(r#"mount -t tmpfs apex-hidden "$0" && shift && exec "$@""#)
+        .arg(&home)
+        .arg("-")
+        .arg(program)
+        .args(args)
+        .env_clear()
+        .env("PATH", "/usr/local/bin:/usr/bin:/bin")
+        .output()
+        .expect("unshare (util-linux)")
+}
+
+#[test]
+fn a_bundle_trains_half_cheetah_on_a_machine_without_mujoco_or_ld_library_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let bundle = dir.path().join("apex");
+    let target = apex_bin()
+        .parent()
+        .and_then(|release| release.parent())
+        .unwrap()
+        .to_path_buf();
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/bundle");
+    let out = Command::new(script)
+        .arg("--no-build")
+        .arg(&bundle)
+        .env("CARGO_TARGET_DIR", &target)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "scripts/bundle: {}",
+        text(&out.stderr)
+    );
+    // The binary as built does not start there: the library is found only through the bundle.
+    let lone = without_this_machines_mujoco(&apex_bin(), &["envs"]);
+    assert!(!lone.status.success());
+    assert!(
+        text(&lone.stderr).contains("libmujoco"),
+        "{}",
+        text(&lone.stderr)
+    );
+    let cfg = dir.path().join("smoke.toml");
+    std::fs::write(&cfg, SMOKE).unwrap();
+    let run = dir.path().join("run");
+    let apex = bundle.join("bin/apex");
+    let args = ["train", "--quiet", "--config", cfg.to_str().unwrap()];
+    let out = without_this_machines_mujoco(
+        &apex,
+        &[&args[..], &["--run-dir", run.to_str().unwrap()]].concat(),
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let summary = read_json(&run, "summary.json");
+    assert!(summary["env_steps"].as_u64().unwrap() >= 2500, "{summary}");
+    assert!(summary["best_eval_return"].as_f64().is_some(), "{summary}");
+    // And the actor alone, as a robot PC runs it.
+    let actor = without_this_machines_mujoco(&bundle.join("bin/apex-actor"), &["--help"]);
+    assert!(actor.status.success(), "{}", text(&actor.stderr));
+}

@@ -7,7 +7,7 @@ use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
     Child, actor_hello, apex, apex_bin, bin, check_accounts, free_port, kill_test_config, pid_of,
-    read_json, signal, start_replay, test_run_id, text, wait_for,
+    read_json, run_bin, signal, spawn_replay, start_replay, test_run_id, text, wait_for,
 };
 use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
 use std::path::Path;
@@ -269,6 +269,71 @@ fn plaintext_beyond_loopback_needs_insecure() {
         err.contains("transport.listen") && err.contains("--insecure"),
         "{err}"
     );
+    // The processes on their own refuse it too: a replay whose config listens in plaintext
+    // beyond loopback, and an actor told to connect in plaintext beyond it.
+    let replay = dir.path().join("replay");
+    std::fs::create_dir_all(&replay).unwrap();
+    let spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
+    std::fs::write(
+        replay.join("spec.json"),
+        serde_json::to_string(&spec).unwrap(),
+    )
+    .unwrap();
+    let listen = format!("tcp/0.0.0.0:{}", free_port());
+    let config = format!("seed = 1\n[transport]\nlisten = [\"{listen}\"]\n");
+    std::fs::write(replay.join("config.toml"), config).unwrap();
+    let dir_arg = replay.to_str().unwrap();
+    let out = run_bin(
+        "apex-replay",
+        &["--run-dir", dir_arg, "--run-id", "plain"],
+        Duration::from_secs(30),
+    );
+    let err = text(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("transport.listen") && err.contains("--insecure"),
+        "{err}"
+    );
+    for connect in ["tcp/192.0.2.1:7447", "tcp/0.0.0.0:7447"] {
+        let args = [
+            "--connect",
+            connect,
+            "--run-id",
+            "plain",
+            "--run-dir",
+            dir_arg,
+        ];
+        let out = run_bin("apex-actor", &args, Duration::from_secs(30));
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "{err}");
+        assert!(err.contains(connect) && err.contains("--insecure"), "{err}");
+    }
+}
+
+#[test]
+fn a_remote_actor_whose_build_steps_another_env_than_the_run_exits_78() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let id = test_run_id("mismatch");
+    // The run's Pendulum-v1 has episodes of 100 steps; this build's has 200.
+    let mut spec = apex_envs::make("Pendulum-v1").unwrap().spec().clone();
+    spec.max_episode_steps = 100;
+    let json = serde_json::to_string(&spec).unwrap();
+    std::fs::write(dir.path().join("spec.json"), &json).unwrap();
+    let mut cfg = apex_run::TrainConfig::preset("Pendulum-v1").unwrap();
+    cfg.transport.listen = vec![endpoint.clone()];
+    std::fs::write(dir.path().join("config.toml"), cfg.to_toml()).unwrap();
+    let (mut server, _) = spawn_replay(dir.path(), &id);
+    let mut actor = remote_actor(dir.path(), &endpoint, &id, 7);
+    let status = wait_exit(&mut actor, Duration::from_secs(60));
+    let log = std::fs::read_to_string(dir.path().join("actor-7.log")).unwrap();
+    // Started again unchanged it would be refused again: systemd must not restart it.
+    assert_eq!(status.code(), Some(78), "{log}");
+    assert!(
+        log.contains("this build's Pendulum-v1") && log.contains("max_episode_steps: 100"),
+        "{log}"
+    );
+    assert!(server.terminate(Duration::from_secs(10)).is_some());
 }
 
 /// `apex certs init` and `apex certs issue` in `dir`, through the command.

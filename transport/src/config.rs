@@ -84,29 +84,40 @@ impl TransportConfig {
                 }
             }
         }
-        let listen = |reason: String| Err(("transport.listen", reason));
         for e in &self.listen {
-            if secured(e) {
-                if self.tls.is_none() {
-                    return listen(format!(
-                        "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"
-                    ));
-                }
-                continue;
-            }
-            let Some(addr) = e.strip_prefix("tcp/") else {
-                return listen(format!(
-                    "endpoint {e:?}: only tcp/HOST:PORT, tls/HOST:PORT and quic/HOST:PORT endpoints are supported"
-                ));
-            };
-            let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
-            let loopback =
-                matches!(host, "127.0.0.1" | "localhost" | "[::1]") || host.starts_with("127.");
-            if !loopback && !self.insecure {
-                return listen(format!(
-                    "endpoint {e:?} is plaintext beyond loopback: anyone on that network could join the run; set transport.insecure = true (--insecure) to allow it"
+            self.check_endpoint(e)
+                .map_err(|why| ("transport.listen", why))?;
+        }
+        Ok(())
+    }
+
+    /// Refuses an endpoint to connect to (an actor's `--connect`) as [`Self::validate`]
+    /// refuses one to listen on.
+    pub fn validate_connect(&self, connect: &[String]) -> Result<(), String> {
+        connect.iter().try_for_each(|e| self.check_endpoint(e))
+    }
+
+    fn check_endpoint(&self, e: &str) -> Result<(), String> {
+        if secured(e) {
+            if self.tls.is_none() {
+                return Err(format!(
+                    "endpoint {e:?} needs [transport.tls] ca, cert and key (apex certs init, apex certs issue)"
                 ));
             }
+            return Ok(());
+        }
+        let Some(addr) = e.strip_prefix("tcp/") else {
+            return Err(format!(
+                "endpoint {e:?}: only tcp/HOST:PORT, tls/HOST:PORT and quic/HOST:PORT endpoints are supported"
+            ));
+        };
+        let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+        let loopback =
+            matches!(host, "127.0.0.1" | "localhost" | "[::1]") || host.starts_with("127.");
+        if !loopback && !self.insecure {
+            return Err(format!(
+                "endpoint {e:?} is plaintext beyond loopback: anyone on that network could join the run or pose as it; set transport.insecure = true (--insecure) to allow it"
+            ));
         }
         Ok(())
     }
@@ -133,6 +144,28 @@ mod tests {
         let (_, err) = cfg("tls/0.0.0.0:7447", true).validate().unwrap_err();
         assert!(err.contains("apex certs"), "{err}");
         assert!(cfg("udp/0.0.0.0:7447", true).validate().is_err());
+        // An actor's endpoint to connect to is held to the same rules.
+        let plain = cfg("tcp/127.0.0.1:7447", false);
+        let err = plain
+            .validate_connect(&["tcp/192.168.1.10:7447".into()])
+            .unwrap_err();
+        assert!(err.contains("--insecure"), "{err}");
+        assert!(
+            plain
+                .validate_connect(&["tcp/127.0.0.1:7447".into()])
+                .is_ok()
+        );
+        let insecure = cfg("tcp/127.0.0.1:7447", true);
+        assert!(
+            insecure
+                .validate_connect(&["tcp/192.168.1.10:7447".into()])
+                .is_ok()
+        );
+        assert!(
+            plain
+                .validate_connect(&["tls/192.168.1.10:7447".into()])
+                .is_err()
+        );
         let bad_id = TransportConfig {
             run_id: Some("a b".into()),
             ..Default::default()

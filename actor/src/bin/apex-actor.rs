@@ -54,6 +54,10 @@ struct Args {
     /// of downloading them; acts at random until the relay has them.
     #[arg(long, requires = "connect", conflicts_with = "relay")]
     via_relay: bool,
+    /// With --connect: allow a plaintext tcp/ endpoint beyond loopback (anyone on that
+    /// network could read the run's traffic or pose as its replay).
+    #[arg(long, requires = "connect")]
+    insecure: bool,
     /// With --connect: a zenoh config file (JSON5) for what apex leaves at zenoh's defaults.
     #[arg(long, requires = "connect")]
     zenoh_config: Option<PathBuf>,
@@ -170,8 +174,12 @@ fn remote(
     let transport = TransportConfig {
         zenoh_config: args.zenoh_config.clone(),
         tls,
+        insecure: args.insecure,
         ..TransportConfig::default()
     };
+    transport
+        .validate_connect(&args.connect)
+        .map_err(|why| anyhow::anyhow!("--connect: {why}"))?;
     if args.relay {
         return apex_actor::relay::relay_weights(&args.connect, &transport, &run_id, metrics, stop)
             .context("relaying the run's weights");

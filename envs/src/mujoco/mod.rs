@@ -23,11 +23,18 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, OnceLock};
 
-/// Where `scripts/setup-mujoco` put the library and gymnasium's model files.
+/// Where the library and gymnasium's model files are: `$APEX_MUJOCO_HOME`, else the bundle
+/// this binary runs from (`scripts/bundle DIR`: `DIR/bin/apex`, `DIR/lib`, `DIR/assets`), else
+/// where `scripts/setup-mujoco` puts them.
 pub fn mujoco_home() -> PathBuf {
-    std::env::var_os("APEX_MUJOCO_HOME")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/var/tmp/apex-mujoco"))
+    if let Some(home) = std::env::var_os("APEX_MUJOCO_HOME") {
+        return PathBuf::from(home);
+    }
+    let bundle = std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.parent()?.to_path_buf()))
+        .filter(|dir| dir.join("assets").is_dir() && dir.join("lib").is_dir());
+    bundle.unwrap_or_else(|| PathBuf::from("/var/tmp/apex-mujoco"))
 }
 
 /// How a task perturbs the initial velocities (`reset_model`).

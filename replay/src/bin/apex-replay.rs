@@ -43,6 +43,7 @@ fn spec_from_first_actor(dir: &std::path::Path, run: &RunId, stop: &AtomicBool) 
         Some(t) => t.clone().try_into().context("[transport] of config.toml")?,
         None => TransportConfig::default(),
     };
+    checked(&transport)?;
     if !env.starts_with("ext:") || transport.listen.is_empty() {
         bail!(
             "{}: missing (start the run with `apex train`, which writes it)",
@@ -50,6 +51,14 @@ fn spec_from_first_actor(dir: &std::path::Path, run: &RunId, stop: &AtomicBool) 
         );
     }
     Ok(join::await_spec(run, &transport, dir, env, stop)?.is_some())
+}
+
+/// Refuses endpoints it cannot serve safely (plaintext beyond loopback without `insecure`),
+/// as `apex train` does before it writes the config.
+fn checked(transport: &TransportConfig) -> Result<()> {
+    transport
+        .validate()
+        .map_err(|(key, why)| anyhow::anyhow!("{key} of config.toml: {why}"))
 }
 
 fn main() -> Result<()> {
@@ -69,6 +78,7 @@ fn main() -> Result<()> {
         persistence: run.section("persistence")?,
         transport: run.section("transport")?,
     };
+    checked(&cfg.transport)?;
     let seed = run.integer("seed", 0)?;
     let metrics = Metrics::new();
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
