@@ -103,8 +103,11 @@ pub struct TrainArgs {
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Continue the run in this directory from its checkpoint (--steps and --time may extend
-    /// it), in the mode it ran in.
-    #[arg(long, conflicts_with_all = ["env", "algo", "no_ofe", "arch", "units", "layers", "seed", "config", "run_dir", "device"])]
+    /// it), in the mode it ran in, with its own config: any other flag is refused.
+    #[arg(long, conflicts_with_all = [
+        "env", "algo", "no_ofe", "arch", "units", "layers", "seed", "config", "run_dir", "device",
+        "actors", "envs_per_actor", "listen", "run_id", "ca", "cert", "key", "insecure", "no_apex",
+    ])]
     pub resume: Option<PathBuf>,
     /// Actor processes of the distributed mode (default: the config's actors.count).
     #[arg(long, conflicts_with = "no_apex")]
@@ -246,6 +249,53 @@ mod tests {
             Just("sac".to_string()),
             "\\PC{0,8}",
         ]
+    }
+
+    /// `--resume` takes `--steps`, `--time` and `--quiet`; every other flag of `train` is
+    /// refused by name (it would otherwise be dropped without a word).
+    #[test]
+    fn resume_refuses_every_flag_it_would_not_apply() {
+        use clap::CommandFactory;
+        let cli = Cli::command();
+        let train = cli.find_subcommand("train").unwrap();
+        let kept = ["resume", "steps", "time", "quiet", "help"];
+        let mut checked = 0;
+        for arg in train.get_arguments() {
+            let Some(long) = arg.get_long() else { continue };
+            if kept.contains(&long) {
+                continue;
+            }
+            let value = match long {
+                "algo" => "sac",
+                "arch" => "mlp",
+                "device" => "cpu",
+                "listen" => "tcp/127.0.0.1:7447",
+                "run-id" => "r1",
+                _ => "1",
+            };
+            let mut argv = vec!["apex", "train", "--resume", "runs/x"];
+            let flag = format!("--{long}");
+            match long {
+                // These come as one: the others named with it.
+                "ca" | "cert" | "key" => argv.extend(["--ca", "a", "--cert", "b", "--key", "c"]),
+                _ if arg.get_action().takes_values() => argv.extend([flag.as_str(), value]),
+                _ => argv.push(&flag),
+            }
+            let err = match Cli::try_parse_from(&argv) {
+                Err(e) => e.to_string(),
+                Ok(_) => panic!("{argv:?} was taken"),
+            };
+            assert!(
+                err.contains("--resume") && err.contains("cannot be used"),
+                "{argv:?}: {err}"
+            );
+            checked += 1;
+        }
+        assert!(checked >= 19, "{checked} flags");
+        for ok in [vec!["--steps", "10"], vec!["--time", "1m"], vec!["--quiet"]] {
+            let argv = [vec!["apex", "train", "--resume", "runs/x"], ok].concat();
+            assert!(Cli::try_parse_from(&argv).is_ok(), "{argv:?}");
+        }
     }
 
     proptest! {

@@ -609,10 +609,17 @@ fn read_priorities(
     if shape.len() != 1 || scaled.iter().any(|p| !(p.is_finite() && *p >= 0.0)) {
         return Err(f.invalid(format!("scaled has shape {shape:?} or a value not ≥ 0")));
     }
+    // New rows get the largest priority: NaN, an infinity or a value ≤ 0 would poison the tree.
+    let max_priority: f64 = f.meta("max_priority")?;
+    if !(max_priority.is_finite() && max_priority > 0.0) {
+        return Err(f.invalid(format!(
+            "max_priority = {max_priority} is not a positive number"
+        )));
+    }
     Ok(Some(PriorityState {
         first_key: f.meta("first_key")?,
         scaled,
-        max_priority: f.meta("max_priority")?,
+        max_priority,
         sampled_batches: f.meta("sampled_batches")?,
     }))
 }

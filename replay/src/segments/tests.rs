@@ -177,6 +177,31 @@ fn a_killed_writer_loses_only_what_it_had_not_flushed() {
 }
 
 #[test]
+fn a_priorities_file_with_a_bad_largest_priority_is_refused_and_the_rows_come_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
+    let mut p = start(dir.path(), 100, None);
+    feed(&mut reference, &mut p, 10);
+    let good = reference.priority_state();
+    p.close(good.clone());
+    for bad in [f64::NAN, f64::INFINITY, -1.0, 0.0] {
+        let state = PriorityState {
+            max_priority: bad,
+            ..good.clone()
+        };
+        write_priorities(&dir.path().join(PRIORITIES), &state, cfg(100).alpha).unwrap();
+        let back = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
+        let said = back.report.damaged.join("\n");
+        assert!(said.contains(&format!("max_priority = {bad}")), "{said}");
+        // The rows are all there, at their initial or the default largest priority.
+        assert_eq!(back.report.rows_restored, 70, "{:?}", back.report);
+        assert_eq!(back.report.priorities_restored, 0);
+        let largest = back.replay.priority_state().max_priority;
+        assert!(largest.is_finite() && largest > 0.0, "{largest}");
+    }
+}
+
+#[test]
 fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() {
     let dir = tempfile::tempdir().unwrap();
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
