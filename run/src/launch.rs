@@ -23,10 +23,10 @@ use std::time::{Duration, Instant};
 
 /// How long a process gets to exit after SIGTERM before it is killed.
 const GRACE: Duration = Duration::from_secs(30);
-/// Most restarts of one actor in one run before the launcher gives up.
+/// The exit of one actor that ends the run (its 100th: 99 restarts before it).
 const MAX_RESTARTS: u64 = 100;
-/// Most restarts of the replay or the learner: fewer, as one that cannot start (a bad file, a
-/// full disk) fails the same way each time.
+/// The exit of the replay or the learner that ends the run: sooner, as one that cannot start
+/// (a bad file, a full disk) fails the same way each time.
 const MAX_CORE_RESTARTS: u64 = 10;
 
 /// The wait before the `n`th restart of a process: 0.2 s, doubling, at most 5 s, so a crash
@@ -120,7 +120,7 @@ struct Launcher {
 }
 
 impl Launcher {
-    /// Starts `role` again after its `n`th exit (`status`), or gives up past `limit`.
+    /// Starts `role` again after its `n`th exit (`status`), or gives up at the `limit`th.
     #[allow(clippy::too_many_arguments)]
     fn restart(
         &mut self,
@@ -132,7 +132,7 @@ impl Launcher {
         args: &[String],
         how: &str,
     ) -> Result<()> {
-        if n > limit {
+        if n >= limit {
             let what = format!("{role} exited {limit} times (last: {status})");
             return Err(failed(&self.run_dir, role, what));
         }
