@@ -991,6 +991,10 @@ impl Writer {
 
     fn create(&mut self, first_key: u64) -> Result<Open, String> {
         let path = self.dir.join(segment_name(first_key));
+        // Only a segment with no readable row can have this name already (a replay killed
+        // before its newest segment's first flush: recovery lists it, 0 rows ending here).
+        // Its entry goes with its bytes: left, its eviction would delete the new rows' file.
+        self.closed.retain(|c| c.path != path);
         let file = File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?;
         let sync = file.try_clone().map_err(|e| e.to_string())?;
         let options = self

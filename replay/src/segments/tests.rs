@@ -177,6 +177,38 @@ fn a_killed_writer_loses_only_what_it_had_not_flushed() {
 }
 
 #[test]
+fn a_segment_killed_before_its_first_flush_is_written_anew_and_never_deleted_under_its_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
+    let mut p = start(dir.path(), 100, None);
+    feed(&mut reference, &mut p, 10);
+    p.close(reference.priority_state());
+    // A replay killed right after a rotation, before the new segment's first flush: its file
+    // is there, with no row in it.
+    std::fs::write(dir.path().join(segment_name(70)), b"").unwrap();
+    let back = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
+    assert_eq!(back.replay.inserted(), 70);
+    // The writer goes on at key 70, in a file of that name, past the capacity beyond it.
+    let mut p = start(dir.path(), 100, Some(&back));
+    let mut again = back.replay;
+    feed(&mut again, &mut p, 15);
+    assert_eq!(again.inserted(), 175);
+    p.close(again.priority_state());
+    assert!(
+        dir.path().join(segment_name(70)).exists(),
+        "keys 70..112 are still held"
+    );
+    let twice = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
+    same_rows(&twice.replay, &again);
+    assert_eq!(
+        (twice.report.keys_missing, twice.report.keys_before_oldest),
+        (0, 0),
+        "{:?}",
+        twice.report
+    );
+}
+
+#[test]
 fn a_priorities_file_with_a_bad_largest_priority_is_refused_and_the_rows_come_back() {
     let dir = tempfile::tempdir().unwrap();
     let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
