@@ -89,6 +89,17 @@ fn writer_until(p: &Persist, done: impl Fn(&PersistStats) -> bool) -> PersistSta
     }
 }
 
+/// A directory of segments written and closed by a writer that took `batches` batches into a
+/// replay of `capacity`; returns it and that replay.
+fn written(capacity: usize, batches: u64) -> (tempfile::TempDir, PrioritizedReplay) {
+    let dir = tempfile::tempdir().unwrap();
+    let mut reference = PrioritizedReplay::new(cfg(capacity), D, A).unwrap();
+    let mut p = start(dir.path(), capacity, None);
+    feed(&mut reference, &mut p, batches);
+    p.close(reference.priority_state());
+    (dir, reference)
+}
+
 fn same_rows(a: &PrioritizedReplay, b: &PrioritizedReplay) {
     assert_eq!((a.len(), a.inserted()), (b.len(), b.inserted()));
     same_keys_as(a, b);
@@ -178,11 +189,7 @@ fn a_killed_writer_loses_only_what_it_had_not_flushed() {
 
 #[test]
 fn a_segment_killed_before_its_first_flush_is_written_anew_and_never_deleted_under_its_rows() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
-    let mut p = start(dir.path(), 100, None);
-    feed(&mut reference, &mut p, 10);
-    p.close(reference.priority_state());
+    let (dir, _) = written(100, 10);
     // A replay killed right after a rotation, before the new segment's first flush: its file
     // is there, with no row in it.
     std::fs::write(dir.path().join(segment_name(70)), b"").unwrap();
@@ -210,12 +217,8 @@ fn a_segment_killed_before_its_first_flush_is_written_anew_and_never_deleted_und
 
 #[test]
 fn a_priorities_file_with_a_bad_largest_priority_is_refused_and_the_rows_come_back() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
-    let mut p = start(dir.path(), 100, None);
-    feed(&mut reference, &mut p, 10);
+    let (dir, reference) = written(100, 10);
     let good = reference.priority_state();
-    p.close(good.clone());
     for bad in [f64::NAN, f64::INFINITY, -1.0, 0.0] {
         let state = PriorityState {
             max_priority: bad,
@@ -298,11 +301,7 @@ fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() 
 
 #[test]
 fn segments_of_another_env_are_refused_naming_both() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut reference = PrioritizedReplay::new(cfg(100), D, A).unwrap();
-    let mut p = start(dir.path(), 100, None);
-    feed(&mut reference, &mut p, 2);
-    p.close(reference.priority_state());
+    let (dir, _) = written(100, 2);
     let other = SegmentMeta {
         spec_hash: 1,
         ..meta()
