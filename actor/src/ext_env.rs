@@ -189,7 +189,7 @@ impl ExtEnv {
             Reset { seed }.encode(self.seq, &mut self.buf);
             match self.ask("reset") {
                 Ok(a) => match self.answer(&a, Kind::Observations)? {
-                    Some(a) => {
+                    true => {
                         let (_, o) =
                             Observations::decode(&a, &self.dims).map_err(|e| self.bad(e))?;
                         self.obs = o.obs;
@@ -198,7 +198,7 @@ impl ExtEnv {
                         return Ok(());
                     }
                     // The reset raised: said, and asked again after a pause.
-                    None => pause(&self.stop, Duration::from_secs(1)),
+                    false => pause(&self.stop, Duration::from_secs(1)),
                 },
                 Err(Lost::Stopped) => return Err(EnvError::Stopped(self.env())),
                 Err(Lost::Server) => self.reconnect()?,
@@ -206,14 +206,14 @@ impl ExtEnv {
         }
     }
 
-    /// Checks an answer's kind: `Ok(None)` for a [`Kind::Failure`] (logged).
-    fn answer(&self, a: &[u8], want: Kind) -> Result<Option<Vec<u8>>, EnvError> {
+    /// Checks an answer's kind: `Ok(false)` for a [`Kind::Failure`] (logged).
+    fn answer(&self, a: &[u8], want: Kind) -> Result<bool, EnvError> {
         match ep::peek(a).map_err(|e| self.bad(e))? {
-            (kind, seq) if kind == want && seq == self.seq => Ok(Some(a.to_vec())),
+            (kind, seq) if kind == want && seq == self.seq => Ok(true),
             (Kind::Failure, _) => {
                 let (_, why) = ep::decode_failure(a).map_err(|e| self.bad(e))?;
                 tracing::warn!(env = %self.env(), server = self.port.id(), "the env server could not answer: {why}");
-                Ok(None)
+                Ok(false)
             }
             (kind, seq) => Err(self.bad(format!(
                 "answered question {seq} with {kind:?}; {want:?} to question {} was due",
@@ -314,11 +314,11 @@ impl BatchEnv for ExtEnv {
         Step::encode(self.seq, actions, &self.dims, &mut self.buf).map_err(|e| self.bad(e))?;
         match self.ask("step") {
             Ok(a) => match self.answer(&a, Kind::Stepped)? {
-                Some(a) => {
+                true => {
                     let (_, s) = Stepped::decode(&a, &self.dims).map_err(|e| self.bad(e))?;
                     self.take(s);
                 }
-                None => {
+                false => {
                     self.start(None)?;
                     self.all_failed();
                 }

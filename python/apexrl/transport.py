@@ -57,7 +57,10 @@ class ServerPort:
         """The next question and its bytes, or ``None`` after ``timeout_s`` without one."""
         request = self.server.receive()
         if request is None:
-            self.listener.timed_wait(iox2.Duration.from_secs_f64(timeout_s))
+            try:
+                self.listener.timed_wait(iox2.Duration.from_secs_f64(timeout_s))
+            except iox2.ListenerWaitError:  # a signal (SIGTERM, Ctrl-C): the caller sees its stop
+                return None
             request = self.server.receive()
             if request is None:
                 return None

@@ -30,20 +30,24 @@ pub(crate) fn join_answer(
     let mut answer = Vec::new();
     info.encode(run, &mut answer);
     move |asked| {
-        let checked = Hello::decode(asked, run).and_then(|h| match h.spec_hash {
-            0 => Ok(h),
-            _ => h.check(spec_hash, None).map(|()| h),
-        });
+        let hello = Hello::decode(asked, run);
+        let checked = match &hello {
+            Ok(h) if h.spec_hash != 0 => h.check(spec_hash, None).map_err(|e| e.to_string()),
+            Ok(_) => Ok(()),
+            Err(e) => Err(e.to_string()),
+        };
         match checked {
-            Ok(_) => Ok(answer.clone()),
+            Ok(()) => Ok(answer.clone()),
             Err(e) => {
                 refusals.inc(1);
-                let brought = Hello::decode(asked, run)
-                    .map(|h| h.spec_json)
-                    .unwrap_or_default();
-                let why = match brought.is_empty() {
-                    true => e.to_string(),
-                    false => format!("this actor's env is {brought}; the run's is {spec_json}"),
+                let why = match hello {
+                    Ok(h) if !h.spec_json.is_empty() => {
+                        format!(
+                            "this actor's env is {}; the run's is {spec_json}",
+                            h.spec_json
+                        )
+                    }
+                    _ => e,
                 };
                 tracing::warn!(error = %why, "an actor of another host was refused");
                 Err(why)

@@ -1,11 +1,13 @@
 """A test's env server: gymnasium's ENV_ID served as ext:NAME by apexrl.
 
 usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail] [--slow] [--vector]
+                    [--step-ms MS]
 
 --fail spoils two of the envs: env 0 raises at step 37 of every episode, env 1 returns a NaN
 observation at step 50 of every episode; the others are gymnasium's own.
 --slow paces them as a robot: every step takes 50 ms, and the second reset of each env 20 s
 (a person puts the blocks back).
+--step-ms MS makes every step take MS ms more (a robot's pace, for scripts/bench-rate-band).
 --vector serves them as one gymnasium.vector.SyncVectorEnv that resets an env in the step
 its episode ends.
 """
@@ -39,6 +41,16 @@ class Spoiled(gym.Wrapper):
         return obs, r, term, trunc, info
 
 
+class Paced(gym.Wrapper):
+    def __init__(self, env, ms):
+        super().__init__(env)
+        self.s = ms / 1000
+
+    def step(self, action):
+        time.sleep(self.s)
+        return self.env.step(action)
+
+
 class Slow(gym.Wrapper):
     def __init__(self, env):
         super().__init__(env)
@@ -64,6 +76,7 @@ def main():
     a.add_argument("--fail", action="store_true")
     a.add_argument("--slow", action="store_true")
     a.add_argument("--vector", action="store_true")
+    a.add_argument("--step-ms", type=float)
     args = a.parse_args()
     made = iter(range(args.num_envs))
 
@@ -72,6 +85,7 @@ def main():
         env = gym.make(args.env_id, **kw)
         i = next(made)
         env = Spoiled(env, i) if args.fail else env
+        env = Paced(env, args.step_ms) if args.step_ms else env
         return Slow(env) if args.slow else env
 
     if args.vector:

@@ -395,9 +395,17 @@ fn an_env_server_killed_mid_run_is_waited_for_and_the_run_goes_on_with_its_succe
         actor_log().contains("the env server is gone").then_some(())
     });
     // It waits, stepping nothing (what it collected still goes out), until a server of the
-    // name is back.
+    // name is back: once it says it waits, its steps stay where they were.
     let before = stepped();
-    std::thread::sleep(Duration::from_secs(1));
+    wait_for(
+        "the actor to wait for a server",
+        Duration::from_secs(30),
+        || {
+            actor_log()
+                .contains("waiting for a free env server")
+                .then_some(())
+        },
+    );
     assert_eq!(stepped(), before, "env steps without a server");
     let _second = serve(&name, "Pendulum-v1", 2, &[], &server_log);
     let status = wait_for("the run to end", Duration::from_secs(300), || {
@@ -480,7 +488,11 @@ fn an_actor_waits_for_a_robots_slow_steps_and_long_reset_without_spinning() {
     let run_s = run.to_str().unwrap();
     let actor = apex_tests::pid_of(run_s, "apex-actor").expect("the actor");
     let (t0, c0) = (std::time::Instant::now(), cpu_s(actor).unwrap());
-    std::thread::sleep(Duration::from_secs(12));
+    // Its CPU over 11 s or more of the same wait, as its own gauge counts the wait.
+    let from = waited().unwrap();
+    wait_for("11 s more of the reset", Duration::from_secs(60), || {
+        (waited()? >= from + 11.0).then_some(())
+    });
     let (wall, cpu) = (t0.elapsed().as_secs_f64(), cpu_s(actor).unwrap() - c0);
     assert!(waited().unwrap() >= 12.0, "still waiting");
     eprintln!("the actor used {cpu:.2} s of CPU in {wall:.1} s of waiting");
