@@ -8,14 +8,19 @@
 //! every 10 s what it waits for (and in `apex_actor_env_wait_seconds`). When the server is
 //! gone, the actor keeps what it has collected, waits for a server of the same name, and goes
 //! on with new episodes there; one that serves another env is refused.
+//!
+//! A server that steps a part of its envs (`partial_steps`, every `apexrl` server but one of a
+//! `gymnasium.vector` env) is stepped in two halves ([`HalfSteps`]): the server steps one
+//! half while the actor computes the other's actions, so it never waits for the actor.
 
-use apex_envs::{BatchEnv, EnvError, EnvFaults, VecStep};
+use apex_envs::{BatchEnv, EnvError, EnvFaults, HalfSteps, VecStep};
 use apex_proto::RunSpec;
 use apex_proto::env_protocol::{
     self as ep, Dims, Kind, Observations, Reset, ServedSpec, Status, Step, Stepped,
 };
 use apex_telemetry::{Counter, Gauge, Metrics};
-use apex_transport::env_port::{Claim, EnvPort, env_servers};
+use apex_transport::env_port::{Claim, EnvPort, Pending, env_servers};
+use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -75,6 +80,11 @@ pub struct ExtEnv {
     run_spec: RunSpec,
     dims: Dims,
     seq: u64,
+    /// Counts the starts of every env ([`ExtEnv::start`]): a half's step begun before the
+    /// latest is void.
+    generation: u64,
+    /// The halves' steps under way.
+    flights: [Option<Flight>; 2],
     buf: Vec<u8>,
     obs: Vec<f32>,
     step: VecStep,
@@ -84,6 +94,14 @@ pub struct ExtEnv {
     /// Called at every tick of a wait ([`BatchEnv::while_waiting`]).
     hook: Option<Box<dyn FnMut()>>,
     m: ExtMetrics,
+}
+
+/// A half's step under way: its question's number, the envs' generation it was begun in,
+/// and its answer to come (`None`: the question could not be sent, the server is gone).
+struct Flight {
+    seq: u64,
+    generation: u64,
+    pending: Option<Pending>,
 }
 
 /// Why no answer came.
@@ -131,6 +149,8 @@ impl ExtEnv {
             spec,
             dims,
             seq: 0,
+            generation: 0,
+            flights: [None, None],
             buf: Vec::new(),
             obs: vec![0.0; n * d],
             step: VecStep::zeros(n, d),
@@ -153,11 +173,19 @@ impl ExtEnv {
 
     /// Asks `question` (in `self.buf`), waiting as long as the server lives.
     fn ask(&mut self, what: &str) -> Result<Vec<u8>, Lost> {
+        match self.port.send(&self.buf) {
+            Ok(pending) => self.wait_for(&pending, what),
+            Err(e) => Err(self.link_failed(e)),
+        }
+    }
+
+    /// Waits for the answer to `pending` as long as the server lives, saying so now and then.
+    fn wait_for(&mut self, pending: &Pending, what: &str) -> Result<Vec<u8>, Lost> {
         let (pid, stop, waiting) = (self.spec.pid, self.stop.clone(), &self.m.waiting);
         let (env, server) = (self.env(), self.port.id().to_string());
         let mut said = Instant::now();
         let hook = &mut self.hook;
-        let answer = self.port.ask(&self.buf, TICK, |waited| {
+        let answer = self.port.wait(pending, TICK, |waited| {
             if waited >= TICK {
                 waiting.set(waited.as_secs_f64());
                 if let Some(h) = hook.as_mut() {
@@ -175,20 +203,23 @@ impl ExtEnv {
             Ok(Some(a)) => Ok(a),
             Ok(None) if self.stop.load(Ordering::Relaxed) => Err(Lost::Stopped),
             Ok(None) => Err(Lost::Server),
-            Err(e) => {
-                tracing::warn!(env = %self.env(), error = %e, "the env server's link failed");
-                Err(Lost::Server)
-            }
+            Err(e) => Err(self.link_failed(e)),
         }
+    }
+
+    fn link_failed(&self, e: impl std::fmt::Display) -> Lost {
+        tracing::warn!(env = %self.env(), error = %e, "the env server's link failed");
+        Lost::Server
     }
 
     /// Starts every env (`Reset`), taking another server of the name while this one is lost.
     fn start(&mut self, seed: Option<u64>) -> Result<(), EnvError> {
+        self.generation += 1;
         loop {
             self.seq += 1;
             Reset { seed }.encode(self.seq, &mut self.buf);
             match self.ask("reset") {
-                Ok(a) => match self.answer(&a, Kind::Observations)? {
+                Ok(a) => match self.answer(&a, Kind::Observations, self.seq)? {
                     true => {
                         let (_, o) =
                             Observations::decode(&a, &self.dims).map_err(|e| self.bad(e))?;
@@ -206,18 +237,18 @@ impl ExtEnv {
         }
     }
 
-    /// Checks an answer's kind: `Ok(false)` for a [`Kind::Failure`] (logged).
-    fn answer(&self, a: &[u8], want: Kind) -> Result<bool, EnvError> {
+    /// Checks that `a` answers question `asked` with `want`: `Ok(false)` for a
+    /// [`Kind::Failure`] (logged).
+    fn answer(&self, a: &[u8], want: Kind, asked: u64) -> Result<bool, EnvError> {
         match ep::peek(a).map_err(|e| self.bad(e))? {
-            (kind, seq) if kind == want && seq == self.seq => Ok(true),
+            (kind, seq) if kind == want && seq == asked => Ok(true),
             (Kind::Failure, _) => {
                 let (_, why) = ep::decode_failure(a).map_err(|e| self.bad(e))?;
                 tracing::warn!(env = %self.env(), server = self.port.id(), "the env server could not answer: {why}");
                 Ok(false)
             }
             (kind, seq) => Err(self.bad(format!(
-                "answered question {seq} with {kind:?}; {want:?} to question {} was due",
-                self.seq
+                "answered question {seq} with {kind:?}; {want:?} to question {asked} was due"
             ))),
         }
     }
@@ -254,22 +285,33 @@ impl ExtEnv {
         Ok(())
     }
 
-    /// Takes an answer to a step into the batch's columns.
-    fn take(&mut self, s: Stepped) {
-        self.obs = s.obs;
-        self.step.next_obs = s.next_obs;
-        self.step.reward = s.reward;
-        self.step.terminated = s.terminated;
-        self.step.truncated = s.truncated;
-        self.step.finished.clear();
-        self.step.failed.clear();
+    /// Takes an answer to a step of `rows` into their rows of the batch's columns.
+    fn take(&mut self, s: Stepped, rows: Range<usize>) -> Result<(), EnvError> {
+        if s.first != rows.start || s.reward.len() != rows.len() {
+            return Err(self.bad(format!(
+                "answered a step of envs {}..{} with envs {}..{}",
+                rows.start,
+                rows.end,
+                s.first,
+                s.first + s.reward.len()
+            )));
+        }
         for f in &s.failures {
             self.m.failures.inc(1);
             tracing::warn!(env = %self.env(), server = self.port.id(), index = f.env, step = f.step, "env {} failed at step {} of its episode: {}; the episode is over", f.env, f.step, f.message);
         }
-        for (i, status) in s.status.iter().enumerate() {
+        let (d, step) = (self.dims.obs, &mut self.step);
+        let cells = rows.start * d..rows.end * d;
+        self.obs[cells.clone()].copy_from_slice(&s.obs);
+        step.next_obs[cells].copy_from_slice(&s.next_obs);
+        step.reward[rows.clone()].copy_from_slice(&s.reward);
+        step.terminated[rows.clone()].copy_from_slice(&s.terminated);
+        step.truncated[rows.clone()].copy_from_slice(&s.truncated);
+        step.finished.clear();
+        step.failed.clear();
+        for (i, status) in rows.zip(&s.status) {
             if *status == Status::Failed {
-                self.step.failed.push(i);
+                step.failed.push(i);
                 self.returns[i] = 0.0;
                 self.lengths[i] = 0;
                 continue;
@@ -277,22 +319,48 @@ impl ExtEnv {
             if *status == Status::SafetyStop {
                 self.m.safety_stops.inc(1);
             }
-            self.returns[i] += self.step.reward[i] as f64;
+            self.returns[i] += step.reward[i] as f64;
             self.lengths[i] += 1;
-            if self.step.terminated[i] == 1 || self.step.truncated[i] == 1 {
-                self.step
-                    .finished
-                    .push((i, self.returns[i], self.lengths[i]));
+            if step.terminated[i] == 1 || step.truncated[i] == 1 {
+                step.finished.push((i, self.returns[i], self.lengths[i]));
                 self.returns[i] = 0.0;
                 self.lengths[i] = 0;
             }
         }
+        Ok(())
     }
 
-    /// Every env failed: the server was lost mid-step and another took its place.
-    fn all_failed(&mut self) {
+    /// The step of `rows` made no transition: the server was lost mid-step, or could not
+    /// answer, and every env was started anew.
+    fn none_stepped(&mut self, rows: Range<usize>) {
         self.step.finished.clear();
-        self.step.failed = (0..self.dims.envs).collect();
+        self.step.failed = rows.collect();
+    }
+
+    /// Takes the answer to the step of `rows` (question `asked`), starting every env anew
+    /// when there is none.
+    fn stepped(
+        &mut self,
+        answer: Result<Vec<u8>, Lost>,
+        asked: u64,
+        rows: Range<usize>,
+    ) -> Result<(), EnvError> {
+        match answer {
+            Ok(a) => match self.answer(&a, Kind::Stepped, asked)? {
+                true => {
+                    let (_, s) = Stepped::decode(&a, &self.dims).map_err(|e| self.bad(e))?;
+                    return self.take(s, rows);
+                }
+                false => self.start(None)?,
+            },
+            Err(Lost::Stopped) => return Err(EnvError::Stopped(self.env())),
+            Err(Lost::Server) => {
+                self.reconnect()?;
+                self.start(None)?;
+            }
+        }
+        self.none_stepped(rows);
+        Ok(())
     }
 }
 
@@ -311,25 +379,9 @@ impl BatchEnv for ExtEnv {
 
     fn step(&mut self, actions: &[f32]) -> Result<&VecStep, EnvError> {
         self.seq += 1;
-        Step::encode(self.seq, actions, &self.dims, &mut self.buf).map_err(|e| self.bad(e))?;
-        match self.ask("step") {
-            Ok(a) => match self.answer(&a, Kind::Stepped)? {
-                true => {
-                    let (_, s) = Stepped::decode(&a, &self.dims).map_err(|e| self.bad(e))?;
-                    self.take(s);
-                }
-                false => {
-                    self.start(None)?;
-                    self.all_failed();
-                }
-            },
-            Err(Lost::Stopped) => return Err(EnvError::Stopped(self.env())),
-            Err(Lost::Server) => {
-                self.reconnect()?;
-                self.start(None)?;
-                self.all_failed();
-            }
-        }
+        Step::encode(self.seq, 0, actions, &self.dims, &mut self.buf).map_err(|e| self.bad(e))?;
+        let answer = self.ask("step");
+        self.stepped(answer, self.seq, 0..self.dims.envs)?;
         Ok(&self.step)
     }
 
@@ -351,6 +403,59 @@ impl BatchEnv for ExtEnv {
             safety_stops: self.m.safety_stops.get(),
             servers_lost: self.m.servers_lost.get(),
         }
+    }
+
+    fn halves(&mut self) -> Option<&mut dyn HalfSteps> {
+        let split = self.spec.partial_steps && self.dims.envs >= 2;
+        split.then_some(self as &mut dyn HalfSteps)
+    }
+}
+
+impl HalfSteps for ExtEnv {
+    fn half(&self, h: usize) -> Range<usize> {
+        let (n, mid) = (self.dims.envs, self.dims.envs / 2);
+        if h == 0 { 0..mid } else { mid..n }
+    }
+
+    fn under_way(&self, h: usize) -> bool {
+        self.flights[h].is_some()
+    }
+
+    fn begin(&mut self, h: usize, actions: &[f32]) -> Result<(), EnvError> {
+        self.seq += 1;
+        let first = self.half(h).start;
+        Step::encode(self.seq, first, actions, &self.dims, &mut self.buf)
+            .map_err(|e| self.bad(e))?;
+        // A question that could not be sent is the lost server's, found at its end.
+        let pending = self
+            .port
+            .send(&self.buf)
+            .map_err(|e| self.link_failed(e))
+            .ok();
+        self.flights[h] = Some(Flight {
+            seq: self.seq,
+            generation: self.generation,
+            pending,
+        });
+        Ok(())
+    }
+
+    fn end(&mut self, h: usize) -> Result<&VecStep, EnvError> {
+        let rows = self.half(h);
+        let Some(flight) = self.flights[h].take() else {
+            return Err(self.bad(format!("no step of half {h} is under way")));
+        };
+        if flight.generation != self.generation {
+            // Begun before every env was started anew (the other half's server was lost).
+            self.none_stepped(rows);
+            return Ok(&self.step);
+        }
+        let answer = match &flight.pending {
+            Some(p) => self.wait_for(p, "step"),
+            None => Err(Lost::Server),
+        };
+        self.stepped(answer, flight.seq, rows)?;
+        Ok(&self.step)
     }
 }
 

@@ -11,6 +11,6 @@ pub mod outbox;
 pub mod process;
 pub mod relay;
 
-pub use collector::{Collector, Evaluation, Exploration};
+pub use collector::{Collected, Collector, Evaluation, Exploration};
 pub use outbox::SpoolFull;
 pub use process::{ActorError, ActorProcess, ActorSummary, ActorsConfig};

@@ -9,7 +9,7 @@
 
 use crate::ext_env::{ExtEnv, served_name};
 use crate::outbox::{Outbox, SpoolFull};
-use crate::{Collector, Evaluation, Exploration};
+use crate::{Collected, Collector, Evaluation, Exploration};
 use apex_envs::{BatchEnv, EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::TransitionBuf;
@@ -773,23 +773,8 @@ impl ActorProcess {
     }
 
     fn step(&mut self) -> Result<(), ActorError> {
-        let (t, failed) = self.collector.step(self.policy.as_ref())?;
-        let n = t.len();
-        // Rows of envs that failed are no transitions: the runs between them are.
-        let mut from = 0;
-        for to in failed.iter().copied().chain([n]) {
-            if to > from {
-                self.batch
-                    .extend(&t.slice(from, to, self.obs_dim, self.act_dim));
-            }
-            from = to + 1;
-        }
-        let finished = self.collector.finished();
-        for &(_, ret, _) in finished {
-            self.m.episode_return.set(ret);
-        }
-        self.m.episodes.inc(finished.len() as u64);
-        self.m.env_steps.inc(n as u64);
+        let got = self.collector.step(self.policy.as_ref())?;
+        keep(&mut self.batch, &self.m, (self.obs_dim, self.act_dim), got);
         self.steps += 1;
         if self.batch.len() >= self.cfg.flush_rows {
             self.flush()?;
@@ -811,6 +796,10 @@ impl ActorProcess {
         let (Some(policy), Some(version)) = (self.policy.clone(), self.version) else {
             return Ok(());
         };
+        // A half's step under way is collection's: kept before the envs start anew.
+        if let Some(got) = self.collector.settle()? {
+            keep(&mut self.batch, &self.m, (self.obs_dim, self.act_dim), got);
+        }
         self.flush()?;
         tracing::debug!(actor = self.id, id = order.id, version, "evaluating");
         let started = Instant::now();
@@ -900,6 +889,29 @@ impl ActorProcess {
         self.batch.clear();
         self.pump()
     }
+}
+
+/// The transitions of a step, into the batch to send: the rows of envs that failed are no
+/// transitions, the runs between them are.
+fn keep(
+    batch: &mut TransitionBuf,
+    m: &ActorMetrics,
+    (obs_dim, act_dim): (usize, usize),
+    got: Collected<'_>,
+) {
+    let (t, n) = (&got.transitions, got.transitions.len());
+    let mut from = 0;
+    for to in got.failed.iter().copied().chain([n]) {
+        if to > from {
+            batch.extend(&t.slice(from, to, obs_dim, act_dim));
+        }
+        from = to + 1;
+    }
+    for &(_, ret, _) in got.finished {
+        m.episode_return.set(ret);
+    }
+    m.episodes.inc(got.finished.len() as u64);
+    m.env_steps.inc(n as u64);
 }
 
 #[cfg(test)]

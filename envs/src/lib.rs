@@ -27,4 +27,4 @@ pub use env::{Env, EnvError, Outcome, RewardTerm};
 pub use evaluate::{EvalResult, evaluate};
 pub use registry::make;
 pub use time_limit::TimeLimit;
-pub use vec_env::{BatchEnv, EnvFaults, VecEnv, VecStep};
+pub use vec_env::{BatchEnv, EnvFaults, HalfSteps, VecEnv, VecStep};

@@ -1,5 +1,6 @@
 use crate::{Env, EnvError};
 use apex_proto::RunSpec;
+use std::ops::Range;
 
 /// The result of stepping every env once; rows are envs, row-major.
 #[derive(Clone, Debug, Default)]
@@ -68,6 +69,31 @@ pub trait BatchEnv {
     fn while_waiting(&mut self, hook: Box<dyn FnMut()>) {
         drop(hook);
     }
+
+    /// These envs stepped in two halves ([`HalfSteps`]), when another process steps them and
+    /// can step a part of them; `None`: one step of all of them at a time.
+    fn halves(&mut self) -> Option<&mut dyn HalfSteps> {
+        None
+    }
+}
+
+/// Envs another process steps, stepped in two halves: one half's step is under way while the
+/// actor computes the other half's actions, so the server steps all the time and the actor's
+/// inference and the round trip hide behind its stepping. [`BatchEnv::step`] and
+/// [`BatchEnv::reset`] are for when no half's step is under way.
+pub trait HalfSteps: BatchEnv {
+    /// The envs (rows) of half `h`, 0 or 1.
+    fn half(&self, h: usize) -> Range<usize>;
+
+    /// Whether half `h`'s step is under way.
+    fn under_way(&self, h: usize) -> bool;
+
+    /// Starts the step of half `h`'s envs with `actions`, its rows (in the env's bounds).
+    fn begin(&mut self, h: usize, actions: &[f32]) -> Result<(), EnvError>;
+
+    /// Waits for half `h`'s step: [`BatchEnv::last`] then holds its rows (the other half's
+    /// are as they were), and its `finished` and `failed` name that half's envs only.
+    fn end(&mut self, h: usize) -> Result<&VecStep, EnvError>;
 }
 
 /// The faults of envs another process serves, as an actor's summary counts them.

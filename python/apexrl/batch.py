@@ -8,8 +8,10 @@ episode's first is what the actor acts on next. A step that raises, or returns a
 or a non-finite value, is no transition (status ``FAILED``, with a message naming the env and
 the step); the env starts anew.
 
-Each ``step`` fills one answer's columns in place (``out``), which ``protocol.encode_stepped``
-copies into the answer's bytes.
+Each ``step`` steps the envs ``first..first + n`` that its ``n`` actions are for (all of them,
+or a half while the actor computes the other half's actions; a vector env steps all its envs
+at once) and fills their rows of the answer's columns in place (``out``), which
+``protocol.encode_stepped`` copies into the answer's bytes.
 """
 
 import math
@@ -62,20 +64,28 @@ class _Columns:
         self.terms = list(reward_terms)
         self.dims = p.Dims(n, self.d, self.a, len(self.terms))
         self.steps = [0] * n
-        self.obs = np.zeros((n, self.d), np.float32)
         self.out = {
             "obs": np.zeros((n, self.d), np.float32), "next_obs": np.zeros((n, self.d), np.float32),
             "reward": np.zeros(n, np.float32), "terms": np.zeros((n, len(self.terms)), np.float32),
             "terminated": np.zeros(n, np.uint8), "truncated": np.zeros(n, np.uint8),
-            "status": np.zeros(n, np.uint8), "failures": [],
+            "status": np.zeros(n, np.uint8),
         }
+        # What each env acts on next: the answer's obs column itself.
+        self.obs = self.out["obs"]
+        self._parts = {}
 
-    def _clear(self):
-        out = self.out
-        for column in ("reward", "terms", "terminated", "truncated", "status"):
-            out[column].fill(0)
-        out["failures"] = []
-        return out
+    def _clear(self, first, n):
+        """The columns' rows of envs ``first..first + n``, zeroed where a step may leave them."""
+        part = self._parts.get((first, n))
+        if part is None:
+            part = self._parts[(first, n)] = {k: v[first:first + n] for k, v in self.out.items()}
+        for column in ("terminated", "truncated", "status"):
+            part[column].fill(0)
+        if self.terms:
+            part["terms"].fill(0)
+        part["failures"] = []
+        self.part = part
+        return part
 
     def _observation(self, o, i, step=None):
         """``o`` as a flat float32 row, or a ValueError naming env ``i`` and its step (``None``:
@@ -88,25 +98,28 @@ class _Columns:
             raise ValueError(f"env {i} {when} returned a non-finite observation {o.tolist()}")
         return o
 
-    def _fail(self, i, message):
-        out = self.out
-        out["status"][i] = p.FAILED
-        out["reward"][i] = 0.0
-        out["terminated"][i] = out["truncated"][i] = 0
+    def _fail(self, i, j, message):
+        """Env ``i`` (row ``j`` of this step's) failed."""
+        out = self.part
+        out["status"][j] = p.FAILED
+        out["reward"][j] = 0.0
+        out["terminated"][j] = out["truncated"][j] = 0
         out["failures"].append((i, self.steps[i], message))
 
-    def _non_finite(self, done_ok):
-        """The rows of this step whose next observation or reward is not finite (one check for
-        the batch; the rows only when it fails)."""
-        out = self.out
-        if np.isfinite(out["next_obs"]).all() and np.isfinite(out["reward"]).all():
+    def _non_finite(self, failed):
+        """The rows of this step, but those in ``failed``, whose next observation or reward is
+        not finite (one check for the step; the rows only when it fails)."""
+        out = self.part
+        if p.all_finite(out["next_obs"].ravel()) and p.all_finite(out["reward"]):
             return []
         bad = ~(np.isfinite(out["next_obs"]).all(axis=1) & np.isfinite(out["reward"]))
-        return [i for i in np.flatnonzero(bad).tolist() if done_ok[i]]
+        return [j for j in np.flatnonzero(bad).tolist() if j not in failed]
 
 
 class Envs(_Columns):
     """``num_envs`` envs (``first`` and more made by ``make_env``), stepped in turn."""
+
+    partial_steps = True
 
     def __init__(self, make_env, first, num_envs, max_episode_steps=None, reward_terms=()):
         super().__init__(num_envs, first.observation_space, first.action_space, getattr(first, "spec", None),
@@ -123,67 +136,60 @@ class Envs(_Columns):
             self._reset_one(i, None if seed is None else seed + i)
         return self.obs.copy()
 
-    def step(self, actions):
-        out, n, steps, limit, terms = self._clear(), len(self.envs), self.steps, self.limit, self.terms
+    def step(self, actions, first=0):
+        n, d = len(actions), self.d
+        out, steps, limit, terms = self._clear(first, n), self.steps, self.limit, self.terms
         next_obs, reward, terminated, truncated = out["next_obs"], out["reward"], out["terminated"], out["truncated"]
-        rows, rewards, failed, special = [None] * n, [0.0] * n, {}, []
-        # The loop does what a plain loop over the envs would, and notes the rows that need more:
-        # the columns are filled and checked once for the batch below.
-        for i, (env, a) in enumerate(zip(self.envs, actions.reshape((n,) + tuple(self.act_shape)))):
+        failed, special = {}, []
+        # What a plain loop over the envs does, each row written as it comes; the rows that need
+        # more are noted, and the step's values checked once below. Row j is env first + j.
+        for j, (env, a) in enumerate(zip(self.envs[first:first + n], actions.reshape((n,) + tuple(self.act_shape)))):
+            i = first + j
             steps[i] += 1
             try:
                 o, r, term, trunc, info = env.step(a)
+                if getattr(o, "size", None) == d:
+                    next_obs[j] = o
+                else:  # a list, or another shape: checked, and refused naming the env
+                    next_obs[j] = self._observation(o, i, steps[i])
+                reward[j] = r
             except Exception as e:  # the env's own error, whatever it is: that env's episode ends
-                failed[i] = f"{type(e).__name__}: {e}"
+                failed[j] = f"{type(e).__name__}: {e}"
                 continue
-            rows[i], rewards[i] = o, r
             if term or trunc or steps[i] >= limit or terms or info.get("safety_stop"):
-                special.append((i, term, trunc, info))
-        try:
-            if failed:
-                raise ValueError("rows of failed steps")
-            next_obs[:] = rows
-            reward[:] = rewards
-        except (ValueError, TypeError):  # a failed step or an odd row: each row on its own
-            for i in range(n):
-                if i not in failed:
-                    try:
-                        next_obs[i] = self._observation(rows[i], i, steps[i])
-                        reward[i] = float(rewards[i])
-                    except Exception as e:
-                        failed[i] = f"{type(e).__name__}: {e}"
-        for i, term, trunc, info in special:
-            if i in failed:
+                special.append((j, term, trunc, info))
+        for j, term, trunc, info in special:
+            if j in failed:
                 continue
             try:
                 if terms:
-                    out["terms"][i] = [float(info.get(f"reward_{t}", 0.0)) for t in terms]
+                    out["terms"][j] = [float(info.get(f"reward_{t}", 0.0)) for t in terms]
             except Exception as e:
-                failed[i] = f"{type(e).__name__}: a reward term: {e}"
+                failed[j] = f"{type(e).__name__}: a reward term: {e}"
                 continue
             safety = not term and bool(info.get("safety_stop", False))
             if term:
-                terminated[i] = 1
-            if trunc or safety or (not term and steps[i] >= limit):
-                truncated[i] = 1
+                terminated[j] = 1
+            if trunc or safety or (not term and steps[first + j] >= limit):
+                truncated[j] = 1
             if safety:
-                out["status"][i] = p.SAFETY_STOP
-        for i in self._non_finite([i not in failed for i in range(n)]):
-            failed[i] = (f"ValueError: env {i} step {steps[i]} returned a non-finite observation or reward "
-                         f"(reward {float(reward[i])}, observation {next_obs[i].tolist()})")
+                out["status"][j] = p.SAFETY_STOP
+        for j in self._non_finite(failed):
+            failed[j] = (f"ValueError: env {first + j} step {steps[first + j]} returned a non-finite observation "
+                         f"or reward (reward {float(reward[j])}, observation {next_obs[j].tolist()})")
         if terms and not np.isfinite(out["terms"]).all():
-            for i in np.flatnonzero(~np.isfinite(out["terms"]).all(axis=1)).tolist():
-                failed.setdefault(i, f"ValueError: a reward term is not finite: {dict(zip(terms, out['terms'][i].tolist()))}")
+            for j in np.flatnonzero(~np.isfinite(out["terms"]).all(axis=1)).tolist():
+                failed.setdefault(j, f"ValueError: a reward term is not finite: {dict(zip(terms, out['terms'][j].tolist()))}")
             out["terms"][~np.isfinite(out["terms"])] = 0.0
-        for i in sorted(failed):
-            self._fail(i, failed[i])
-            self._reset_one(i, None)
-            next_obs[i] = self.obs[i]
-        self.obs[:] = next_obs
-        for i, term, trunc, _ in special:
-            if i not in failed and (terminated[i] or truncated[i]):
-                self._reset_one(i, None)
-        out["obs"][:] = self.obs
+        obs = out["obs"]
+        for j in sorted(failed):
+            self._fail(first + j, j, failed[j])
+            self._reset_one(first + j, None)
+            next_obs[j] = obs[j]
+        obs[:] = next_obs
+        for j, term, trunc, _ in special:
+            if j not in failed and (terminated[j] or truncated[j]):
+                self._reset_one(first + j, None)
         return out
 
     def close(self):
@@ -210,6 +216,8 @@ class VectorEnv(_Columns):
     start one of its envs anew on its own: when one fails (the step raised: all of them) or
     passes the time limit, the whole vector env is reset, and every env whose episode this cuts
     short ends with a truncation."""
+
+    partial_steps = False
 
     def __init__(self, env, max_episode_steps=None, reward_terms=()):
         mode = getattr(env, "metadata", {}).get("autoreset_mode", "NextStep")
@@ -239,8 +247,11 @@ class VectorEnv(_Columns):
         self._start(seed)
         return self.obs.copy()
 
-    def step(self, actions):
-        out, n = self._clear(), self.dims.envs
+    def step(self, actions, first=0):
+        n = self.dims.envs
+        if first != 0 or len(actions) != n:
+            raise ValueError(f"a vector env steps all its {n} envs at once, not {len(actions)} from env {first}")
+        out = self._clear(0, n)
         next_obs, reward, terminated, truncated = out["next_obs"], out["reward"], out["terminated"], out["truncated"]
         self.steps = [s + 1 for s in self.steps]
         try:
@@ -254,9 +265,9 @@ class VectorEnv(_Columns):
             truncated[:] = np.asarray(trunc, bool).reshape(n)
         except Exception as e:  # one env's error is all of theirs: the vector env starts anew
             for i in range(n):
-                self._fail(i, f"{type(e).__name__}: {e}")
+                self._fail(i, i, f"{type(e).__name__}: {e}")
             self._start(None)
-            next_obs[:] = out["obs"][:] = self.obs
+            next_obs[:] = self.obs
             return out
         next_obs[:] = o
         final = _rows(info, "final_obs", n) if self.same_step else None
@@ -280,12 +291,12 @@ class VectorEnv(_Columns):
                 stopped |= rows & got[1] & got[0].astype(bool) & ~terminated.astype(bool)
         truncated[stopped] = 1
         out["status"][stopped] = p.SAFETY_STOP
-        failed = self._non_finite([True] * n)
+        failed = self._non_finite(())
         if self.terms and not np.isfinite(out["terms"]).all():
             failed += [i for i in np.flatnonzero(~np.isfinite(out["terms"]).all(axis=1)).tolist() if i not in failed]
             out["terms"][~np.isfinite(out["terms"])] = 0.0
         for i in failed:
-            self._fail(i, f"ValueError: env {i} step {self.steps[i]} returned a non-finite value "
+            self._fail(i, i, f"ValueError: env {i} step {self.steps[i]} returned a non-finite value "
                           f"(reward {float(reward[i])}, observation {next_obs[i].tolist()})")
         # Past the time limit, or stopped for safety, without the vector env having reset it.
         over = (np.array([s >= self.limit for s in self.steps]) | stopped) & ~ended & (out["status"] != p.FAILED)
@@ -308,7 +319,6 @@ class VectorEnv(_Columns):
                 self._start(None, cut)
         for i in failed:
             next_obs[i] = self.obs[i]
-        out["obs"][:] = self.obs
         return out
 
     def close(self):

@@ -14,7 +14,7 @@ import struct
 import numpy as np
 
 MAGIC = b"APXE"
-VERSION = 1
+VERSION = 2
 HEADER_LEN = 16
 MAX_ENVS = 4096
 MAX_TERMS = 64
@@ -92,7 +92,7 @@ class _Reader:
         end = self._end(4 * n, field)
         v = np.frombuffer(self.data, dtype="<f4", count=n, offset=self.pos)
         self.pos = end
-        if not np.isfinite(v).all():
+        if not all_finite(v):
             raise ProtocolError(f"{field} holds a non-finite value at index {int(np.argmin(np.isfinite(v)))}")
         return v
 
@@ -105,6 +105,12 @@ class _Reader:
     def finish(self):
         if self.pos != len(self.data):
             raise ProtocolError(f"message is {len(self.data)} bytes, its header and counts say {self.pos}")
+
+
+def all_finite(v):
+    """Whether every value of the 1-d array ``v`` is finite: one dot product, which NaN and
+    infinities spoil (and an overflow, which the element-wise check then clears)."""
+    return math.isfinite(v.dot(v)) or bool(np.isfinite(v).all())
 
 
 def _exactly(got, expected, field):
@@ -127,10 +133,6 @@ def _read_text(r, field, limit):
         return r.take(n, field).decode("utf-8")
     except UnicodeDecodeError:
         raise ProtocolError(f"{field} is not UTF-8 text") from None
-
-
-def _f32(values):
-    return np.ascontiguousarray(values, dtype="<f4").tobytes()
 
 
 # The questions (actor -> server).
@@ -176,13 +178,39 @@ def _decode_rows(data, kind, n, width, width_field, field):
     return r.seq, rows
 
 
-def encode_step(seq, actions, dims):
-    return _encode_rows(STEP, seq, actions, dims.envs, dims.act, "actions")
+def _part(first, n, dims):
+    """Envs ``first..first + n`` must be a part of the server's, ``n`` at least 1."""
+    if n == 0:
+        raise ProtocolError("envs = 0 is out of range")
+    if first + n > dims.envs:
+        raise ProtocolError(f"first env = {first} is out of range")
+
+
+def _read_part(r, dims):
+    first, n = r.unpack("II", "first env")
+    _part(first, n, dims)
+    return first, n
+
+
+def encode_step(seq, first, actions, dims):
+    """The actions of envs ``first..`` (``n x act_dim``)."""
+    v = np.asarray(actions, dtype="<f4").reshape(-1)
+    n = v.size // max(dims.act, 1)
+    _exactly(v.size, n * dims.act, "actions")
+    _part(first, n, dims)
+    return header(STEP, seq) + struct.pack("<IIH", first, n, dims.act) + v.tobytes()
 
 
 def decode_step(data, dims):
-    """``(seq, actions)``, actions ``n x act_dim`` float32."""
-    return _decode_rows(data, STEP, dims.envs, dims.act, "act_dim", "actions")
+    """``(seq, first, actions)``: the actions of envs ``first..first + n``, ``n x act_dim``
+    float32."""
+    r = _Reader(data, STEP)
+    first, n = _read_part(r, dims)
+    (a,) = r.unpack("H", "act_dim")
+    _exactly(a, dims.act, "act_dim")
+    actions = r.floats(n * a, "actions").reshape(n, a)
+    r.finish()
+    return r.seq, first, actions
 
 
 # The answers (server -> actor).
@@ -229,17 +257,22 @@ def decode_observations(data, dims):
     return _decode_rows(data, OBSERVATIONS, dims.envs, dims.obs, "obs_dim", "obs")
 
 
-def encode_stepped(seq, s, dims):
-    """``s``: a dict of the answer's columns (``obs``, ``next_obs``, ``reward``, ``terms``,
-    ``terminated``, ``truncated``, ``status``) and ``failures``, a list of
-    ``(env, step, message)`` in env order, one per failed row."""
-    n, d, k = dims.envs, dims.obs, dims.terms
-    for field, size in (("obs", n * d), ("next_obs", n * d), ("reward", n), ("terms", n * k),
-                        ("terminated", n), ("truncated", n), ("status", n)):
-        _exactly(np.size(s[field]), size, field)
-    parts = [header(STEPPED, seq), struct.pack("<IHH", n, d, k)]
-    parts += [_f32(s[f]) for f in ("obs", "next_obs", "reward", "terms")]
-    parts += [np.asarray(s[f], dtype=np.uint8).tobytes() for f in ("terminated", "truncated", "status")]
+_COLUMNS = ("obs", "next_obs", "reward", "terms", "terminated", "truncated", "status")
+_COLUMN_TYPES = [(f, "<f4") for f in _COLUMNS[:4]] + [(f, np.uint8) for f in _COLUMNS[4:]]
+
+
+def encode_stepped(seq, first, s, dims):
+    """The answer to a step of envs ``first..first + n``. ``s``: a dict of its columns (``obs``,
+    ``next_obs``, ``reward``, ``terms``, ``terminated``, ``truncated``, ``status``; ``n`` rows
+    each) and ``failures``, a list of ``(env, step, message)`` in env order, one per failed
+    row, ``env`` counted among all the server's envs."""
+    cols = [np.asarray(s[f], dtype=t) for f, t in _COLUMN_TYPES]
+    n, d, k = cols[2].size, dims.obs, dims.terms
+    _part(first, n, dims)
+    for field, col, size in zip(_COLUMNS, cols, (n * d, n * d, n, n * k, n, n, n)):
+        _exactly(col.size, size, field)
+    parts = [header(STEPPED, seq), struct.pack("<IIHH", first, n, d, k)]
+    parts += [col.tobytes() for col in cols]
     parts.append(struct.pack("<I", len(s["failures"])))
     for env, step, message in s["failures"]:
         parts.append(struct.pack("<IQ", env, step) + _text(message))
@@ -247,9 +280,9 @@ def encode_stepped(seq, s, dims):
 
 
 def decode_stepped(data, dims):
+    """``(seq, first, columns)``, as :func:`encode_stepped` takes them."""
     r = _Reader(data, STEPPED)
-    (n,) = r.unpack("I", "envs")
-    _exactly(n, dims.envs, "envs")
+    first, n = _read_part(r, dims)
     (d,) = r.unpack("H", "obs_dim")
     _exactly(d, dims.obs, "obs_dim")
     (k,) = r.unpack("H", "terms")
@@ -258,7 +291,7 @@ def decode_stepped(data, dims):
          "reward": r.floats(n, "reward"), "terms": r.floats(n * k, "terms"),
          "terminated": r.flags(n, "terminated"), "truncated": r.flags(n, "truncated"),
          "status": r.flags(n, "status", top=SAFETY_STOP)}
-    failed = [i for i in range(n) if s["status"][i] == FAILED]
+    failed = [first + i for i in range(n) if s["status"][i] == FAILED]
     (count,) = r.unpack("I", "failures")
     _exactly(count, len(failed), "failures")
     s["failures"] = []
@@ -272,7 +305,7 @@ def decode_stepped(data, dims):
         ended = (s["terminated"][i], s["truncated"][i])
         if (s["status"][i] == FAILED and ended != (0, 0)) or (s["status"][i] == SAFETY_STOP and ended[1] != 1):
             raise ProtocolError(f"status = {i} is out of range")
-    return r.seq, s
+    return r.seq, first, s
 
 
 def encode_failure(seq, message):

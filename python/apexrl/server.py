@@ -11,6 +11,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 from . import batch as envs
 from . import protocol as p
@@ -29,15 +30,45 @@ def _answer(batch, spec, data):
             seq, seed = p.decode_reset(data)
             return p.encode_observations(seq, batch.reset(seed), batch.dims)
         if kind == p.STEP:
-            seq, actions = p.decode_step(data, batch.dims)
-            return p.encode_stepped(seq, batch.step(actions), batch.dims)
+            seq, first, actions = p.decode_step(data, batch.dims)
+            return p.encode_stepped(seq, first, batch.step(actions, first), batch.dims)
         raise p.ProtocolError(f"a server is not asked {p.KIND_NAMES[kind]}")
     except Exception as e:
         return p.encode_failure(seq, f"{type(e).__name__}: {e}")
 
 
+class _Timed:
+    """An env whose steps are timed (``serve(..., costs=True)``)."""
+
+    def __init__(self, env, costs):
+        self.env, self.costs = env, costs
+
+    def step(self, action):
+        t = time.perf_counter()
+        try:
+            return self.env.step(action)
+        finally:
+            self.costs["envs"] += time.perf_counter() - t
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+def _say_costs(costs, answers):
+    """Where the server's time went, per answer."""
+    if not answers:
+        return
+    us = {k: 1e6 * v / answers for k, v in costs.items()}
+    own = us["answer"] - us["envs"]
+    print(f"apexrl: {answers} answers; per answer, the envs' own steps took {us['envs']:.0f} us, apexrl's "
+          f"batch and codec around them {own:.0f} us, iceoryx2 (take the question, answer it, wake the actor) "
+          f"{us['transport']:.0f} us: apexrl added {100 * (own + us['transport']) / max(us['envs'], 1e-9):.1f} % "
+          f"to the envs' own time; it waited for questions {costs['waiting']:.1f} s in all",
+          file=sys.stderr, flush=True)
+
+
 def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, reward_terms=(),
-          aux_target_dims=None, description=None, stop=None):
+          aux_target_dims=None, description=None, stop=None, costs=False):
     """Serves ``num_envs`` envs made by ``make_env`` as ``ext:<name>`` to an apex actor on this
     host, until ``stop`` (a ``threading.Event``) is set or Ctrl-C.
 
@@ -47,9 +78,15 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
     ``max_episode_steps`` defaults to the env's own time limit
     (``env.spec.max_episode_steps``); ``reward_terms`` names the terms a step reports as
     ``info["reward_<name>"]``; ``aux_target_dims`` are the observation dims OFENet predicts
-    (default all).
+    (default all). ``costs`` (or the environment variable ``APEXRL_COSTS=1``) times the
+    server's work and says at its end where its time went: the envs' own steps, apexrl's work
+    around them, iceoryx2, and waiting for the actor.
     """
     batch = envs.make(make_env, num_envs, max_episode_steps, reward_terms)
+    timed = costs or os.environ.get("APEXRL_COSTS") == "1"
+    costs = dict.fromkeys(("envs", "answer", "transport", "waiting"), 0.0)
+    if timed and isinstance(batch, envs.Envs):
+        batch.envs = [_Timed(e, costs) for e in batch.envs]
     first, num_envs = batch.envs[0], batch.dims.envs
     about = description or str(getattr(getattr(first, "spec", None), "id", None) or type(first).__name__)
     port = ServerPort(name)
@@ -62,6 +99,7 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
         "max_episode_steps": int(batch.limit),
         "reward_terms": list(batch.terms),
         "aux_target_dims": None if aux_target_dims is None else [int(x) for x in aux_target_dims],
+        "partial_steps": batch.partial_steps,
         "pid": os.getpid(),
     }
     stop = stop or threading.Event()
@@ -70,15 +108,29 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if main else None
     print(f"apexrl: serving {about} as ext:{name}: {num_envs} envs, server {port.id}", file=sys.stderr, flush=True)
+    answers, clock = 0, time.perf_counter
     try:
         while not stop.is_set():
-            got = port.next_request(0.25)
-            if got is not None:
-                request, data = got
-                port.answer(request, _answer(batch, spec, data))
+            t0 = clock()
+            got = port.take()
+            if got is None:
+                port.wait(0.25)
+                costs["waiting"] += clock() - t0
+                continue
+            request, data = got
+            t1 = clock()
+            answer = _answer(batch, spec, data)
+            t2 = clock()
+            port.answer(request, answer)
+            if timed:
+                answers += 1
+                costs["answer"] += t2 - t1
+                costs["transport"] += clock() - t2 + t1 - t0
     except KeyboardInterrupt:
         pass
     finally:
+        if timed:
+            _say_costs(costs, answers)
         if main:
             signal.signal(signal.SIGTERM, previous)
         port.close()

@@ -53,18 +53,20 @@ class ServerPort:
         self.listener = event("/to-server").listener_builder().create()
         self.notifier = event("/to-actor").notifier_builder().create()
 
-    def next_request(self, timeout_s):
-        """The next question and its bytes, or ``None`` after ``timeout_s`` without one."""
+    def take(self):
+        """The next question and its bytes, or ``None`` when none has come."""
         request = self.server.receive()
         if request is None:
-            try:
-                self.listener.timed_wait(iox2.Duration.from_secs_f64(timeout_s))
-            except iox2.ListenerWaitError:  # a signal (SIGTERM, Ctrl-C): the caller sees its stop
-                return None
-            request = self.server.receive()
-            if request is None:
-                return None
-        return request, bytes(request.payload().as_memory_view())
+            return None
+        return request, ctypes.string_at(request.payload_ptr, request.header.number_of_elements)
+
+    def wait(self, timeout_s):
+        """Waits until the actor says a question came, or ``timeout_s``, or a signal (SIGTERM,
+        Ctrl-C: the caller then sees its stop)."""
+        try:
+            self.listener.timed_wait(iox2.Duration.from_secs_f64(timeout_s))
+        except iox2.ListenerWaitError:
+            pass
 
     def answer(self, request, data):
         response = request.loan_slice_uninit(len(data))

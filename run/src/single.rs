@@ -73,11 +73,11 @@ impl LocalExperience {
         }
         let policy = if warm_up { None } else { self.acting.as_ref() };
         // Built-in envs: every row is a transition.
-        let (t, _) = self.collector.step(policy)?;
-        let n = t.len();
-        self.replay.insert_batch(&t)?;
+        let got = self.collector.step(policy)?;
+        let n = got.transitions.len();
+        self.replay.insert_batch(&got.transitions)?;
         self.returns
-            .extend(self.collector.finished().iter().map(|&(_, ret, _)| ret));
+            .extend(got.finished.iter().map(|&(_, ret, _)| ret));
         self.env_steps += n as u64;
         if self.env_steps >= self.random_steps {
             self.owed += self.updates_per_step * n;

@@ -107,6 +107,10 @@ pub struct BenchArgs {
     /// The env to step (envs; ingest with --rollouts; env-bridge: `ext:NAME`).
     #[arg(long, default_value = "HalfCheetah-v5")]
     env: String,
+    /// Env-bridge: the policy is that of this env's preset (e.g. HalfCheetah-v5, whose networks
+    /// take longer to act) instead of the served env's.
+    #[arg(long)]
+    preset: Option<String>,
     /// Ingest, broadcast: the actors are remote, over zenoh (plain TCP unless named), not
     /// shared memory.
     #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "tcp")]

@@ -37,22 +37,22 @@ def main():
         elif name.startswith("reset"):
             same(name, p.decode_reset(raw), (v["seq"], v["seed"]))
             mine = p.encode_reset(v["seq"], v["seed"])
-        elif name == "step":
-            seq, actions = p.decode_step(raw, dims)
-            same(name, (seq, actions.reshape(-1).tolist()), (v["seq"], v["actions"]))
-            mine = p.encode_step(v["seq"], np.array(v["actions"], np.float32), dims)
+        elif name.startswith("step") and not name.startswith("stepped"):
+            seq, first, actions = p.decode_step(raw, dims)
+            same(name, (seq, first, actions.reshape(-1).tolist()), (v["seq"], v["first"], v["actions"]))
+            mine = p.encode_step(v["seq"], v["first"], np.array(v["actions"], np.float32), dims)
         elif name == "observations":
             seq, obs = p.decode_observations(raw, dims)
             same(name, (seq, obs.reshape(-1).tolist()), (v["seq"], v["obs"]))
             mine = p.encode_observations(v["seq"], np.array(v["obs"], np.float32), dims)
-        elif name == "stepped":
-            seq, s = p.decode_stepped(raw, dims)
+        elif name.startswith("stepped"):
+            seq, first, s = p.decode_stepped(raw, dims)
             got = {k: (s[k].tolist() if k != "failures" else [list(f) for f in s[k]]) for k in s}
             want = {k: v[k] for k in got}
-            same(name, (seq, got), (v["seq"], want))
+            same(name, (seq, first, got), (v["seq"], v["first"], want))
             cols = {k: np.array(v[k]) for k in ("obs", "next_obs", "reward", "terms", "terminated", "truncated", "status")}
             cols["failures"] = [tuple(f) for f in v["failures"]]
-            mine = p.encode_stepped(v["seq"], cols, dims)
+            mine = p.encode_stepped(v["seq"], v["first"], cols, dims)
         elif name == "failure":
             same(name, p.decode_failure(raw), (v["seq"], v["message"]))
             mine = p.encode_failure(v["seq"], v["message"])

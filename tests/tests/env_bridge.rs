@@ -1,13 +1,14 @@
 //! Your own env: gymnasium envs served from Python by `apexrl.serve` (the repository's
 //! `python/` package) to apex actors over the env protocol, on this host's iceoryx2.
 
-use apex_envs::BatchEnv;
+use apex_envs::{BatchEnv, VecStep};
 use apex_proto::BoxSpace;
 use apex_proto::env_protocol::{
     self as ep, Dims, EnvFailure, Observations, Reset, ServedSpec, Status, Step, Stepped,
 };
 use apex_tests::{Child, apex, python_with_apexrl, read_json, test_run_id, text, wait_for};
 use std::io::Write;
+use std::ops::Range;
 use std::path::Path;
 use std::process::Stdio;
 use std::sync::Arc;
@@ -67,9 +68,11 @@ fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
         max_episode_steps: 200,
         reward_terms: vec!["cost".into()],
         aux_target_dims: Some(vec![0, 2]),
+        partial_steps: true,
         pid: 4242,
     };
     let stepped = Stepped {
+        first: 0,
         obs: vec![0.5, -0.25, 3.0, 1.0, 0.0, -7.5],
         next_obs: vec![0.5, -0.25, 3.0, 0.125, 0.75, 8.0],
         reward: vec![-1.5, -0.0625],
@@ -81,6 +84,22 @@ fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
             env: 0,
             step: 37,
             message: "RuntimeError: the gripper jammed".into(),
+        }],
+    };
+    // The second half of the envs, its failure named by its index among all of them.
+    let part = Stepped {
+        first: 1,
+        obs: vec![1.0, 0.0, -7.5],
+        next_obs: vec![0.125, 0.75, 8.0],
+        reward: vec![-0.0625],
+        terms: vec![0.0625],
+        terminated: vec![0],
+        truncated: vec![0],
+        status: vec![Status::Failed],
+        failures: vec![EnvFailure {
+            env: 1,
+            step: 3,
+            message: "ValueError: NaN".into(),
         }],
     };
     let (actions, obs) = (vec![0.5, -2.0], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
@@ -112,11 +131,17 @@ fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
         &b,
         serde_json::json!({"seq": 4, "seed": u64::MAX}),
     );
-    Step::encode(5, &actions, &dims, &mut b).unwrap();
+    Step::encode(5, 0, &actions, &dims, &mut b).unwrap();
     add(
         "step",
         &b,
-        serde_json::json!({"seq": 5, "actions": actions}),
+        serde_json::json!({"seq": 5, "first": 0, "actions": actions}),
+    );
+    Step::encode(5, 1, &actions[1..], &dims, &mut b).unwrap();
+    add(
+        "step_part",
+        &b,
+        serde_json::json!({"seq": 5, "first": 1, "actions": &actions[1..]}),
     );
     Observations { obs: obs.clone() }
         .encode(6, &dims, &mut b)
@@ -126,17 +151,24 @@ fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
         &b,
         serde_json::json!({"seq": 6, "obs": obs}),
     );
-    stepped.encode(7, &dims, &mut b).unwrap();
-    let status: Vec<u8> = stepped.status.iter().map(|&s| s as u8).collect();
-    add(
-        "stepped",
-        &b,
-        serde_json::json!({
-            "seq": 7, "obs": stepped.obs, "next_obs": stepped.next_obs, "reward": stepped.reward,
-            "terms": stepped.terms, "terminated": stepped.terminated, "truncated": stepped.truncated,
-            "status": status, "failures": [[0, 37, "RuntimeError: the gripper jammed"]],
-        }),
-    );
+    for (name, s) in [("stepped", &stepped), ("stepped_part", &part)] {
+        s.encode(7, &dims, &mut b).unwrap();
+        let status: Vec<u8> = s.status.iter().map(|&s| s as u8).collect();
+        let failures: Vec<_> = s
+            .failures
+            .iter()
+            .map(|f| serde_json::json!([f.env, f.step, f.message]))
+            .collect();
+        add(
+            name,
+            &b,
+            serde_json::json!({
+                "seq": 7, "first": s.first, "obs": s.obs, "next_obs": s.next_obs, "reward": s.reward,
+                "terms": s.terms, "terminated": s.terminated, "truncated": s.truncated,
+                "status": status, "failures": failures,
+            }),
+        );
+    }
     ep::encode_failure(8, "reset raised: RuntimeError: no block", &mut b);
     add(
         "failure",
@@ -155,6 +187,14 @@ fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
     assert_eq!(
         Stepped::decode(&of("stepped"), &dims),
         Ok((7, stepped.clone()))
+    );
+    assert_eq!(Stepped::decode(&of("stepped_part"), &dims), Ok((7, part)));
+    assert_eq!(
+        Step::decode(&of("step_part"), &dims).unwrap().1,
+        Step {
+            first: 1,
+            actions: actions[1..].to_vec()
+        }
     );
     assert_eq!(
         Reset::decode(&of("reset_seeded")),
@@ -293,13 +333,20 @@ fn half_cheetah_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets()
 }
 
 #[test]
+fn half_cheetahs_stepped_in_halves_are_gymnasiums_own_bit_for_bit_across_resets() {
+    bridged_half_cheetah_is_gymnasiums_own(3, false);
+}
+
+#[test]
 fn a_gymnasium_vector_env_through_the_bridge_is_gymnasiums_own_bit_for_bit_across_resets() {
     bridged_half_cheetah_is_gymnasiums_own(2, true);
 }
 
 /// `n` HalfCheetah envs served (`vector`: as one `gymnasium.vector.SyncVectorEnv` that resets
-/// in the same step), stepped through the bridge with one action sequence for all: env `i`
-/// sees exactly what gymnasium's own env seeded `seed + i` sees, across two truncations.
+/// in the same step), stepped through the bridge with one action sequence for all (in halves
+/// where the server steps a part of its envs, one half's step under way while the other's
+/// begins, as an actor steps them): env `i` sees exactly what gymnasium's own env seeded
+/// `seed + i` sees, across two truncations.
 fn bridged_half_cheetah_is_gymnasiums_own(n: usize, vector: bool) {
     let dir = tempfile::tempdir().unwrap();
     let name = test_run_id("cheetah");
@@ -331,14 +378,37 @@ fn bridged_half_cheetah_is_gymnasiums_own(n: usize, vector: bool) {
     let mut seen: Vec<Vec<serde_json::Value>> = (0..n)
         .map(|i| vec![serde_json::json!(row(envs.obs(), i))])
         .collect();
-    for a in &actions {
-        let s = envs.step(&a.repeat(n)).unwrap().clone();
-        for (i, seen) in seen.iter_mut().enumerate() {
-            seen.push(serde_json::json!({
+    let mut record = |s: &VecStep, obs: &[f32], rows: Range<usize>| {
+        for i in rows {
+            seen[i].push(serde_json::json!({
                 "next_obs": row(&s.next_obs, i), "reward": s.reward[i].to_bits(),
                 "terminated": s.terminated[i] == 1, "truncated": s.truncated[i] == 1,
-                "obs": row(envs.obs(), i),
+                "obs": row(obs, i),
             }));
+        }
+    };
+    assert_eq!(envs.halves().is_some(), n >= 2 && !vector);
+    match envs.halves() {
+        None => {
+            for a in &actions {
+                let s = envs.step(&a.repeat(n)).unwrap().clone();
+                record(&s, envs.obs(), 0..n);
+            }
+        }
+        Some(h) => {
+            let halves = [h.half(0), h.half(1)];
+            let of = |t: usize, half: usize| actions[t].repeat(halves[half].len());
+            h.begin(0, &of(0, 0)).unwrap();
+            for t in 0..steps {
+                h.begin(1, &of(t, 1)).unwrap();
+                let s = h.end(0).unwrap().clone();
+                record(&s, h.obs(), halves[0].clone());
+                if t + 1 < steps {
+                    h.begin(0, &of(t + 1, 0)).unwrap();
+                }
+                let s = h.end(1).unwrap().clone();
+                record(&s, h.obs(), halves[1].clone());
+            }
         }
     }
     for (i, seen) in seen.iter().enumerate() {

@@ -9,6 +9,7 @@
 //! must match `python/apexrl/transport.py`'s: an opener asks at most what the creator set.
 
 use crate::{TransportError, ipc_err};
+use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -64,7 +65,7 @@ pub enum Claim {
     Failed(TransportError),
 }
 
-/// A claimed env server: one question at a time, its answer awaited on an event.
+/// A claimed env server: a question's answer awaited on an event; two may be under way.
 pub struct EnvPort {
     client: Client<Ipc, [u8], (), [u8], ()>,
     to_server: Notifier<Ipc>,
@@ -140,15 +141,19 @@ impl EnvPort {
         &self.id
     }
 
-    /// Sends `question` and waits for its answer without spinning: `waiting(elapsed)` is
-    /// called every `tick` while none has come, and gives up by returning `false` (the
-    /// server died, or a stop). `Ok(None)`: given up.
+    /// Sends `question` and waits for its answer ([`EnvPort::send`], [`EnvPort::wait`]).
     pub fn ask(
         &self,
         question: &[u8],
         tick: Duration,
-        mut waiting: impl FnMut(Duration) -> bool,
+        waiting: impl FnMut(Duration) -> bool,
     ) -> Result<Option<Vec<u8>>, TransportError> {
+        let pending = self.send(question)?;
+        self.wait(&pending, tick, waiting)
+    }
+
+    /// Sends `question`, and wakes the server; at most two may be under way at once.
+    pub fn send(&self, question: &[u8]) -> Result<Pending, TransportError> {
         let pending = self
             .client
             .loan_slice_uninit(question.len())
@@ -159,9 +164,22 @@ impl EnvPort {
         self.to_server
             .notify()
             .map_err(|e| ipc_err("wake the env server")(&e))?;
+        Ok(Pending(pending))
+    }
+
+    /// Waits for the answer to `pending` without spinning: `waiting(elapsed)` is called every
+    /// `tick` while none has come, and gives up by returning `false` (the server died, or a
+    /// stop). `Ok(None)`: given up.
+    pub fn wait(
+        &self,
+        pending: &Pending,
+        tick: Duration,
+        mut waiting: impl FnMut(Duration) -> bool,
+    ) -> Result<Option<Vec<u8>>, TransportError> {
         let start = Instant::now();
         loop {
             if let Some(answer) = pending
+                .0
                 .receive()
                 .map_err(|e| ipc_err("receive an answer")(&e))?
             {
@@ -170,9 +188,13 @@ impl EnvPort {
             if !waiting(start.elapsed()) {
                 return Ok(None);
             }
+            // The wake-up of another question's answer, too: then this one is looked at again.
             self.to_actor
                 .timed_wait(|_| {}, tick)
                 .map_err(|e| ipc_err("wait for the env server")(&e))?;
         }
     }
 }
+
+/// A question under way.
+pub struct Pending(PendingResponse<Ipc, [u8], (), [u8], ()>);

@@ -37,29 +37,37 @@ impl Reset {
     }
 }
 
-/// [`Kind::Step`]: one action per env, in the env's own bounds, row-major. Body:
+/// [`Kind::Step`]: one action per env of a contiguous part of the server's envs, in the
+/// env's own bounds, row-major: all of them, or (a server whose spec says `partial_steps`) a
+/// part, while another part's step is under way. Body:
 ///
 /// | field | type |
 /// |---|---|
-/// | envs `n` | u32 (the server's `num_envs`) |
+/// | first env | u32 |
+/// | envs `n` | u32, at least 1; first + n ≤ the server's `num_envs` |
 /// | act_dim `a` | u16 |
 /// | actions | f32 × `n·a`, finite |
 #[derive(Clone, Debug, PartialEq)]
 pub struct Step {
+    pub first: usize,
     pub actions: Vec<f32>,
 }
 
 impl Step {
-    /// Encodes `actions` (`n × a`, as `dims` says) into `buf`.
+    /// Encodes the actions of envs `first..` (`n × a`, as `dims` says) into `buf`.
     pub fn encode(
         seq: u64,
+        first: usize,
         actions: &[f32],
         dims: &Dims,
         buf: &mut Vec<u8>,
     ) -> Result<(), WireError> {
-        exactly(actions.len(), dims.envs * dims.act, "actions")?;
+        let n = actions.len() / dims.act.max(1);
+        exactly(actions.len(), n * dims.act, "actions")?;
+        part(first, n, dims)?;
         let mut w = start(buf, Kind::Step, seq);
-        w.u32(dims.envs as u32);
+        w.u32(first as u32);
+        w.u32(n as u32);
         w.u16(dims.act as u16);
         w.f32s(actions);
         Ok(())
@@ -67,12 +75,37 @@ impl Step {
 
     pub fn decode(bytes: &[u8], dims: &Dims) -> Result<(u64, Self), WireError> {
         let (seq, mut r) = open(bytes, Kind::Step)?;
-        let n = exactly(r.u32("envs")? as usize, dims.envs, "envs")?;
+        let (first, n) = read_part(&mut r, dims)?;
         let a = exactly(r.u16("act_dim")? as usize, dims.act, "act_dim")?;
         let actions = r.finite_f32s(n * a, "actions")?.into_owned();
         r.finish()?;
-        Ok((seq, Self { actions }))
+        Ok((seq, Self { first, actions }))
     }
+}
+
+/// Envs `first..first + n` must be a part of the server's envs, `n` at least 1.
+fn part(first: usize, n: usize, dims: &Dims) -> Result<(), WireError> {
+    if n == 0 {
+        return Err(WireError::Insane {
+            field: "envs",
+            value: 0,
+        });
+    }
+    if first.saturating_add(n) > dims.envs {
+        return Err(WireError::Insane {
+            field: "first env",
+            value: first as u64,
+        });
+    }
+    Ok(())
+}
+
+/// A part's first env and count, checked against the server's envs.
+fn read_part(r: &mut Reader<'_>, dims: &Dims) -> Result<(usize, usize), WireError> {
+    let first = r.u32("first env")? as usize;
+    let n = r.u32("envs")? as usize;
+    part(first, n, dims)?;
+    Ok((first, n))
 }
 
 /// [`Kind::Observations`], the answer to a reset: every env's first observation. Body:
@@ -128,11 +161,12 @@ pub struct EnvFailure {
     pub message: String,
 }
 
-/// [`Kind::Stepped`], the answer to a step. Body:
+/// [`Kind::Stepped`], the answer to a step: the envs it stepped. Body:
 ///
 /// | field | type |
 /// |---|---|
-/// | envs `n` | u32 |
+/// | first env | u32, the step's |
+/// | envs `n` | u32, the step's |
 /// | obs_dim `d`, terms `k` | u16, u16 |
 /// | obs | f32 × `n·d`: what each env acts on next (a new episode's first where one ended) |
 /// | next_obs | f32 × `n·d`: where each transition ends (the final observation where one ended) |
@@ -142,10 +176,12 @@ pub struct EnvFailure {
 /// | status | u8 × `n`, a [`Status`] |
 /// | failures | u32 count, then per failure: u32 env, u64 step, u32 length + UTF-8 message |
 ///
-/// One failure per [`Status::Failed`] row, in env order; a failed row is neither terminated
-/// nor truncated (it is no transition), a safety stop is truncated.
+/// One failure per [`Status::Failed`] row, in env order, naming the env by its index among
+/// all the server's; a failed row is neither terminated nor truncated (it is no transition),
+/// a safety stop is truncated.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Stepped {
+    pub first: usize,
     pub obs: Vec<f32>,
     pub next_obs: Vec<f32>,
     pub reward: Vec<f32>,
@@ -158,20 +194,16 @@ pub struct Stepped {
 
 impl Stepped {
     pub fn encode(&self, seq: u64, dims: &Dims, buf: &mut Vec<u8>) -> Result<(), WireError> {
-        let Dims {
-            envs: n,
-            obs: d,
-            terms: k,
-            ..
-        } = *dims;
+        let (n, d, k) = (self.reward.len(), dims.obs, dims.terms);
+        part(self.first, n, dims)?;
         exactly(self.obs.len(), n * d, "obs")?;
         exactly(self.next_obs.len(), n * d, "next_obs")?;
-        exactly(self.reward.len(), n, "reward")?;
         exactly(self.terms.len(), n * k, "terms")?;
         exactly(self.terminated.len(), n, "terminated")?;
         exactly(self.truncated.len(), n, "truncated")?;
         exactly(self.status.len(), n, "status")?;
         let mut w = start(buf, Kind::Stepped, seq);
+        w.u32(self.first as u32);
         w.u32(n as u32);
         w.u16(d as u16);
         w.u16(k as u16);
@@ -194,7 +226,7 @@ impl Stepped {
 
     pub fn decode(bytes: &[u8], dims: &Dims) -> Result<(u64, Self), WireError> {
         let (seq, mut r) = open(bytes, Kind::Stepped)?;
-        let n = exactly(r.u32("envs")? as usize, dims.envs, "envs")?;
+        let (first, n) = read_part(&mut r, dims)?;
         let d = exactly(r.u16("obs_dim")? as usize, dims.obs, "obs_dim")?;
         let k = exactly(r.u16("terms")? as usize, dims.terms, "terms")?;
         let mut column = |len, field| r.finite_f32s(len, field).map(|c| c.into_owned());
@@ -203,7 +235,7 @@ impl Stepped {
         let terminated = r.flags(n, "terminated")?.to_vec();
         let truncated = r.flags(n, "truncated")?.to_vec();
         let status = statuses(&mut r, n)?;
-        let failures = failures(&mut r, &status)?;
+        let failures = failures(&mut r, first, &status)?;
         r.finish()?;
         for (i, s) in status.iter().enumerate() {
             let ended = (terminated[i], truncated[i]);
@@ -222,6 +254,7 @@ impl Stepped {
         Ok((
             seq,
             Self {
+                first,
                 obs,
                 next_obs,
                 reward,
@@ -253,9 +286,14 @@ fn statuses(r: &mut Reader<'_>, n: usize) -> Result<Vec<Status>, WireError> {
 }
 
 /// The failures section: one per failed row, in env order.
-fn failures(r: &mut Reader<'_>, status: &[Status]) -> Result<Vec<EnvFailure>, WireError> {
-    let failed: Vec<u32> = (0..status.len() as u32)
-        .filter(|&i| status[i as usize] == Status::Failed)
+fn failures(
+    r: &mut Reader<'_>,
+    first: usize,
+    status: &[Status],
+) -> Result<Vec<EnvFailure>, WireError> {
+    let failed: Vec<u32> = (0..status.len())
+        .filter(|&i| status[i] == Status::Failed)
+        .map(|i| (first + i) as u32)
         .collect();
     exactly(r.u32("failures")? as usize, failed.len(), "failures")?;
     failed

@@ -20,6 +20,9 @@
 //! | [`Kind::Reset`] | [`Reset`] | [`Kind::Observations`] ([`Observations`]) |
 //! | [`Kind::Step`] | [`Step`] | [`Kind::Stepped`] ([`Stepped`]) |
 //!
+//! A server answers its questions in the order they came; an actor may have two steps (of two
+//! parts of the envs) under way at once.
+//!
 //! Any question may be answered with [`Kind::Failure`] instead: the server could not serve
 //! it at all (a reset that raised), with its reason as text.
 //!
@@ -48,7 +51,8 @@ use crate::{BoxSpace, RunSpec, SpecError};
 use serde::{Deserialize, Serialize};
 
 pub const MAGIC: [u8; 4] = *b"APXE";
-pub const VERSION: u16 = 1;
+/// 2: a step may be of a part of the server's envs ([`Step::first`]).
+pub const VERSION: u16 = 2;
 pub const HEADER_LEN: usize = 16;
 /// Most envs one server may hold.
 pub const MAX_ENVS: usize = 4096;
@@ -171,6 +175,11 @@ pub struct ServedSpec {
     /// The observation dims OFENet should predict (`None`: all).
     #[serde(default)]
     pub aux_target_dims: Option<Vec<usize>>,
+    /// Whether the server steps a part of its envs on its own ([`Step::first`]): the actor
+    /// then steps them in two halves, each half's step under way while it computes the other's
+    /// actions. A `gymnasium.vector` env steps all its envs at once: `false`.
+    #[serde(default)]
+    pub partial_steps: bool,
     /// The server's process: an actor that waits for an answer checks that it still lives.
     pub pid: u32,
 }

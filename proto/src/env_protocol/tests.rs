@@ -14,6 +14,7 @@ pub(crate) fn spec() -> ServedSpec {
         max_episode_steps: 200,
         reward_terms: vec!["cost".into()],
         aux_target_dims: Some(vec![0, 2]),
+        partial_steps: true,
         pid: 4242,
     }
 }
@@ -27,6 +28,7 @@ const DIMS: Dims = Dims {
 
 pub(crate) fn stepped() -> Stepped {
     Stepped {
+        first: 0,
         obs: vec![0.5, -0.25, 3.0, 1.0, 0.0, -7.5],
         next_obs: vec![0.5, -0.25, 3.0, 0.125, 0.75, 8.0],
         reward: vec![-1.5, -0.0625],
@@ -59,11 +61,11 @@ fn every_message_round_trips() {
         Reset { seed }.encode(3, &mut buf);
         assert_eq!(Reset::decode(&buf), Ok((3, Reset { seed })));
     }
-    Step::encode(4, &[0.5, -2.0], &DIMS, &mut buf).unwrap();
-    let step = Step {
-        actions: vec![0.5, -2.0],
-    };
-    assert_eq!(Step::decode(&buf, &DIMS), Ok((4, step)));
+    for (first, actions) in [(0, vec![0.5, -2.0]), (1, vec![-2.0])] {
+        Step::encode(4, first, &actions, &DIMS, &mut buf).unwrap();
+        let step = Step { first, actions };
+        assert_eq!(Step::decode(&buf, &DIMS), Ok((4, step)));
+    }
     let obs = Observations {
         obs: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
     };
@@ -84,11 +86,13 @@ fn every_message_round_trips() {
 #[test]
 fn a_sender_cannot_emit_what_a_receiver_would_refuse() {
     let mut buf = Vec::new();
-    assert!(Step::encode(1, &[0.5], &DIMS, &mut buf).is_err());
+    assert!(Step::encode(1, 0, &[], &DIMS, &mut buf).is_err());
+    assert!(Step::encode(1, 1, &[0.5, 0.5], &DIMS, &mut buf).is_err());
+    assert!(Step::encode(1, 2, &[0.5], &DIMS, &mut buf).is_err());
     let mut short = stepped();
-    short.reward.pop();
+    short.terminated.pop();
     let err = short.encode(1, &DIMS, &mut buf).unwrap_err();
-    assert!(err.to_string().contains("reward"), "{err}");
+    assert!(err.to_string().contains("terminated"), "{err}");
 }
 
 #[test]
@@ -123,6 +127,31 @@ fn answers_that_break_the_contract_are_refused_naming_the_field() {
             speaks: VERSION
         })
     );
+    // A part of the envs: the failure names its env among all of them.
+    let part = |env: u32| Stepped {
+        first: 1,
+        obs: vec![1.0, 0.0, -7.5],
+        next_obs: vec![0.125, 0.75, 8.0],
+        reward: vec![-0.0625],
+        terms: vec![0.0625],
+        terminated: vec![0],
+        truncated: vec![0],
+        status: vec![Status::Failed],
+        failures: vec![EnvFailure {
+            env,
+            step: 3,
+            message: "RuntimeError".into(),
+        }],
+    };
+    let mut buf = Vec::new();
+    part(1).encode(2, &DIMS, &mut buf).unwrap();
+    assert_eq!(Stepped::decode(&buf, &DIMS), Ok((2, part(1))));
+    assert!(refused(part(0)).contains("failure env"));
+    let beyond = Stepped {
+        first: 2,
+        ..part(2)
+    };
+    assert!(beyond.encode(2, &DIMS, &mut buf).is_err());
     let err = Observations::decode(&bytes_of_stepped(), &DIMS).unwrap_err();
     assert!(err.to_string().contains("Observations"), "{err}");
 }
@@ -135,7 +164,7 @@ fn a_spec_no_env_could_have_is_refused_naming_the_field() {
         ServedSpec::from_json(&s.to_json()).unwrap_err().field
     };
     assert_eq!(refused(|s| s.num_envs = 0), "num_envs");
-    assert_eq!(refused(|s| s.protocol = 2), "protocol");
+    assert_eq!(refused(|s| s.protocol = 1), "protocol");
     assert_eq!(
         refused(|s| s.aux_target_dims = Some(vec![3])),
         "aux_target_dims"
