@@ -134,6 +134,7 @@ mod tests {
             observation_space: BoxSpace::uniform(3, -8.0, 8.0),
             action_space: BoxSpace::uniform(1, -2.0, 2.0),
             max_episode_steps: 200,
+            aux_target_dims: None,
         };
         std::fs::write(
             dir.path().join("spec.json"),

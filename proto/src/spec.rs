@@ -12,6 +12,10 @@ pub struct RunSpec {
     pub action_space: BoxSpace,
     /// Steps after which an episode is truncated (gymnasium's `TimeLimit`).
     pub max_episode_steps: usize,
+    /// The observation dims OFENet predicts, where a served env names them (`None`: all, or
+    /// what a built-in env's `aux_target_dims` says): its learner may have no copy of the env.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_target_dims: Option<Vec<usize>>,
 }
 
 impl RunSpec {
@@ -41,6 +45,17 @@ impl RunSpec {
         }
         check_space("observation_space", &self.observation_space)?;
         check_space("action_space", &self.action_space)?;
+        if let Some(&d) = self
+            .aux_target_dims
+            .iter()
+            .flatten()
+            .find(|&&d| d >= self.obs_dim())
+        {
+            return err(
+                "aux_target_dims".into(),
+                format!("names dim {d} of a {}-dim observation", self.obs_dim()),
+            );
+        }
         // The actor squashes into the action bounds: a finite interval, whose width is finite
         // too (it scales tanh's output).
         let a = &self.action_space;
@@ -98,6 +113,7 @@ mod tests {
             observation_space: BoxSpace::uniform(3, -8.0, 8.0),
             action_space: BoxSpace::uniform(1, -2.0, 2.0),
             max_episode_steps: 200,
+            aux_target_dims: None,
         };
         let text = serde_json::to_string(&spec).unwrap();
         let back: RunSpec = serde_json::from_str(&text).unwrap();
@@ -111,6 +127,7 @@ mod tests {
             observation_space: BoxSpace::uniform(3, -8.0, 8.0),
             action_space: BoxSpace::uniform(1, -2.0, 2.0),
             max_episode_steps: 200,
+            aux_target_dims: None,
         }
     }
 
@@ -200,6 +217,7 @@ mod tests {
                 observation_space: obs,
                 action_space: action,
                 max_episode_steps: steps,
+                aux_target_dims: None,
             };
             if spec.validate().is_ok() {
                 let a = &spec.action_space;

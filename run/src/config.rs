@@ -532,6 +532,7 @@ mod tests {
             observation_space: apex_envs::BoxSpace::uniform(4, -1.0, 1.0),
             action_space: apex_envs::BoxSpace::uniform(1, -1.0, 1.0),
             max_episode_steps: 10,
+            aux_target_dims: None,
         });
         let mut cfg = TrainConfig::default();
         cfg.apply_env_defaults(apex_envs::Env::aux_target_dims(&env));

@@ -255,6 +255,19 @@ pub fn resume(
     supervise(cfg, &run_dir, Some(env_steps), on_status)
 }
 
+/// What the env's spec, brought by the first actor, decides for the learner (the dims OFENet
+/// predicts): into the run's `config.toml` before the learner reads it.
+fn take_env_defaults(cfg: &TrainConfig, run_dir: &Path) -> Result<()> {
+    let spec = apex_proto::run_dir::RunDir::open(run_dir)?.spec;
+    let mut with = cfg.clone();
+    with.apply_env_defaults(spec.aux_target_dims);
+    if with != *cfg {
+        tracing::info!(target_dims = ?with.learner.ofenet.target_dims, "OFENet predicts the observation dims the env's spec names");
+        run_dir::write_config(&with, run_dir)?;
+    }
+    Ok(())
+}
+
 /// Starts and watches the processes of a run whose directory is ready. `resumed_at`: the env
 /// steps a resumed run has (its processes continue from their files; actor seeds move on).
 fn supervise(
@@ -319,6 +332,9 @@ fn supervise(
             return Err(failed(&run_dir, "replay", what));
         }
         std::thread::sleep(Duration::from_millis(20));
+    }
+    if awaiting {
+        take_env_defaults(cfg, &run_dir)?;
     }
     // A run killed before its first checkpoint: its replay resumes, its learner starts afresh.
     l.spawn("apex-learner", "learner", &learner_start(&run_dir).0)?;

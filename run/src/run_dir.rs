@@ -18,6 +18,8 @@ pub enum RunError {
     Env(#[from] apex_envs::EnvError),
     #[error(transparent)]
     Transport(#[from] apex_transport::TransportError),
+    #[error(transparent)]
+    RunDir(#[from] apex_proto::run_dir::RunDirError),
     #[error("{path}: {source}")]
     Io {
         path: String,

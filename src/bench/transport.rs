@@ -374,6 +374,7 @@ fn ingest_spec(args: &BenchArgs) -> Result<RunSpec> {
             observation_space: BoxSpace::uniform(OBS, -10.0, 10.0),
             action_space: BoxSpace::uniform(ACT, -1.0, 1.0),
             max_episode_steps: 1000,
+            aux_target_dims: None,
         },
     })
 }

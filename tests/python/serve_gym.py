@@ -1,13 +1,14 @@
 """A test's env server: gymnasium's ENV_ID served as ext:NAME by apexrl.
 
 usage: serve_gym.py NAME ENV_ID NUM_ENVS [--max-episode-steps N] [--fail] [--slow] [--vector]
-                    [--step-ms MS]
+                    [--step-ms MS] [--aux-target-dims I,J,...]
 
 --fail spoils two of the envs: env 0 raises at step 37 of every episode, env 1 returns a NaN
 observation at step 50 of every episode; the others are gymnasium's own.
 --slow paces them as a robot: every step takes 50 ms, and the second reset of each env 20 s
 (a person puts the blocks back).
 --step-ms MS makes every step take MS ms more (a robot's pace, for scripts/bench-rate-band).
+--aux-target-dims names the observation dims OFENet is to predict, in the spec.
 --vector serves them as one gymnasium.vector.SyncVectorEnv that resets an env in the step
 its episode ends.
 """
@@ -77,6 +78,7 @@ def main():
     a.add_argument("--slow", action="store_true")
     a.add_argument("--vector", action="store_true")
     a.add_argument("--step-ms", type=float)
+    a.add_argument("--aux-target-dims", type=lambda s: [int(x) for x in s.split(",")])
     args = a.parse_args()
     made = iter(range(args.num_envs))
 
@@ -91,9 +93,9 @@ def main():
     if args.vector:
         same_step = gym.vector.AutoresetMode.SAME_STEP
         vector = lambda: gym.vector.SyncVectorEnv([make_env] * args.num_envs, autoreset_mode=same_step)
-        apexrl.serve(vector, name=args.name)
+        apexrl.serve(vector, name=args.name, aux_target_dims=args.aux_target_dims)
     else:
-        apexrl.serve(make_env, num_envs=args.num_envs, name=args.name)
+        apexrl.serve(make_env, num_envs=args.num_envs, name=args.name, aux_target_dims=args.aux_target_dims)
 
 
 if __name__ == "__main__":

@@ -584,12 +584,13 @@ fn an_actor_waits_for_a_robots_slow_steps_and_long_reset_without_spinning() {
 }
 
 #[test]
-fn a_remote_actor_whose_server_serves_another_env_is_refused_with_both_specs() {
+fn the_first_remote_actor_brings_the_spec_and_its_ofenet_dims_and_one_of_another_env_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let (name, id) = (test_run_id("two-envs"), test_run_id("two-envs-run"));
     let env = format!("ext:{name}");
     let endpoint = format!("tcp/127.0.0.1:{}", apex_tests::free_port());
-    let _pendulum = serve(&name, "Pendulum-v1", 1, &[], &dir.path().join("a.log"));
+    let aux = ["--aux-target-dims", "0,2"];
+    let _pendulum = serve(&name, "Pendulum-v1", 1, &aux, &dir.path().join("a.log"));
     // A run with no env of its own, all of its actors remote: the first brings Pendulum.
     let run = dir.path().join("run");
     let _launcher = Child::spawn(
@@ -618,12 +619,25 @@ fn a_remote_actor_whose_server_serves_another_env_is_refused_with_both_specs() {
         Duration::from_secs(60),
         || run.join("spec.json").exists().then_some(()),
     );
+    let spec = read_json(&run, "spec.json");
     assert_eq!(
-        read_json(&run, "spec.json")["observation_space"]["low"]
-            .as_array()
-            .map(Vec::len),
+        spec["observation_space"]["low"].as_array().map(Vec::len),
         Some(3)
     );
+    // The dims the server names for OFENet reach the learner, whose host has no env.
+    assert_eq!(spec["aux_target_dims"], serde_json::json!([0, 2]), "{spec}");
+    let target_dims = || {
+        let text = std::fs::read_to_string(run.join("config.toml")).ok()?;
+        let cfg = apex_run::TrainConfig::from_toml(&text, "config.toml").ok()?;
+        let dims = cfg.learner.ofenet.target_dims;
+        (!dims.is_empty()).then_some(dims)
+    };
+    let dims = wait_for(
+        "the learner's OFENet targets",
+        Duration::from_secs(30),
+        target_dims,
+    );
+    assert_eq!(dims, [0, 2]);
     // A second server of the name serves MountainCarContinuous: its actor brings another env.
     let _other = serve(
         &name,

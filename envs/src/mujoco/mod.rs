@@ -164,6 +164,7 @@ impl<T: Task> MujocoEnv<T> {
                 },
                 action_space: BoxSpace { low, high },
                 max_episode_steps: 1000,
+                aux_target_dims: None,
             },
             init_qpos: data.qpos().to_vec(),
             init_qvel: data.qvel().to_vec(),

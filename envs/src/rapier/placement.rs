@@ -92,6 +92,7 @@ impl Placement {
                 },
                 action_space: BoxSpace::uniform(5, -1.0, 1.0),
                 max_episode_steps: 200,
+                aux_target_dims: None,
             },
             rng: rng_from(None),
             world: None,

@@ -140,6 +140,7 @@ impl Runner {
                 },
                 action_space: BoxSpace::uniform(6, -1.0, 1.0),
                 max_episode_steps: 1000,
+                aux_target_dims: None,
             },
             rng: rng_from(None),
             world: None,

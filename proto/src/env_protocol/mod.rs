@@ -192,6 +192,7 @@ impl ServedSpec {
             observation_space: self.observation_space.clone(),
             action_space: self.action_space.clone(),
             max_episode_steps: self.max_episode_steps,
+            aux_target_dims: self.aux_target_dims.clone(),
         }
     }
 
@@ -219,17 +220,6 @@ impl ServedSpec {
             return Err(err("reward_terms", format!("more than {MAX_TERMS}")));
         }
         spec.run_spec("ext:check").validate()?;
-        if let Some(dims) = &spec.aux_target_dims
-            && let Some(&d) = dims.iter().find(|&&d| d >= spec.observation_space.dim())
-        {
-            return Err(err(
-                "aux_target_dims",
-                format!(
-                    "names dim {d} of a {}-dim observation",
-                    spec.observation_space.dim()
-                ),
-            ));
-        }
         Ok(spec)
     }
 
