@@ -160,10 +160,25 @@ fn envs() {
     }
 }
 
+/// Whether `e` is a stop (Ctrl-C, SIGTERM) that came while the run waited to start.
+fn stopped_before_the_run(e: &anyhow::Error) -> bool {
+    matches!(
+        e.downcast_ref::<run_dir::RunError>(),
+        Some(run_dir::RunError::Env(apex_envs::EnvError::Stopped(_)))
+    )
+}
+
 fn main() -> Result<()> {
     apex_process::init_logging_to(|| AroundBar);
     match Cli::parse().command {
-        Command::Train(a) => train(a),
+        Command::Train(a) => train(a).or_else(|e| match stopped_before_the_run(&e) {
+            // Ctrl-C while the run waited for its env's server: nothing was started.
+            true => {
+                tracing::info!("{e}: no run was started");
+                std::process::exit(130)
+            }
+            false => Err(e),
+        }),
         Command::Eval(a) => eval(a),
         Command::Envs => {
             envs();

@@ -660,3 +660,40 @@ fn the_first_remote_actor_brings_the_spec_and_its_ofenet_dims_and_one_of_another
     let (this, run_s) = err.split_once("the run's is").unwrap();
     assert!(this.contains(&env) && run_s.contains(&env), "{err}");
 }
+
+#[test]
+fn ctrl_c_while_a_run_waits_for_its_env_server_exits_130_and_starts_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, log) = (dir.path().join("run"), dir.path().join("apex.log"));
+    let env = format!("ext:{}", test_run_id("nobody"));
+    let mut apex = Child::spawn(
+        std::process::Command::new(apex_tests::apex_bin())
+            .args([
+                "train",
+                "--env",
+                &env,
+                "--steps",
+                "100",
+                "--quiet",
+                "--run-dir",
+            ])
+            .arg(&run)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap()),
+    );
+    wait_for("its wait for a server", Duration::from_secs(30), || {
+        let said = std::fs::read_to_string(&log).ok()?;
+        said.contains("waiting for a free env server").then_some(())
+    });
+    apex_tests::signal(apex.0.id(), "-INT");
+    let status = wait_for("apex to exit", Duration::from_secs(10), || {
+        apex.0.try_wait().ok().flatten()
+    });
+    let said = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(status.code(), Some(130), "{said}");
+    assert!(
+        said.contains("no run was started") && !said.contains("Error"),
+        "{said}"
+    );
+    assert!(!run.exists(), "{said}");
+}
