@@ -107,11 +107,11 @@ fn train(args: TrainArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let Some(dir) = checkpoint::find(&args.run_dir) else {
+    let newest = checkpoint::restore_newest(&args.run_dir)
+        .with_context(|| format!("loading the checkpoint of {}", args.run_dir.display()))?;
+    let Some((_, restored)) = newest else {
         bail!("{} has no checkpoint/", args.run_dir.display());
     };
-    let restored =
-        checkpoint::restore(&dir).with_context(|| format!("loading {}", dir.display()))?;
     let cfg = &restored.cfg;
     let episodes = args.episodes.unwrap_or(cfg.eval_episodes);
     if episodes == 0 {

@@ -10,8 +10,13 @@
 //!
 //! The probe is a few observations and the greedy actions the saved policy gives them; loading
 //! recomputes and compares them bit for bit, so a checkpoint that does not restore exactly the
-//! saved policy is refused. A checkpoint is written to `<dir>.tmp` and renamed into place; the
-//! one it replaces stays as `<dir>.old` until then.
+//! saved policy is refused.
+//!
+//! A checkpoint is written to `<dir>.tmp`, its files and that directory fsynced, then renamed
+//! into place (and the run directory fsynced): a power cut leaves either the old or the new one
+//! whole. Two generations are kept: the one a new checkpoint replaces becomes `<dir>.old`, and
+//! a run resumes from the newest that loads, falling back to the one before (logged) when the
+//! newest is damaged.
 
 use crate::adam::{Adam, AdamConfig};
 use crate::agent::{Agent, OPTIMISERS};
@@ -123,30 +128,39 @@ fn write_new(
     let json = serde_json::to_string_pretty(state).map_err(|e| invalid(tmp, e))?;
     std::fs::write(tmp.join("state.json"), json).map_err(io(tmp))?;
     let cfg = toml::to_string_pretty(agent.config()).map_err(|e| invalid(tmp, e))?;
-    std::fs::write(tmp.join("config.toml"), cfg).map_err(io(tmp))
+    std::fs::write(tmp.join("config.toml"), cfg).map_err(io(tmp))?;
+    for entry in std::fs::read_dir(tmp).map_err(io(tmp))? {
+        sync(&entry.map_err(io(tmp))?.path())?;
+    }
+    sync(tmp)
 }
 
-/// Replaces `dir` by the complete checkpoint in `tmp`.
+/// Flushes a file or directory (its entries) to the disk.
+fn sync(path: &Path) -> Result<(), CheckpointError> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(io(path))
+}
+
+/// Replaces `dir` by the complete checkpoint in `tmp`; the one it replaces becomes the
+/// generation before it.
 fn swap_in(tmp: &Path, dir: &Path) -> Result<(), CheckpointError> {
-    // Never a moment without a complete checkpoint on disk: the previous one is kept as
-    // `<dir>.old` until the new one is in place.
+    // Never a moment without a complete checkpoint on disk.
     let old = previous(dir);
     if dir.exists() {
-        // `dir` is complete, so an `.old` beside it is stale.
         if old.exists() {
             std::fs::remove_dir_all(&old).map_err(io(&old))?;
         }
         std::fs::rename(dir, &old).map_err(io(dir))?;
     }
     std::fs::rename(tmp, dir).map_err(io(dir))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    match dir.parent() {
+        Some(run) if !run.as_os_str().is_empty() => sync(run),
+        _ => Ok(()),
     }
-    Ok(())
 }
 
-/// Where [`save`] keeps the previous checkpoint while it swaps in a new one; a run killed in
-/// between resumes from there.
+/// The generation before checkpoint `dir`, which [`save`] keeps.
 pub fn previous(dir: &Path) -> PathBuf {
     dir.with_extension("old")
 }
@@ -162,18 +176,55 @@ pub struct Restored {
     pub state: TrainState,
 }
 
-/// The checkpoint of a run directory: `checkpoint/`, or the previous one that [`save`] kept if a
-/// kill interrupted the swap.
-pub fn find(run_dir: &Path) -> Option<PathBuf> {
+/// The checkpoints of a run directory, newest first: `checkpoint/` and the generation before
+/// it, each where it has a `state.json` (a kill between [`save`]'s renames leaves the older
+/// one alone).
+pub fn generations(run_dir: &Path) -> Vec<PathBuf> {
     let dir = run_dir.join("checkpoint");
-    if dir.join("state.json").exists() {
-        return Some(dir);
+    [previous(&dir), dir]
+        .into_iter()
+        .rev()
+        .filter(|d| d.join("state.json").exists())
+        .collect()
+}
+
+/// The newest checkpoint of a run directory, if it has one.
+pub fn find(run_dir: &Path) -> Option<PathBuf> {
+    generations(run_dir).into_iter().next()
+}
+
+/// Each generation of `run_dir` in turn, newest first, until `open` takes one: a damaged one
+/// is logged and the one before it tried. `Ok(None)`: no checkpoint; the newest's error when
+/// none opens.
+fn newest<T>(
+    run_dir: &Path,
+    mut open: impl FnMut(&Path) -> Result<T, CheckpointError>,
+) -> Result<Option<(PathBuf, T)>, CheckpointError> {
+    let mut first_error = None;
+    for dir in generations(run_dir) {
+        match open(&dir) {
+            Ok(t) => {
+                if let Some(e) = &first_error {
+                    tracing::warn!(checkpoint = %dir.display(), "the newest checkpoint is damaged ({e}): falling back to the generation before it");
+                }
+                return Ok(Some((dir, t)));
+            }
+            Err(e) => {
+                first_error.get_or_insert(e);
+            }
+        }
     }
-    let old = previous(&dir);
-    old.join("state.json").exists().then(|| {
-        tracing::warn!(checkpoint = %old.display(), "using the previous checkpoint");
-        old
-    })
+    first_error.map_or(Ok(None), Err)
+}
+
+/// Restores the newest checkpoint of `run_dir` that loads ([`restore`]).
+pub fn restore_newest(run_dir: &Path) -> Result<Option<(PathBuf, Restored)>, CheckpointError> {
+    newest(run_dir, restore)
+}
+
+/// The counters of the newest checkpoint of `run_dir` whose `state.json` reads.
+pub fn newest_state(run_dir: &Path) -> Result<Option<TrainState>, CheckpointError> {
+    Ok(newest(run_dir, read_state)?.map(|(_, s)| s))
 }
 
 /// The counters of a checkpoint (`state.json`), without loading its networks.

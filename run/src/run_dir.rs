@@ -147,14 +147,14 @@ pub fn resumable(
     time_limit: Option<Duration>,
 ) -> Result<(TrainConfig, u64), RunError> {
     let no_checkpoint = || TrainError::NoCheckpoint(run_dir.display().to_string());
-    let checkpoint = apex_learner::checkpoint::find(run_dir);
+    let checkpoint = apex_learner::checkpoint::newest_state(run_dir).map_err(TrainError::from)?;
     // Nothing of a run there (not even its config): say what `--resume` looks for.
     if checkpoint.is_none() && !has_segments(run_dir) {
         return Err(no_checkpoint().into());
     }
     let mut cfg = TrainConfig::from_run_dir(run_dir)?;
     let state = match checkpoint {
-        Some(c) => apex_learner::checkpoint::read_state(&c).map_err(TrainError::from)?,
+        Some(state) => state,
         None if cfg.mode == Mode::Apex => TrainState::default(),
         None => return Err(no_checkpoint().into()),
     };

@@ -167,9 +167,9 @@ impl SingleRun {
 
     /// Continues the single-process run in `run_dir` from its checkpoint, replay included.
     pub fn resume(cfg: TrainConfig, run_dir: &Path) -> Result<Self, RunError> {
-        let dir = checkpoint::find(run_dir)
+        let (_, restored) = checkpoint::restore_newest(run_dir)
+            .map_err(TrainError::from)?
             .ok_or_else(|| TrainError::NoCheckpoint(run_dir.display().to_string()))?;
-        let restored = checkpoint::restore(&dir).map_err(TrainError::from)?;
         let replay = restored.replay.ok_or_else(|| {
             TrainError::NoCheckpoint(format!(
                 "{} (its checkpoint holds no replay: not a single-process run)",

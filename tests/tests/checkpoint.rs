@@ -121,10 +121,47 @@ fn a_run_killed_while_swapping_checkpoints_resumes_from_the_previous_one() {
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert_eq!(state(&run).env_steps, 600);
-    assert!(
-        !run.join("checkpoint.old").exists(),
-        "the old copy is removed once replaced"
+    let before: TrainState = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoint.old/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        before.env_steps, 300,
+        "the generation before the newest is kept"
     );
+}
+
+#[test]
+fn a_run_whose_newest_checkpoint_a_power_cut_emptied_resumes_from_the_generation_before() {
+    let (_dir, run) = short_run(300);
+    let run_s = run.to_str().unwrap();
+    let resume = |steps: &str| {
+        apex(
+            &["train", "--resume", run_s, "--steps", steps, "--quiet"],
+            LIMIT,
+        )
+    };
+    let out = resume("600");
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    // What a power cut before the data reached the disk leaves: the newest checkpoint's
+    // files there, empty.
+    for f in std::fs::read_dir(run.join("checkpoint")).unwrap() {
+        std::fs::File::create(f.unwrap().path()).unwrap();
+    }
+    let out = apex(&["eval", "--run-dir", run_s, "--episodes", "1"], LIMIT);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let out = resume("900");
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("falling back to the generation before it"),
+        "{err}"
+    );
+    // It continued from 300, the generation before: 600 more env steps, one update each.
+    let after = state(&run);
+    assert_eq!(after.env_steps, 900);
+    let records = metrics::read(&run.join("metrics.jsonl")).unwrap();
+    assert_eq!(records.last().map(|r| r.env_steps), Some(900));
 }
 
 #[test]

@@ -49,9 +49,9 @@ fn learn(Args { run: args, resume }: Args) -> Result<()> {
     cfg.validate_for(&dir.spec)?;
     let (d, a) = (dir.spec.obs_dim(), dir.spec.act_dim());
     let (agent, state) = if resume {
-        let ckpt = checkpoint::find(&args.run_dir)
+        let (_, restored) = checkpoint::restore_newest(&args.run_dir)
+            .context("restoring the checkpoint")?
             .ok_or_else(|| TrainError::NoCheckpoint(args.run_dir.display().to_string()))?;
-        let restored = checkpoint::restore(&ckpt).context("restoring the checkpoint")?;
         (restored.agent, restored.state)
     } else {
         let device = apex_nets::device(cfg.device)?;
