@@ -135,11 +135,8 @@ fn write_new(
     sync(tmp)
 }
 
-/// Flushes a file or directory (its entries) to the disk.
 fn sync(path: &Path) -> Result<(), CheckpointError> {
-    std::fs::File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(io(path))
+    apex_proto::fsync(path).map_err(io(path))
 }
 
 /// Replaces `dir` by the complete checkpoint in `tmp`; the one it replaces becomes the

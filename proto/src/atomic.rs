@@ -15,8 +15,17 @@ pub fn write_atomic_with(
     };
     let tmp = tempfile::Builder::new().prefix(".apex-").tempfile_in(dir)?;
     fill(tmp.path())?;
+    // The bytes reach the disk before the name does, and then the rename: after a power cut
+    // `path` is the old file or the new one, whole.
+    tmp.as_file().sync_all()?;
     tmp.persist(path).map_err(|e| e.error)?;
-    Ok(())
+    fsync(dir)
+}
+
+/// Flushes a file's bytes, or a directory's entries (a file created or renamed there), to the
+/// disk.
+pub fn fsync(path: &Path) -> io::Result<()> {
+    std::fs::File::open(path)?.sync_all()
 }
 
 /// Writes `bytes` to `path` atomically.

@@ -16,7 +16,7 @@ pub mod tensor_file;
 mod vocab;
 pub mod wire;
 
-pub use atomic::{write_atomic, write_atomic_with};
+pub use atomic::{fsync, write_atomic, write_atomic_with};
 pub use batch::{Batch, PrioritizedBatch, TransitionBuf, Transitions};
 pub use run_dir::{RunDir, RunDirError};
 pub use services::{RunId, Service};

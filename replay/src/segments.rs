@@ -996,6 +996,8 @@ impl Writer {
         // Its entry goes with its bytes: left, its eviction would delete the new rows' file.
         self.closed.retain(|c| c.path != path);
         let file = File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        // The new segment's name, durable before its first flush says its rows are.
+        apex_proto::fsync(&self.dir).map_err(|e| format!("{}: {e}", self.dir.display()))?;
         let sync = file.try_clone().map_err(|e| e.to_string())?;
         let options = self
             .cfg
