@@ -9,6 +9,7 @@
 //!   port recorded in `<run-dir>/endpoints/<role>.metrics`.
 
 use crate::TrainConfig;
+use crate::restarts::{self, Crashes};
 use crate::run_dir::{self, RunError, io};
 use apex_learner::learner::EXIT_FINAL_CHECKPOINT;
 use apex_learner::{Restarts, TrainSummary};
@@ -18,22 +19,16 @@ use apex_proto::{RunId, Service};
 use apex_transport::Link;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// How long a process gets to exit after SIGTERM before it is killed.
 const GRACE: Duration = Duration::from_secs(30);
-/// The exit of one actor that ends the run (its 100th: 99 restarts before it).
-const MAX_RESTARTS: u64 = 100;
-/// The exit of the replay or the learner that ends the run: sooner, as one that cannot start
-/// (a bad file, a full disk) fails the same way each time.
-const MAX_CORE_RESTARTS: u64 = 10;
-
-/// The wait before the `n`th restart of a process: 0.2 s, doubling, at most 5 s, so a crash
-/// loop neither spins nor leaves a run waiting long after one crash.
-fn backoff(n: u64) -> Duration {
-    Duration::from_millis(200 << n.saturating_sub(1).min(5)).min(Duration::from_secs(5))
-}
+/// The exit of one actor within [`restarts::WINDOW`] that ends the run (its 100th).
+const MAX_RESTARTS: usize = 100;
+/// The exit of the replay or the learner within the window that ends the run: sooner, as one
+/// that cannot start (a bad file, a full disk) fails the same way each time.
+const MAX_CORE_RESTARTS: usize = 10;
 
 struct Proc {
     role: String,
@@ -120,26 +115,30 @@ struct Launcher {
 }
 
 impl Launcher {
-    /// Starts `role` again after its `n`th exit (`status`), or gives up at the `limit`th.
-    #[allow(clippy::too_many_arguments)]
-    fn restart(
+    /// `role` exited (`status`): its restart comes after a back-off (the loop goes on
+    /// meanwhile), or its crashes end the run.
+    fn crashed(
         &mut self,
-        bin: &str,
         role: &str,
-        n: u64,
-        limit: u64,
         status: ExitStatus,
-        args: &[String],
+        crashes: &mut Crashes,
         how: &str,
     ) -> Result<()> {
-        if n >= limit {
-            let what = format!("{role} exited {limit} times (last: {status})");
-            return Err(failed(&self.run_dir, role, what));
-        }
-        tracing::warn!(%role, %status, restart = n, "{role} exited: restarting it {how}");
-        std::thread::sleep(backoff(n));
         self.procs.retain(|p| p.role != role);
-        self.spawn(bin, role, args)
+        match crashes.exited(Instant::now()) {
+            Ok(wait) => {
+                let wait_s = format!("{:.1}", wait.as_secs_f64());
+                let restart = crashes.total + 1;
+                tracing::warn!(%role, %status, restart, wait_s, "{role} exited: restarting it {how}");
+                Ok(())
+            }
+            Err(n) => {
+                let within = restarts::WINDOW.as_secs() / 60;
+                let what =
+                    format!("{role} exited {n} times within {within} minutes (last: {status})");
+                Err(failed(&self.run_dir, role, what))
+            }
+        }
     }
 
     fn spawn(&mut self, bin: &str, role: &str, extra: &[String]) -> Result<()> {
@@ -255,6 +254,81 @@ pub fn resume(
     supervise(cfg, &run_dir, Some(env_steps), on_status)
 }
 
+/// The crashes of each role of a run.
+struct RoleCrashes {
+    learner: Crashes,
+    replay: Crashes,
+    actors: Vec<Crashes>,
+}
+
+impl RoleCrashes {
+    fn new(actors: usize) -> Self {
+        Self {
+            learner: Crashes::new(MAX_CORE_RESTARTS),
+            replay: Crashes::new(MAX_CORE_RESTARTS),
+            actors: (0..actors).map(|_| Crashes::new(MAX_RESTARTS)).collect(),
+        }
+    }
+
+    fn restarts(&self) -> Restarts {
+        Restarts {
+            replay: self.replay.total,
+            learner: self.learner.total,
+            actors: self.actors.iter().map(|c| c.total).sum(),
+        }
+    }
+}
+
+impl Launcher {
+    /// Starts again each crashed process whose back-off has passed: the learner from its
+    /// newest checkpoint (or afresh), the replay from its segments, an actor with its next seed.
+    fn restart_due(
+        &mut self,
+        crashes: &mut RoleCrashes,
+        actor_args: &dyn Fn(usize, u64) -> Vec<String>,
+    ) -> Result<()> {
+        let now = Instant::now();
+        if crashes.learner.due(now) {
+            let args = learner_start(&self.run_dir).0;
+            self.spawn("apex-learner", "learner", &args)?;
+        }
+        if crashes.replay.due(now) {
+            self.spawn("apex-replay", "replay", &["--resume".to_string()])?;
+        }
+        for (i, c) in crashes.actors.iter_mut().enumerate() {
+            if c.due(now) {
+                self.spawn("apex-actor", &format!("actor-{i}"), &actor_args(i, c.total))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Shows what the actors and the learner said since the last look.
+    fn drain_events(
+        &self,
+        actors: &apex_transport::Receiver,
+        progress: &apex_transport::Receiver,
+        here: &str,
+        on_status: &mut impl FnMut(&Progress),
+    ) {
+        let hash = self.run_id.hash();
+        let drained = actors.drain(|b| match ActorEvent::decode(b, hash) {
+            Ok(e) => report(&e, here),
+            Err(e) => tracing::debug!(error = %e, "actor event refused"),
+        });
+        if let Err(e) = drained {
+            tracing::debug!(error = %e, "actor events receive failed");
+        }
+        let mut newest = None;
+        if let Err(e) = progress.drain(|b| newest = Progress::decode(b, hash).ok()) {
+            tracing::debug!(error = %e, "progress receive failed");
+        }
+        if let Some(p) = newest {
+            on_status(&p);
+        }
+    }
+}
+
 /// What the env's spec, brought by the first actor, decides for the learner (the dims OFENet
 /// predicts): into the run's `config.toml` before the learner reads it.
 fn take_env_defaults(cfg: &TrainConfig, run_dir: &Path) -> Result<()> {
@@ -274,70 +348,11 @@ fn supervise(
     cfg: &TrainConfig,
     run_dir: &Path,
     resumed_at: Option<u64>,
-    mut on_status: impl FnMut(&Progress),
+    on_status: impl FnMut(&Progress),
 ) -> Result<TrainSummary> {
-    let run_dir = run_dir.to_path_buf();
-    let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
-    let _ = std::fs::remove_file(run_dir.join("summary.json"));
-    let resume: &[String] = match resumed_at {
-        Some(_) => &["--resume".to_string()][..],
-        None => &[],
-    };
-    // The configured id, else the directory name plus our pid: unique on this host, readable
-    // in iceoryx2's tools.
-    let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
-    let id = match &cfg.transport.run_id {
-        Some(id) => id.clone(),
-        None => format!("{base}-{}", std::process::id()),
-    };
-    let run_id = RunId::new(&id).map_err(|e| RunError::Process {
-        what: e.to_string(),
-        log: String::new(),
-    })?;
-    // Remote actors need the run id: it is in the log and in this file.
-    let id_file = run_dir.join("run-id");
-    std::fs::write(&id_file, format!("{}\n", run_id.as_str())).map_err(io(&id_file))?;
     let stop = process::stop_flag().map_err(io(Path::new("signal handlers")))?;
-    let mut l = Launcher {
-        run_dir: run_dir.clone(),
-        run_id,
-        procs: Vec::new(),
-    };
-
-    l.spawn("apex-replay", "replay", resume)?;
-    // A run whose env is served on other hosts only: its replay comes up once the first actor
-    // has brought the env's spec, however long that takes.
-    let awaiting = !run_dir.join("spec.json").exists();
-    if awaiting {
-        tracing::info!(
-            env = %cfg.learner.env_id,
-            "waiting for the first actor to bring the env's spec: apex-actor --connect {} --run-id {} --env {}",
-            cfg.transport.listen.join(" --connect "),
-            l.run_id.as_str(),
-            cfg.learner.env_id
-        );
-    }
-    let started = Instant::now();
-    while process::endpoint(&run_dir, "replay").is_none() {
-        if let Some(status) = l.find("replay").and_then(exited) {
-            let what = format!("the replay server exited ({status})");
-            return Err(failed(&run_dir, "replay", what));
-        }
-        if stop.load(Ordering::Relaxed) {
-            let what = "stopped before the run started".to_string();
-            return Err(failed(&run_dir, "replay", what));
-        }
-        if !awaiting && started.elapsed() > Duration::from_secs(30) {
-            let what = "the replay server did not come up".to_string();
-            return Err(failed(&run_dir, "replay", what));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    if awaiting {
-        take_env_defaults(cfg, &run_dir)?;
-    }
-    // A run killed before its first checkpoint: its replay resumes, its learner starts afresh.
-    l.spawn("apex-learner", "learner", &learner_start(&run_dir).0)?;
+    let mut l = Launcher::new(cfg, run_dir)?;
+    l.start_replay(cfg, resumed_at.is_some(), &stop)?;
     // A resumed run's actors must not replay the first session's seeds.
     let first_incarnation = resumed_at.unwrap_or(0);
     let actor_args = |i: usize, restarts: u64| {
@@ -348,127 +363,198 @@ fn supervise(
             (first_incarnation + restarts).to_string(),
         ]
     };
-    for i in 0..cfg.actors.count {
-        l.spawn("apex-actor", &format!("actor-{i}"), &actor_args(i, 0))?;
-    }
-    tracing::info!(
-        run_dir = %run_dir.display(),
-        run_id = l.run_id.as_str(),
-        actors = cfg.actors.count,
-        envs_per_actor = cfg.actors.envs_per_actor,
-        "distributed run started (logs in <run-dir>/logs)"
-    );
-    if !cfg.transport.listen.is_empty() {
-        if cfg.transport.insecure {
-            tracing::warn!(
-                listen = ?cfg.transport.listen,
-                "plaintext endpoint beyond loopback (transport.insecure): anyone on that network can join this run"
-            );
-        }
-        tracing::info!(
-            "actors on other hosts: apex-actor --connect {} --run-id {}",
-            cfg.transport.listen.join(" --connect "),
-            l.run_id.as_str()
-        );
+    l.start_learner_and_actors(cfg, &actor_args)?;
+    let mut crashes = RoleCrashes::new(cfg.actors.count);
+    let outcome = l.watch(cfg, &mut crashes, &stop, &actor_args, on_status);
+    l.finish(outcome?, &crashes)
+}
+
+impl Launcher {
+    /// The launcher of the run in `run_dir`, under its id: the configured one, else the
+    /// directory's name plus this process' pid (unique on this host, readable in iceoryx2's
+    /// tools), written to `run-id` for remote actors.
+    fn new(cfg: &TrainConfig, run_dir: &Path) -> Result<Self> {
+        let run_dir = run_dir.to_path_buf();
+        let _ = std::fs::remove_dir_all(run_dir.join("endpoints"));
+        let _ = std::fs::remove_file(run_dir.join("summary.json"));
+        let base: String = RunId::of_dir(&run_dir).as_str().chars().take(48).collect();
+        let id = match &cfg.transport.run_id {
+            Some(id) => id.clone(),
+            None => format!("{base}-{}", std::process::id()),
+        };
+        let run_id = RunId::new(&id).map_err(|e| RunError::Process {
+            what: e.to_string(),
+            log: String::new(),
+        })?;
+        let id_file = run_dir.join("run-id");
+        std::fs::write(&id_file, format!("{}\n", run_id.as_str())).map_err(io(&id_file))?;
+        Ok(Self {
+            run_dir,
+            run_id,
+            procs: Vec::new(),
+        })
     }
 
-    let mut restarts = vec![0u64; cfg.actors.count];
-    let mut n = Restarts::default();
-    // The learner's progress messages, for the display.
-    let link = Link::new(&l.run_id, &cfg.transport, "apex-launcher")?;
-    let progress = link.receiver(Service::Progress)?;
-    let actors = link.receiver(Service::Actors)?;
-    let here = hostname();
-    let outcome = loop {
-        if stop.load(Ordering::Relaxed) {
-            tracing::info!("stopping: learner first, for its final checkpoint");
-            break None;
-        }
-        if let Some(status) = l.find("learner").and_then(exited) {
-            // Done (its steps or its time), or stopped: its final checkpoint is written.
-            // Not restarted when it trained to its end but its final checkpoint failed: it
-            // would train again into the same full disk.
-            if status.success() || final_checkpoint_failed(status) {
-                break Some(status);
-            }
-            n.learner += 1;
-            let (args, how) = learner_start(&run_dir);
-            l.restart(
-                "apex-learner",
-                "learner",
-                n.learner,
-                MAX_CORE_RESTARTS,
-                status,
-                &args,
-                how,
-            )?;
-        }
-        if let Some(status) = l.find("replay").and_then(exited) {
-            n.replay += 1;
-            // The learner and the actors wait for it meanwhile.
-            let args = ["--resume".to_string()];
-            let how = "from its segments";
-            l.restart(
-                "apex-replay",
-                "replay",
-                n.replay,
-                MAX_CORE_RESTARTS,
-                status,
-                &args,
-                how,
-            )?;
-        }
-        for (i, count) in restarts.iter_mut().enumerate() {
-            let role = format!("actor-{i}");
-            let Some(status) = l.find(&role).and_then(exited) else {
-                continue;
-            };
-            *count += 1;
-            let args = actor_args(i, *count);
-            l.restart("apex-actor", &role, *count, MAX_RESTARTS, status, &args, "")?;
-        }
-        let drained = actors.drain(|b| match ActorEvent::decode(b, l.run_id.hash()) {
-            Ok(e) => report(&e, &here),
-            Err(e) => tracing::debug!(error = %e, "actor event refused"),
-        });
-        if let Err(e) = drained {
-            tracing::debug!(error = %e, "actor events receive failed");
-        }
-        let mut newest = None;
-        if let Err(e) = progress.drain(|b| newest = Progress::decode(b, l.run_id.hash()).ok()) {
-            tracing::debug!(error = %e, "progress receive failed");
-        }
-        if let Some(p) = newest {
-            on_status(&p);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    if outcome.is_none() {
-        l.stop(&["learner"]);
-    }
-    l.stop(&["actor", "replay"]);
-    let learner_status = outcome.or_else(|| l.find("learner").and_then(exited));
-    if let Some(status) = learner_status
-        && !status.success()
-    {
-        let what = match final_checkpoint_failed(status) {
-            true => {
-                "the learner trained to its end but could not write its final checkpoint".into()
-            }
-            false => format!("the learner exited ({status})"),
+    /// Starts the replay (`resume`: from its segments) and waits until it serves. A run whose
+    /// env is served on other hosts only has its replay come up once the first actor has
+    /// brought the env's spec, however long that takes; what the spec decides for the learner
+    /// is then written into its config.
+    fn start_replay(&mut self, cfg: &TrainConfig, resume: bool, stop: &AtomicBool) -> Result<()> {
+        let args = if resume {
+            vec!["--resume".to_string()]
+        } else {
+            vec![]
         };
-        return Err(failed(&run_dir, "learner", what));
+        self.spawn("apex-replay", "replay", &args)?;
+        let run_dir = self.run_dir.clone();
+        let awaiting = !run_dir.join("spec.json").exists();
+        if awaiting {
+            tracing::info!(
+                env = %cfg.learner.env_id,
+                "waiting for the first actor to bring the env's spec: apex-actor --connect {} --run-id {} --env {}",
+                cfg.transport.listen.join(" --connect "),
+                self.run_id.as_str(),
+                cfg.learner.env_id
+            );
+        }
+        let started = Instant::now();
+        while process::endpoint(&run_dir, "replay").is_none() {
+            if let Some(status) = self.find("replay").and_then(exited) {
+                let what = format!("the replay server exited ({status})");
+                return Err(failed(&run_dir, "replay", what));
+            }
+            if stop.load(Ordering::Relaxed) {
+                let what = "stopped before the run started".to_string();
+                return Err(failed(&run_dir, "replay", what));
+            }
+            if !awaiting && started.elapsed() > Duration::from_secs(30) {
+                let what = "the replay server did not come up".to_string();
+                return Err(failed(&run_dir, "replay", what));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if awaiting {
+            take_env_defaults(cfg, &run_dir)?;
+        }
+        Ok(())
     }
-    n.actors = restarts.iter().sum();
-    if n != Restarts::default() {
-        tracing::info!(?n, "processes were restarted during the run");
+
+    /// Starts the learner (from the newest checkpoint, or afresh: a run killed before its
+    /// first one resumes its replay only) and the local actors, and says where the run is.
+    fn start_learner_and_actors(
+        &mut self,
+        cfg: &TrainConfig,
+        actor_args: &dyn Fn(usize, u64) -> Vec<String>,
+    ) -> Result<()> {
+        self.spawn("apex-learner", "learner", &learner_start(&self.run_dir).0)?;
+        for i in 0..cfg.actors.count {
+            self.spawn("apex-actor", &format!("actor-{i}"), &actor_args(i, 0))?;
+        }
+        tracing::info!(
+            run_dir = %self.run_dir.display(),
+            run_id = self.run_id.as_str(),
+            actors = cfg.actors.count,
+            envs_per_actor = cfg.actors.envs_per_actor,
+            "distributed run started (logs in <run-dir>/logs)"
+        );
+        if !cfg.transport.listen.is_empty() {
+            if cfg.transport.insecure {
+                tracing::warn!(
+                    listen = ?cfg.transport.listen,
+                    "plaintext endpoint beyond loopback (transport.insecure): anyone on that network can join this run"
+                );
+            }
+            tracing::info!(
+                "actors on other hosts: apex-actor --connect {} --run-id {}",
+                cfg.transport.listen.join(" --connect "),
+                self.run_id.as_str()
+            );
+        }
+        Ok(())
     }
-    let path = run_dir.join("summary.json");
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let mut summary: TrainSummary = serde_json::from_str(&text)
-        .map_err(|e| failed(&run_dir, "learner", format!("{}: {e}", path.display())))?;
-    summary.restarts = n;
-    let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
-    apex_proto::write_atomic(&path, json).map_err(io(&path))?;
-    Ok(summary)
+
+    /// Watches the processes until the learner is done (its exit status) or a stop (`None`):
+    /// a crashed one starts again after its back-off, or its crashes end the run; what the
+    /// actors and the learner say is shown meanwhile.
+    fn watch(
+        &mut self,
+        cfg: &TrainConfig,
+        crashes: &mut RoleCrashes,
+        stop: &AtomicBool,
+        actor_args: &dyn Fn(usize, u64) -> Vec<String>,
+        mut on_status: impl FnMut(&Progress),
+    ) -> Result<Option<ExitStatus>> {
+        let run_dir = self.run_dir.clone();
+        let link = Link::new(&self.run_id, &cfg.transport, "apex-launcher")?;
+        let progress = link.receiver(Service::Progress)?;
+        let actors = link.receiver(Service::Actors)?;
+        let here = hostname();
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                tracing::info!("stopping: learner first, for its final checkpoint");
+                return Ok(None);
+            }
+            if let Some(status) = self.find("learner").and_then(exited) {
+                // Done (its steps or its time), or stopped: its final checkpoint is written.
+                // Not restarted when it trained to its end but its final checkpoint failed: it
+                // would train again into the same full disk.
+                if status.success() || final_checkpoint_failed(status) {
+                    return Ok(Some(status));
+                }
+                let how = learner_start(&run_dir).1;
+                self.crashed("learner", status, &mut crashes.learner, how)?;
+            }
+            if let Some(status) = self.find("replay").and_then(exited) {
+                // The learner and the actors wait for it meanwhile.
+                self.crashed("replay", status, &mut crashes.replay, "from its segments")?;
+            }
+            for (i, c) in crashes.actors.iter_mut().enumerate() {
+                let role = format!("actor-{i}");
+                if let Some(status) = self.find(&role).and_then(exited) {
+                    self.crashed(&role, status, c, "")?;
+                }
+            }
+            self.restart_due(crashes, actor_args)?;
+            self.drain_events(&actors, &progress, &here, &mut on_status);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Stops what still runs (the learner first, for its final checkpoint, when the run was
+    /// stopped), then completes the learner's `summary.json` with the restarts.
+    fn finish(
+        &mut self,
+        outcome: Option<ExitStatus>,
+        crashes: &RoleCrashes,
+    ) -> Result<TrainSummary> {
+        let run_dir = self.run_dir.clone();
+        if outcome.is_none() {
+            self.stop(&["learner"]);
+        }
+        self.stop(&["actor", "replay"]);
+        let learner_status = outcome.or_else(|| self.find("learner").and_then(exited));
+        if let Some(status) = learner_status
+            && !status.success()
+        {
+            let what = match final_checkpoint_failed(status) {
+                true => {
+                    "the learner trained to its end but could not write its final checkpoint".into()
+                }
+                false => format!("the learner exited ({status})"),
+            };
+            return Err(failed(&run_dir, "learner", what));
+        }
+        let n = crashes.restarts();
+        if n != Restarts::default() {
+            tracing::info!(?n, "processes were restarted during the run");
+        }
+        let path = run_dir.join("summary.json");
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        let mut summary: TrainSummary = serde_json::from_str(&text)
+            .map_err(|e| failed(&run_dir, "learner", format!("{}: {e}", path.display())))?;
+        summary.restarts = n;
+        let json = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        apex_proto::write_atomic(&path, json).map_err(io(&path))?;
+        Ok(summary)
+    }
 }

@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod launch;
+pub mod restarts;
 pub mod run_dir;
 pub mod single;
 

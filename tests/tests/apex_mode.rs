@@ -106,6 +106,41 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
 }
 
 #[test]
+fn ctrl_c_during_a_restarts_back_off_stops_the_run_without_restarting_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap().to_string();
+    let mut launcher = start_run(&run, 100.0);
+    let actor0 = || {
+        let in_run = pids_with_args(&["--run-dir", run_s.as_str()]);
+        let pids = pids_with_args(&["--actor-id", "0"]);
+        pids.into_iter().find(|p| in_run.contains(p))
+    };
+    // Four crashes, each restarted after its back-off (0.2, 0.4, 0.8, 1.6 s); the fifth's is
+    // 3.2 s, and Ctrl-C comes inside it.
+    for _ in 0..4 {
+        let victim = wait_for("actor 0", Duration::from_secs(60), actor0);
+        signal(victim, "-9");
+        wait_for("actor 0 restarted", Duration::from_secs(60), || {
+            actor0().filter(|&p| p != victim)
+        });
+    }
+    let victim = wait_for("actor 0", Duration::from_secs(60), actor0);
+    signal(victim, "-9");
+    std::thread::sleep(Duration::from_millis(500));
+    signal(launcher.0.id(), "-INT");
+    let status = wait_for("the run to stop", Duration::from_secs(120), || {
+        if let Some(p) = actor0().filter(|&p| p != victim) {
+            panic!("actor 0 was restarted ({p}) after the stop");
+        }
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{status:?}");
+    let summary = read_json(&run, "summary.json");
+    assert_eq!(summary["restarts"]["actors"], 4, "{summary}");
+}
+
+#[test]
 fn ctrl_c_stops_every_process_with_a_final_checkpoint_and_the_run_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
