@@ -308,6 +308,7 @@ impl OwnedRecord {
         )
         .map_err(|e| e.to_string())?;
         let b = body.batch();
+        keys_in_range(u64_at(0), n)?;
         let mut rows = TransitionBuf::default();
         rows.extend(&b.rows);
         Ok(Self {
@@ -322,6 +323,20 @@ impl OwnedRecord {
 
     fn len(&self) -> usize {
         self.rows.len()
+    }
+}
+
+/// Past the last key a replay numbers (2^60 transitions: 36,000 years at a million a second):
+/// a key read back beyond it is damage, never arithmetic that overflows or a gap of 2^64 rows.
+pub const MAX_KEY: u64 = 1 << 60;
+
+/// Keys `first..first + n` must lie below [`MAX_KEY`].
+fn keys_in_range(first: u64, n: usize) -> Result<(), String> {
+    match first.checked_add(n as u64) {
+        Some(end) if end <= MAX_KEY => Ok(()),
+        _ => Err(format!(
+            "first_key {first} + {n} rows is past {MAX_KEY}, the last key a replay numbers"
+        )),
     }
 }
 
@@ -344,8 +359,12 @@ pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, SegmentError> {
             .strip_prefix("segment-")
             .and_then(|k| k.strip_suffix(".mcap"))
             .and_then(|k| k.parse::<u64>().ok());
-        if let Some(key) = key {
-            found.push((key, path));
+        match key {
+            Some(key) if key < MAX_KEY => found.push((key, path)),
+            Some(key) => {
+                tracing::warn!(path = %path.display(), key, "not a segment of this replay: its key is past the last a replay numbers")
+            }
+            None => {}
         }
     }
     found.sort();
@@ -616,8 +635,10 @@ fn read_priorities(
             "max_priority = {max_priority} is not a positive number"
         )));
     }
+    let first_key: u64 = f.meta("first_key")?;
+    keys_in_range(first_key, scaled.len()).map_err(|why| f.invalid(why))?;
     Ok(Some(PriorityState {
-        first_key: f.meta("first_key")?,
+        first_key,
         scaled,
         max_priority,
         sampled_batches: f.meta("sampled_batches")?,
@@ -1063,7 +1084,7 @@ impl Writer {
     /// Removes segments FIFO eviction has passed and counts the bytes kept.
     fn account(&mut self) {
         while let Some(c) = self.closed.front()
-            && c.end_key + self.capacity <= self.newest_end
+            && c.end_key.saturating_add(self.capacity) <= self.newest_end
         {
             if let Err(e) = std::fs::remove_file(&c.path) {
                 tracing::warn!(path = %c.path.display(), error = %e, "an evicted segment was not removed");

@@ -237,6 +237,42 @@ fn a_priorities_file_with_a_bad_largest_priority_is_refused_and_the_rows_come_ba
 }
 
 #[test]
+fn keys_near_u64_max_in_a_segment_or_the_priorities_are_refused_and_the_good_rows_come_back() {
+    let (dir, reference) = written(100, 10);
+    // A record at key u64::MAX - 10, written as the writer writes any.
+    let elsewhere = tempfile::tempdir().unwrap();
+    let mut p = start(elsewhere.path(), 100, None);
+    p.append(u64::MAX - 10, &columns(3, 7).record().batch);
+    p.close(
+        PrioritizedReplay::new(cfg(100), D, A)
+            .unwrap()
+            .priority_state(),
+    );
+    let huge = elsewhere.path().join(segment_name(u64::MAX - 10));
+    // Under its own name, and under the name of the key after the good rows.
+    std::fs::copy(&huge, dir.path().join(segment_name(u64::MAX - 10))).unwrap();
+    std::fs::copy(&huge, dir.path().join(segment_name(70))).unwrap();
+    let state = PriorityState {
+        first_key: u64::MAX - 10,
+        ..reference.priority_state()
+    };
+    write_priorities(&dir.path().join(PRIORITIES), &state, cfg(100).alpha).unwrap();
+    let back = recover(dir.path(), &cfg(100), &meta()).unwrap().unwrap();
+    let said = back.report.damaged.join("\n");
+    assert_eq!(
+        said.matches("past 1152921504606846976").count(),
+        2,
+        "{said}"
+    );
+    assert!(
+        said.contains(&segment_name(70)) && said.contains(PRIORITIES),
+        "{said}"
+    );
+    assert_eq!(back.report.rows_restored, 70, "{:?}", back.report);
+    same_keys_as(&back.replay, &reference);
+}
+
+#[test]
 fn truncated_and_corrupted_segments_keep_their_good_chunks_and_count_the_rest() {
     let dir = tempfile::tempdir().unwrap();
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
@@ -414,7 +450,7 @@ proptest! {
     }
 
     #[test]
-    fn records_round_trip(n in 1usize..20, seq in any::<u64>(), key in any::<u64>()) {
+    fn records_round_trip(n in 1usize..20, seq in any::<u64>(), key in 0..MAX_KEY - 20) {
         let mut c = columns(seq % 1000, n);
         c.first_key = key;
         let mut buf = Vec::new();
