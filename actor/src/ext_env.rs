@@ -13,6 +13,7 @@
 //! `gymnasium.vector` env) is stepped in two halves ([`HalfSteps`]): the server steps one
 //! half while the actor computes the other's actions, so it never waits for the actor.
 
+use crate::patience::{Patience, pause};
 use apex_envs::{BatchEnv, EnvError, EnvFaults, HalfSteps, VecStep};
 use apex_proto::RunSpec;
 use apex_proto::env_protocol::{
@@ -478,13 +479,6 @@ fn alive(pid: u32) -> bool {
     std::path::Path::new(&format!("/proc/{pid}")).exists()
 }
 
-fn pause(stop: &AtomicBool, d: Duration) {
-    let until = Instant::now() + d;
-    while Instant::now() < until && !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 /// Claims a free server of `name` that answers with its spec, waiting for one with backoff
 /// and saying so.
 fn claim(name: &str, stop: &Arc<AtomicBool>) -> Result<(EnvPort, ServedSpec), EnvError> {
@@ -499,7 +493,7 @@ fn claim(name: &str, stop: &Arc<AtomicBool>) -> Result<(EnvPort, ServedSpec), En
 /// Claims the first free server of `name`.
 fn claim_any(name: &str, stop: &AtomicBool) -> Result<EnvPort, EnvError> {
     let env = format!("{PREFIX}{name}");
-    let (mut said, mut backoff) = (None::<Instant>, Duration::from_millis(50));
+    let mut patience = Patience::new(Duration::from_millis(50), Duration::from_secs(1));
     loop {
         let ids = env_servers(name).map_err(|e| EnvError::Served {
             env: env.clone(),
@@ -522,15 +516,11 @@ fn claim_any(name: &str, stop: &AtomicBool) -> Result<EnvPort, EnvError> {
                 }
             }
         }
-        if stop.load(Ordering::Relaxed) {
+        let servers = ids.len();
+        let say = || tracing::info!(%env, servers, taken, "waiting for a free env server of {name} on this host (start one with apexrl.serve(make_env, name={name:?}))");
+        if stop.load(Ordering::Relaxed) || !patience.wait(stop, say) {
             return Err(EnvError::Stopped(env));
         }
-        if said.is_none_or(|t| t.elapsed() >= SAY_EVERY) {
-            said = Some(Instant::now());
-            tracing::info!(%env, servers = ids.len(), taken, "waiting for a free env server of {name} on this host (start one with apexrl.serve(make_env, name={name:?}))");
-        }
-        pause(stop, backoff);
-        backoff = (backoff * 2).min(Duration::from_secs(1));
     }
 }
 

@@ -8,6 +8,7 @@
 mod collector;
 pub mod ext_env;
 pub mod outbox;
+mod patience;
 pub mod process;
 pub mod relay;
 

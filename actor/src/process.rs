@@ -9,6 +9,7 @@
 
 use crate::ext_env::{ExtEnv, served_name};
 use crate::outbox::{Outbox, SpoolFull};
+use crate::patience::Patience;
 use crate::{Collected, Collector, Evaluation, Exploration};
 use apex_envs::{BatchEnv, EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
@@ -136,36 +137,14 @@ struct Opening {
     connect_timeout: Duration,
 }
 
-/// Waiting for the run with backoff (0.25 s doubling to 5 s), saying every 10 s why.
-struct Patience {
-    pause: Duration,
-    said: Option<Instant>,
+/// Waiting for the run: 0.25 s doubling to 5 s.
+fn patience() -> Patience {
+    Patience::new(Duration::from_millis(250), Duration::from_secs(5))
 }
 
-impl Patience {
-    fn new() -> Self {
-        Self {
-            pause: Duration::from_millis(250),
-            said: None,
-        }
-    }
-
-    /// Says `why` (at most every 10 s) and waits the next pause; `false`: `stop` was raised.
-    fn wait(&mut self, why: &str, what: &str, stop: &AtomicBool) -> bool {
-        if self
-            .said
-            .is_none_or(|t| t.elapsed() >= Duration::from_secs(10))
-        {
-            tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
-            self.said = Some(Instant::now());
-        }
-        let until = Instant::now() + self.pause;
-        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        self.pause = (self.pause * 2).min(Duration::from_secs(5));
-        !stop.load(Ordering::Relaxed)
-    }
+/// Says why the actor waits for `what`.
+fn waiting_for(why: &str, what: &str) {
+    tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
 }
 
 /// Asks the join question `question` on `link` until the replay answers: one that times out
@@ -178,7 +157,7 @@ fn ask_join(
     what: &str,
     stop: &AtomicBool,
 ) -> Result<Option<Vec<u8>>, ActorError> {
-    let mut patience = Patience::new();
+    let mut patience = patience();
     loop {
         match link.ask(Service::Join, question, JOIN_TIMEOUT) {
             Ok(Some(reply)) => return Ok(Some(reply)),
@@ -187,7 +166,7 @@ fn ask_join(
             Err(e) => return Err(e.into()),
             Ok(None) => {}
         }
-        if !patience.wait("no answer to the join question", what, stop) {
+        if !patience.wait(stop, || waiting_for("no answer to the join question", what)) {
             return Err(ActorError::Stopped);
         }
     }
@@ -205,14 +184,14 @@ fn join(
 ) -> Result<Option<(Link, Vec<u8>)>, ActorError> {
     let mut buf = Vec::new();
     hello.encode(run.hash(), &mut buf);
-    let mut patience = Patience::new();
+    let mut patience = patience();
     // zenoh refuses to open a client session while its router is unreachable.
     let link = loop {
         match Link::remote(run, transport, connect) {
             Ok(l) => break l,
             // A certificate the run refuses stays refused: waiting would not help.
             Err(e) if e.is_refusal() => return Err(e.into()),
-            Err(e) if patience.wait(&e.to_string(), what, stop) => {}
+            Err(e) if patience.wait(stop, || waiting_for(&e.to_string(), what)) => {}
             Err(_) => return Ok(None),
         }
     };
