@@ -76,6 +76,13 @@ fn replay_learner_and_two_actors_learn_pendulum() {
     );
 }
 
+/// The processes of actor 0 of the run in `run`.
+fn actors_0(run: &str) -> Vec<u32> {
+    let in_run = pids_with_args(&["--run-dir", run]);
+    let pids = pids_with_args(&["--actor-id", "0"]);
+    pids.into_iter().filter(|p| in_run.contains(p)).collect()
+}
+
 #[test]
 fn a_killed_actor_is_restarted_and_the_run_still_learns() {
     let dir = tempfile::tempdir().unwrap();
@@ -83,17 +90,11 @@ fn a_killed_actor_is_restarted_and_the_run_still_learns() {
     let run_s = run.to_str().unwrap().to_string();
     // Mid-run: the learner is training on the actors' data.
     let mut launcher = start_run(&run, 500.0);
-    let actor0 = ["--actor-id", "0"];
-    let mine = |pids: Vec<u32>| -> Vec<u32> {
-        let run_args = ["--run-dir", run_s.as_str()];
-        let in_run = pids_with_args(&run_args);
-        pids.into_iter().filter(|p| in_run.contains(p)).collect()
-    };
-    let victim = mine(pids_with_args(&actor0));
+    let victim = actors_0(&run_s);
     assert_eq!(victim.len(), 1, "one actor 0: {victim:?}");
     signal(victim[0], "-9");
     let replacement = wait_for("a restarted actor 0", Duration::from_secs(60), || {
-        let pids = mine(pids_with_args(&actor0));
+        let pids = actors_0(&run_s);
         pids.iter().any(|p| *p != victim[0]).then_some(pids)
     });
     assert!(!replacement.contains(&victim[0]));
@@ -111,11 +112,7 @@ fn ctrl_c_during_a_restarts_back_off_stops_the_run_without_restarting_it() {
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap().to_string();
     let mut launcher = start_run(&run, 100.0);
-    let actor0 = || {
-        let in_run = pids_with_args(&["--run-dir", run_s.as_str()]);
-        let pids = pids_with_args(&["--actor-id", "0"]);
-        pids.into_iter().find(|p| in_run.contains(p))
-    };
+    let actor0 = || actors_0(&run_s).first().copied();
     // Four crashes, each restarted after its back-off (0.2, 0.4, 0.8, 1.6 s); the fifth's is
     // 3.2 s, and Ctrl-C comes inside it.
     for _ in 0..4 {

@@ -2,10 +2,7 @@
 //! `python/` package) to apex actors over the env protocol, on this host's iceoryx2.
 
 use apex_envs::{BatchEnv, VecStep};
-use apex_proto::BoxSpace;
-use apex_proto::env_protocol::{
-    self as ep, Dims, EnvFailure, Observations, Reset, ServedSpec, Status, Step, Stepped,
-};
+use apex_proto::env_protocol::{self as ep, Observations, Reset, Step, Stepped, examples};
 use apex_tests::{Child, apex, python_with_apexrl, read_json, test_run_id, text, wait_for};
 use std::io::Write;
 use std::ops::Range;
@@ -50,58 +47,8 @@ fn python_json(script: &str, input: &serde_json::Value) -> serde_json::Value {
 
 #[test]
 fn the_python_codec_writes_and_reads_every_message_as_the_rust_one_does() {
-    let dims = Dims {
-        envs: 2,
-        obs: 3,
-        act: 1,
-        terms: 1,
-    };
-    let spec = ServedSpec {
-        protocol: ep::VERSION,
-        description: "Pendulum-v1 (gymnasium), ü".into(),
-        num_envs: 2,
-        observation_space: BoxSpace {
-            low: vec![-1.0, -1.0, f32::NEG_INFINITY],
-            high: vec![1.0, 1.0, f32::INFINITY],
-        },
-        action_space: BoxSpace::uniform(1, -2.0, 2.0),
-        max_episode_steps: 200,
-        reward_terms: vec!["cost".into()],
-        aux_target_dims: Some(vec![0, 2]),
-        partial_steps: true,
-        pid: 4242,
-    };
-    let stepped = Stepped {
-        first: 0,
-        obs: vec![0.5, -0.25, 3.0, 1.0, 0.0, -7.5],
-        next_obs: vec![0.5, -0.25, 3.0, 0.125, 0.75, 8.0],
-        reward: vec![-1.5, -0.0625],
-        terms: vec![1.5, 0.0625],
-        terminated: vec![0, 0],
-        truncated: vec![0, 1],
-        status: vec![Status::Failed, Status::SafetyStop],
-        failures: vec![EnvFailure {
-            env: 0,
-            step: 37,
-            message: "RuntimeError: the gripper jammed".into(),
-        }],
-    };
-    // The second half of the envs, its failure named by its index among all of them.
-    let part = Stepped {
-        first: 1,
-        obs: vec![1.0, 0.0, -7.5],
-        next_obs: vec![0.125, 0.75, 8.0],
-        reward: vec![-0.0625],
-        terms: vec![0.0625],
-        terminated: vec![0],
-        truncated: vec![0],
-        status: vec![Status::Failed],
-        failures: vec![EnvFailure {
-            env: 1,
-            step: 3,
-            message: "ValueError: NaN".into(),
-        }],
-    };
+    let (dims, spec) = (examples::DIMS, examples::spec());
+    let (stepped, part) = (examples::stepped(), examples::stepped_part());
     let (actions, obs) = (vec![0.5, -2.0], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     let mut b = Vec::new();
     let mut messages = serde_json::Map::new();

@@ -39,6 +39,7 @@
 //! never panics. The Python package's `apex_env/protocol.py` implements the same layout; the
 //! cross-process test `env_bridge` fails when the two drift.
 
+pub mod examples;
 mod messages;
 #[cfg(test)]
 mod tests;

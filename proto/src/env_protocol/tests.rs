@@ -1,48 +1,6 @@
+use super::examples::{DIMS, spec, stepped, stepped_part};
 use super::*;
 use proptest::prelude::*;
-
-pub(crate) fn spec() -> ServedSpec {
-    ServedSpec {
-        protocol: VERSION,
-        description: "Pendulum-v1 (gymnasium)".into(),
-        num_envs: 2,
-        observation_space: BoxSpace {
-            low: vec![-1.0, -1.0, f32::NEG_INFINITY],
-            high: vec![1.0, 1.0, f32::INFINITY],
-        },
-        action_space: BoxSpace::uniform(1, -2.0, 2.0),
-        max_episode_steps: 200,
-        reward_terms: vec!["cost".into()],
-        aux_target_dims: Some(vec![0, 2]),
-        partial_steps: true,
-        pid: 4242,
-    }
-}
-
-const DIMS: Dims = Dims {
-    envs: 2,
-    obs: 3,
-    act: 1,
-    terms: 1,
-};
-
-pub(crate) fn stepped() -> Stepped {
-    Stepped {
-        first: 0,
-        obs: vec![0.5, -0.25, 3.0, 1.0, 0.0, -7.5],
-        next_obs: vec![0.5, -0.25, 3.0, 0.125, 0.75, 8.0],
-        reward: vec![-1.5, -0.0625],
-        terms: vec![1.5, 0.0625],
-        terminated: vec![0, 0],
-        truncated: vec![0, 1],
-        status: vec![Status::Failed, Status::SafetyStop],
-        failures: vec![EnvFailure {
-            env: 0,
-            step: 37,
-            message: "ValueError: the arm left its workspace".into(),
-        }],
-    }
-}
 
 fn bytes_of_stepped() -> Vec<u8> {
     let mut buf = Vec::new();
@@ -128,20 +86,10 @@ fn answers_that_break_the_contract_are_refused_naming_the_field() {
         })
     );
     // A part of the envs: the failure names its env among all of them.
-    let part = |env: u32| Stepped {
-        first: 1,
-        obs: vec![1.0, 0.0, -7.5],
-        next_obs: vec![0.125, 0.75, 8.0],
-        reward: vec![-0.0625],
-        terms: vec![0.0625],
-        terminated: vec![0],
-        truncated: vec![0],
-        status: vec![Status::Failed],
-        failures: vec![EnvFailure {
-            env,
-            step: 3,
-            message: "RuntimeError".into(),
-        }],
+    let part = |env: u32| {
+        let mut s = stepped_part();
+        s.failures[0].env = env;
+        s
     };
     let mut buf = Vec::new();
     part(1).encode(2, &DIMS, &mut buf).unwrap();
