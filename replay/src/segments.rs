@@ -818,11 +818,14 @@ impl Persist {
         }
         self.queued.fetch_add(len, Ordering::Relaxed);
         let data = std::mem::take(&mut self.buf);
-        self.send(Job::Batch {
+        let job = Job::Batch {
             first_key,
             rows,
             data,
-        });
+        };
+        if !self.send(job) {
+            self.m.not_persisted.inc(rows);
+        }
     }
 
     /// Whether the priorities file is due.
@@ -832,17 +835,22 @@ impl Persist {
 
     pub fn priorities(&mut self, state: PriorityState) {
         self.last_priorities = Instant::now();
-        self.send(Job::Priorities(state));
+        // A stopped writer was said once; the next recovery finds the older priorities.
+        let _ = self.send(Job::Priorities(state));
     }
 
-    fn send(&mut self, job: Job) {
+    /// Hands `job` to the writer; `false` when it has stopped.
+    fn send(&mut self, job: Job) -> bool {
         // The writer ends only when this side is dropped; a panic there is a bug, logged once.
-        if let Some(tx) = &self.tx
-            && tx.send(job).is_err()
-        {
+        let Some(tx) = &self.tx else {
+            return false;
+        };
+        if tx.send(job).is_err() {
             tracing::error!("the segment writer has stopped: nothing more is persisted");
             self.tx = None;
+            return false;
         }
+        true
     }
 
     /// Writes `state`, closes the open segment and waits for the writer to finish.
@@ -974,8 +982,10 @@ impl Writer {
             .open
             .as_ref()
             .is_some_and(|o| o.rows >= self.cfg.segment_rows)
+            && let Err(e) = self.close_open()
         {
-            self.close_open()?;
+            self.m.not_persisted.inc(rows);
+            return Err(e);
         }
         if self.open.is_none() {
             if self.retry_at.is_some_and(|t| Instant::now() < t) {
@@ -1073,9 +1083,13 @@ impl Writer {
             path: o.path.clone(),
         };
         self.closed.push_back(closed);
-        o.w.finish().map_err(|e| e.to_string())?;
+        let finished = o.w.finish().map_err(|e| e.to_string());
         drop(o.w);
-        o.file.sync_data().map_err(|e| e.to_string())?;
+        if let Err(e) = finished.and_then(|_| o.file.sync_data().map_err(|e| e.to_string())) {
+            // Its rows since the last flush did not reach the disk.
+            self.m.not_persisted.inc(o.unflushed);
+            return Err(e);
+        }
         self.m.persisted.inc(o.unflushed);
         self.account();
         Ok(())
