@@ -178,9 +178,9 @@ pub struct Restored {
 /// one alone).
 pub fn generations(run_dir: &Path) -> Vec<PathBuf> {
     let dir = run_dir.join("checkpoint");
-    [previous(&dir), dir]
+    let old = previous(&dir);
+    [dir, old]
         .into_iter()
-        .rev()
         .filter(|d| d.join("state.json").exists())
         .collect()
 }

@@ -84,9 +84,9 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
     """
     batch = envs.make(make_env, num_envs, max_episode_steps, reward_terms)
     timed = costs or os.environ.get("APEXRL_COSTS") == "1"
-    costs = dict.fromkeys(("envs", "answer", "transport", "waiting"), 0.0)
+    spent = dict.fromkeys(("envs", "answer", "transport", "waiting"), 0.0)
     if timed and isinstance(batch, envs.Envs):
-        batch.envs = [_Timed(e, costs) for e in batch.envs]
+        batch.envs = [_Timed(e, spent) for e in batch.envs]
     first, num_envs = batch.envs[0], batch.dims.envs
     about = description or str(getattr(getattr(first, "spec", None), "id", None) or type(first).__name__)
     port = ServerPort(name)
@@ -115,7 +115,7 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
             got = port.take()
             if got is None:
                 port.wait(0.25)
-                costs["waiting"] += clock() - t0
+                spent["waiting"] += clock() - t0
                 continue
             request, data = got
             t1 = clock()
@@ -124,13 +124,13 @@ def serve(make_env, num_envs=None, name="default", *, max_episode_steps=None, re
             port.answer(request, answer)
             if timed:
                 answers += 1
-                costs["answer"] += t2 - t1
-                costs["transport"] += clock() - t2 + t1 - t0
+                spent["answer"] += t2 - t1
+                spent["transport"] += clock() - t2 + t1 - t0
     except KeyboardInterrupt:
         pass
     finally:
         if timed:
-            _say_costs(costs, answers)
+            _say_costs(spent, answers)
         if main:
             signal.signal(signal.SIGTERM, previous)
         port.close()

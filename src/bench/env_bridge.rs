@@ -33,6 +33,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let policy = agent.policy();
     // The envs one step holds: a half where the server steps a part of them.
     let at_once = envs.halves().map_or(n, |h| h.half(0).len());
+    // Sorted first.
+    let quantile = |v: &[f64], q: f64| v[((v.len() - 1) as f64 * q) as usize];
     let infer = {
         let (obs, eps) = (&envs.obs()[..at_once * d], vec![0.0; at_once * a]);
         let mut t: Vec<f64> = (0..200)
@@ -43,7 +45,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             })
             .collect();
         t.sort_by(f64::total_cmp);
-        t[t.len() / 2]
+        quantile(&t, 0.5)
     };
     let mut collector = Collector::new(Box::new(envs), train.exploration(), 0);
     // One cycle: until every env has stepped once.
@@ -57,7 +59,6 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for _ in 0..args.warmup {
         cycle()?;
     }
-    let quantile = |v: &[f64], q: f64| v[((v.len() - 1) as f64 * q) as usize];
     for _ in 0..args.reps {
         let mut cycles = Vec::new();
         let t = Instant::now();

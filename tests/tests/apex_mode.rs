@@ -7,6 +7,7 @@ use apex_tests::{
     Child, FLUSH_EVERY_S, apex, apex_bin, check_accounts, kill_test_config, pid_of, pids_with_args,
     read_json, signal, text, wait_for,
 };
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -124,7 +125,12 @@ fn ctrl_c_during_a_restarts_back_off_stops_the_run_without_restarting_it() {
     }
     let victim = wait_for("actor 0", Duration::from_secs(60), actor0);
     signal(victim, "-9");
-    std::thread::sleep(Duration::from_millis(500));
+    // The launcher reaps the exit and starts its back-off in one pass of its loop.
+    wait_for(
+        "the launcher to take actor 0's exit",
+        Duration::from_secs(10),
+        || (!Path::new(&format!("/proc/{victim}")).exists()).then_some(()),
+    );
     signal(launcher.0.id(), "-INT");
     let status = wait_for("the run to stop", Duration::from_secs(120), || {
         if let Some(p) = actor0().filter(|&p| p != victim) {

@@ -121,10 +121,7 @@ fn a_run_killed_while_swapping_checkpoints_resumes_from_the_previous_one() {
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert_eq!(state(&run).env_steps, 600);
-    let before: TrainState = serde_json::from_str(
-        &std::fs::read_to_string(run.join("checkpoint.old/state.json")).unwrap(),
-    )
-    .unwrap();
+    let before = checkpoint::read_state(&run.join("checkpoint.old")).unwrap();
     assert_eq!(
         before.env_steps, 300,
         "the generation before the newest is kept"
