@@ -47,13 +47,37 @@ pub enum CertsCommand {
         #[arg(long, default_value = "apex-certs")]
         dir: PathBuf,
     },
-    /// Issue DIR/NAME.pem and DIR/NAME.key: for the learner's host, list with --host every
-    /// address actors connect to; for a remote actor, its name is its identity.
+    /// Issue DIR/NAME.pem and DIR/NAME.key: with --router for the replay's host (list with
+    /// --host every address actors connect to), without for an actor host, whose name is its
+    /// identity in the run.
     Issue {
         name: String,
-        /// A DNS name or IP address this host is reached at (repeatable).
-        #[arg(long = "host")]
+        /// The certificate of the run's router (the replay's host): it serves TLS.
+        #[arg(long)]
+        router: bool,
+        /// A DNS name or IP address the router is reached at (repeatable).
+        #[arg(long = "host", requires = "router")]
         hosts: Vec<String>,
+        /// Days the certificate is valid.
+        #[arg(long, default_value_t = apex_transport::certs::DAYS)]
+        days: u32,
+        #[arg(long, default_value = "apex-certs")]
+        dir: PathBuf,
+    },
+    /// On an actor host: a new key DIR/NAME.key (it never leaves this host) and the request
+    /// DIR/NAME.csr, for `apex certs sign` where the CA key is.
+    Request {
+        name: String,
+        #[arg(long, default_value = "apex-certs")]
+        dir: PathBuf,
+    },
+    /// Where the CA key is: sign a request (`apex certs request`) as an actor host's
+    /// certificate DIR/NAME.pem, to copy back to that host.
+    Sign {
+        csr: PathBuf,
+        /// Days the certificate is valid.
+        #[arg(long, default_value_t = apex_transport::certs::DAYS)]
+        days: u32,
         #[arg(long, default_value = "apex-certs")]
         dir: PathBuf,
     },

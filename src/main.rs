@@ -195,13 +195,41 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
-        Command::Certs(CertsCommand::Issue { name, hosts, dir }) => {
-            let (cert, key) = apex_transport::certs::issue(&dir, &name, &hosts)?;
+        Command::Certs(CertsCommand::Issue {
+            name,
+            router,
+            hosts,
+            days,
+            dir,
+        }) => {
+            use apex_transport::certs::Holder;
+            let holder = match router {
+                true => Holder::Router { hosts },
+                false => Holder::Actor,
+            };
+            let (cert, key) = apex_transport::certs::issue(&dir, &name, &holder, days)?;
             println!(
-                "{} and {} (mode 0600), signed by {}",
+                "{} and {} (mode 0600), signed by {}, valid {days} days",
                 cert.display(),
                 key.display(),
                 dir.join("ca.pem").display()
+            );
+            Ok(())
+        }
+        Command::Certs(CertsCommand::Request { name, dir }) => {
+            let csr = apex_transport::certs::request(&dir, &name)?;
+            println!(
+                "{} (its key {} stays here): sign it where the CA key is (apex certs sign {name}.csr) and copy {name}.pem back",
+                csr.display(),
+                dir.join(format!("{name}.key")).display()
+            );
+            Ok(())
+        }
+        Command::Certs(CertsCommand::Sign { csr, days, dir }) => {
+            let (name, cert) = apex_transport::certs::sign(&dir, &csr, days)?;
+            println!(
+                "{} for {name}, valid {days} days: copy it to {name}'s host, beside its key",
+                cert.display()
             );
             Ok(())
         }

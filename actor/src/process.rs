@@ -15,8 +15,8 @@ use apex_envs::{BatchEnv, EnvError, VecEnv, make};
 use apex_nets::{OfenetConfig, Policy, PolicyError, PolicySpec, TorsoConfig};
 use apex_proto::TransitionBuf;
 use apex_proto::wire::{
-    EvalOrder, EvalReport, Heartbeat, Hello, Role, RunInfo, Stop, TransitionBatch, WeightSnapshot,
-    WireError,
+    EvalOrder, EvalReport, Heartbeat, Hello, IN_USE, MAX_BATCH_ROWS, Role, RunInfo, Stop,
+    TransitionBatch, WeightSnapshot, WireError,
 };
 use apex_proto::{Algo, RunDir, RunDirError, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
@@ -126,6 +126,9 @@ const SETTLE: Duration = Duration::from_millis(300);
 
 /// How long one join question waits for the replay's answer.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long an actor asks again while its id is held by another live process
+/// ([`apex_proto::wire::IN_USE`]): twice the replay's lease, so a holder that died has let go.
+const IN_USE_FOR: Duration = Duration::from_secs(10);
 /// Heartbeats are this far apart: well within the replay's lease on a link.
 const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
 
@@ -144,13 +147,18 @@ fn patience() -> Patience {
 
 /// Says why the actor waits for `what`.
 fn waiting_for(why: &str, what: &str) {
-    tracing::info!(%why, "waiting for {what} (is the run started, with `--listen`?)");
+    tracing::info!(%why, "waiting for {what}");
 }
 
+/// Why an actor waits while nothing answers it.
+const NO_ANSWER: &str = "no answer to the join question (is the run started, with `--listen`?)";
+
 /// Asks the join question `question` on `link` until the replay answers: one that times out
-/// (a link that dropped, a replay still starting) is asked again, with backoff; only the
-/// replay's refusal is final. `Ok(None)`: `stop` first, or the link does not carry the
-/// question (this host's shared memory: the replay takes the Hello as a control message).
+/// (a link that dropped, a replay still starting) is asked again, with backoff, and so is one
+/// refused because another process holds this actor's id, for [`IN_USE_FOR`] (a restarted
+/// actor's old process may not have timed out yet); every other refusal is final. `Ok(None)`:
+/// `stop` first, or the link does not carry the question (this host's shared memory: the
+/// replay takes the Hello as a control message).
 fn ask_join(
     link: &Link,
     question: &[u8],
@@ -158,15 +166,23 @@ fn ask_join(
     stop: &AtomicBool,
 ) -> Result<Option<Vec<u8>>, ActorError> {
     let mut patience = patience();
+    let mut in_use_since = None;
     loop {
-        match link.ask(Service::Join, question, JOIN_TIMEOUT) {
+        let why = match link.ask(Service::Join, question, JOIN_TIMEOUT) {
             Ok(Some(reply)) => return Ok(Some(reply)),
             Err(TransportError::NotCarried { .. }) => return Ok(None),
+            Err(TransportError::Refused(why)) if why.starts_with(IN_USE) => {
+                let since = *in_use_since.get_or_insert_with(Instant::now);
+                if since.elapsed() >= IN_USE_FOR {
+                    return Err(ActorError::Refused(why));
+                }
+                why
+            }
             Err(TransportError::Refused(why)) => return Err(ActorError::Refused(why)),
             Err(e) => return Err(e.into()),
-            Ok(None) => {}
-        }
-        if !patience.wait(stop, || waiting_for("no answer to the join question", what)) {
+            Ok(None) => NO_ANSWER.to_string(),
+        };
+        if !patience.wait(stop, || waiting_for(&why, what)) {
             return Err(ActorError::Stopped);
         }
     }
@@ -494,6 +510,15 @@ impl ActorProcess {
                 Box::new(envs)
             }
         };
+        // A router takes batches of at most MAX_BATCH_ROWS from other hosts.
+        let most = cfg.flush_rows + envs.len() - 1;
+        if most > MAX_BATCH_ROWS {
+            return Err(ActorError::Refused(format!(
+                "batches of up to {most} rows (actors.flush_rows {} + {} envs - 1) exceed the {MAX_BATCH_ROWS} a run takes",
+                cfg.flush_rows,
+                envs.len()
+            )));
+        }
         let net = PolicySpec {
             kind: run_cfg.algo.into(),
             obs_dim: spec.obs_dim(),

@@ -7,10 +7,11 @@
 //! run's env that a join question carries, writes it as the run's `spec.json` (which the
 //! learner waits for) and answers; every later actor is held to it.
 
-use apex_proto::wire::{Hello, Role, RunInfo};
+use crate::identity::Shared;
+use apex_proto::wire::{Hello, IN_USE, Role, RunInfo};
 use apex_proto::{RunId, RunSpec, Service};
 use apex_telemetry::Counter;
-use apex_transport::{Link, TransportConfig, TransportError};
+use apex_transport::{Link, Origin, TransportConfig, TransportError};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -19,28 +20,38 @@ use std::time::{Duration, Instant};
 /// The answer to a remote actor's join question: the run's spec and config while it says
 /// nothing of its env (spec hash 0: it asks what the run is), the same once its env matches
 /// the run's, and a refusal naming what differs otherwise (both specs, when the actor brought
-/// its own). Runs on zenoh's threads.
+/// its own), or who holds the actor id it asks for ([`crate::identity`]). Runs on zenoh's
+/// threads.
 pub(crate) fn join_answer(
     run: u64,
     spec: &RunSpec,
     info: RunInfo,
     refusals: Counter,
-) -> impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static {
+    identities: Shared,
+) -> impl Fn(Origin, &[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static {
     let (spec_hash, spec_json) = (spec.hash(), info.spec_json.clone());
     let mut answer = Vec::new();
     info.encode(run, &mut answer);
-    move |asked| {
+    move |origin, asked| {
         let hello = Hello::decode(asked, run);
         let checked = match &hello {
             Ok(h) if h.spec_hash != 0 => h.check(spec_hash, None).map_err(|e| e.to_string()),
             Ok(_) => Ok(()),
             Err(e) => Err(e.to_string()),
         };
+        let checked = match (checked, &hello) {
+            (Ok(()), Ok(h)) => match identities.lock() {
+                Ok(mut ids) => ids.claim(origin, h),
+                Err(_) => Err("the replay is stopping".into()),
+            },
+            (c, _) => c,
+        };
         match checked {
             Ok(()) => Ok(answer.clone()),
             Err(e) => {
                 refusals.inc(1);
                 let why = match hello {
+                    Ok(_) if e.starts_with(IN_USE) => e,
                     Ok(h) if !h.spec_json.is_empty() => {
                         format!(
                             "this actor's env is {}; the run's is {spec_json}",
@@ -55,6 +66,9 @@ pub(crate) fn join_answer(
         }
     }
 }
+
+/// The largest join question or control message: a hello with the most env spec it may bring.
+pub(crate) const LARGEST_QUESTION: usize = 2 << 20;
 
 /// How long the first actor's answer is given to leave before the link it went out on closes.
 const ANSWER_LEAVES: Duration = Duration::from_secs(1);
@@ -81,8 +95,10 @@ pub fn await_spec(
         run_dir.to_path_buf(),
         adopted.clone(),
     );
-    let link = Link::for_role(run, transport, Role::Replay, "apex-replay")?;
-    let _served = link.serve(Service::Join, move |asked| {
+    let mut transport = transport.clone();
+    transport.largest_message = Some(LARGEST_QUESTION);
+    let link = Link::for_role(run, &transport, Role::Replay, "apex-replay")?;
+    let _served = link.serve(Service::Join, move |_, asked| {
         let hello = Hello::decode(asked, hash).map_err(|e| e.to_string())?;
         let mut held = found.lock().map_err(|_| "the replay is stopping".to_string())?;
         let spec = match held.as_ref() {

@@ -5,6 +5,8 @@
 
 mod error;
 #[cfg(feature = "server")]
+mod identity;
+#[cfg(feature = "server")]
 pub mod join;
 #[cfg(feature = "server")]
 mod links;

@@ -24,13 +24,13 @@ use crate::{
     ReplayError,
 };
 use apex_proto::wire::{
-    Ack, EvalReport, Expect, Heartbeat, Hello, Kind, PriorityUpdate, ReplayStatus, Role,
-    SampleReplyRef, SampleRequest, Stop, TransitionBatch, WireError,
+    Ack, EvalReport, Expect, Heartbeat, Hello, Kind, MAX_BATCH_ROWS, PriorityUpdate, ReplayStatus,
+    Role, SampleReplyRef, SampleRequest, Stop, TransitionBatch, WireError,
 };
 use apex_proto::{Draw, RunDir, RunId, Service};
 use apex_telemetry::{Counter, Gauge, Metrics};
 use apex_transport::{
-    Link, Receiver, Relay, Sender, Served, TransportConfig, TransportError, Wake,
+    Link, Origin, Receiver, Relay, Sender, Served, TransportConfig, TransportError, Wake,
 };
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -93,6 +93,8 @@ pub struct ServerStats {
     pub remote_overflowed: u64,
     /// Messages of other hosts' processes that access control refused.
     pub acl_denied: u64,
+    /// Messages of other hosts' actor ids that no process held yet (before their hello).
+    pub unclaimed: u64,
     /// Weight snapshots sent to other hosts: one per remote actor, or per host relay (for all
     /// of its host's actors), per version it got.
     pub weights_answers: u64,
@@ -155,6 +157,7 @@ struct ServerMetrics {
     actors: Counter,
     overflowed: Counter,
     denied: Counter,
+    unclaimed: Counter,
     weights_answers: Counter,
     /// `rejected_total{service, reason}`, created on first use.
     rejected: HashMap<(&'static str, &'static str), Counter>,
@@ -169,6 +172,7 @@ impl ServerMetrics {
             transitions: m.counter("apex_replay_transitions_received_total", "Transitions accepted into the replay.", &[]),
             evicted: m.counter("apex_replay_transitions_dropped_total", "Transitions evicted (FIFO) at capacity; none are lost in transport: actors wait for acknowledgements and re-send what was not taken.", &[]),
             overflowed: m.counter("apex_replay_remote_batches_overflowed_total", "Batches from other hosts dropped on arrival because the queue was full (an actor past its window); their actors re-send them.", &[]),
+            unclaimed: m.counter("apex_replay_unclaimed_total", "Messages of another host's actor id that no process holds yet (a restarted replay before the actor's hello, or made-up ids): dropped; an actor sends its batches again once its hello is taken.", &[]),
             denied: m.counter("apex_replay_acl_denied_total", "Messages and declarations of other hosts' processes refused by access control (publishing weights, reading transitions, anything but an actor's part); each kind is logged once with the peer's identity.", &[]),
             weights_answers: m.counter("apex_replay_weights_answers_total", "Weight snapshots sent to other hosts: one per remote actor, or per host relay (for all of its host's actors), per version it got.", &[]),
             size: m.gauge("apex_replay_size", "Transitions held.", &[]),
@@ -203,6 +207,8 @@ struct State {
     spec_hash: u64,
     /// Actors whose hello was refused: their transitions are dropped too.
     refused: HashSet<u32>,
+    /// Which process holds which actor id (shared with the join question's answers).
+    identities: crate::identity::Shared,
     /// The (actor, pid) of every accepted hello: a process is counted once.
     hellos: HashSet<(u32, u32)>,
     /// Each actor's stream of batches, as far as it is taken.
@@ -297,13 +303,24 @@ impl Server {
         let mut limiter = RateLimiter::new(cfg.rate_limiter.clone())?;
         // A resumed replay continues on its target ratio, not from an empty history.
         limiter.resume_at(replay.inserted());
-        let link = Link::for_role(run, &cfg.transport, Role::Replay, "apex-replay")?;
+        let mut transport = cfg.transport.clone();
+        transport.largest_message = Some(crate::join::LARGEST_QUESTION.max(
+            TransitionBatch::encoded_len(MAX_BATCH_ROWS, obs_dim, act_dim),
+        ));
+        let link = Link::for_role(run, &transport, Role::Replay, "apex-replay")?;
         let refusals = metrics.counter(
             "apex_replay_joins_refused_total",
             "Actors of other hosts refused at their join question (another protocol version, env or networks).",
             &[],
         );
-        let answer = crate::join::join_answer(run.hash(), spec, run_dir.info(), refusals);
+        let identities = crate::identity::Shared::default();
+        let answer = crate::join::join_answer(
+            run.hash(),
+            spec,
+            run_dir.info(),
+            refusals,
+            identities.clone(),
+        );
         let io = Io {
             transitions: link.receiver(Service::Transitions)?,
             priorities: link.receiver(Service::Priorities)?,
@@ -338,6 +355,7 @@ impl Server {
             },
             spec_hash: spec.hash(),
             refused: HashSet::new(),
+            identities,
             hellos: HashSet::new(),
             streams: streams
                 .into_iter()
@@ -382,6 +400,7 @@ impl Server {
             stream_gaps: st.streams.values().map(|s| s.gaps.get()).sum(),
             remote_overflowed: m.overflowed.get(),
             acl_denied: m.denied.get(),
+            unclaimed: m.unclaimed.get(),
             weights_answers: m.weights_answers.get(),
             trained_from: st.limiter.trained_from(),
             persistence: st.persist.as_ref().map(segments::Persist::stats),
@@ -427,7 +446,7 @@ impl Server {
             w.pump(|_| true)?;
             (st.m.weights_answers).follow(&mut st.weights_answers, w.answered());
         }
-        while st.limiter.can_insert(1) && io.transitions.take_one(|b| st.ingest(b))? {}
+        while st.limiter.can_insert(1) && io.transitions.take_one_from(|o, b| st.ingest(o, b))? {}
         st.acknowledge(&io.acks);
         st.links.expire();
         for e in st.links.take_events() {
@@ -443,7 +462,7 @@ impl Server {
         }
         io.priorities.drain(|b| st.update_priorities(b))?;
         io.requests.drain(|b| st.request(b))?;
-        io.control.drain(|b| st.control(b))?;
+        io.control.drain_from(|o, b| st.control(o, b))?;
         for report in st.eval_reports.drain(..) {
             if let Err(e) = io.eval_reports.send(&report) {
                 tracing::warn!(error = %e, "an evaluation report was not passed to the learner");
@@ -596,7 +615,16 @@ impl State {
     fn acknowledge(&mut self, acks: &Sender) {
         let due = |s: &Stream| s.ack_due || s.last_ack.elapsed() >= ACK_EVERY;
         let evaluator = self.links.evaluator();
-        for (&actor, s) in self.streams.iter_mut().filter(|(_, s)| due(s)) {
+        let Ok(ids) = self.identities.lock() else {
+            return;
+        };
+        // A stream a restarted replay recovered is acknowledged once its actor is back (its
+        // hello): until then the actor hears nothing and says hello again.
+        let streams = self
+            .streams
+            .iter_mut()
+            .filter(|(a, s)| due(s) && ids.held(**a));
+        for (&actor, s) in streams {
             s.ack_due = false;
             s.last_ack = Instant::now();
             Ack {
@@ -638,22 +666,52 @@ impl State {
     }
 
     fn reject(&mut self, service: Service, e: &WireError) {
+        self.refuse(service, e.reason(), e)
+    }
+
+    /// Counts a message refused for `reason`; the first of each kind is logged, the counter
+    /// tells how many followed.
+    fn refuse(&mut self, service: Service, reason: &'static str, why: &dyn std::fmt::Display) {
         self.rejected += 1;
-        let c = self.m.rejected(service, e.reason());
+        let c = self.m.rejected(service, reason);
         if c.get() == 0 {
-            // The first of each kind is logged; the counter tells how many followed.
-            tracing::warn!(service = service.name(), error = %e, "message rejected");
+            tracing::warn!(service = service.name(), error = %why, "message rejected");
         }
         c.inc(1);
     }
 
-    fn ingest(&mut self, bytes: &[u8]) {
+    /// Whether `origin` may speak for `actor` ([`crate::identity`]); if not, nothing of `actor`
+    /// is touched, and the message is refused as `not_its_actor` (another process holds it)
+    /// or counted as unclaimed (nobody does yet).
+    fn speaks_for(&mut self, service: Service, origin: Origin, actor: u32) -> bool {
+        use crate::identity::Speaks;
+        let speaks = match self.identities.lock() {
+            Ok(mut ids) => ids.speaks_for(origin, actor),
+            Err(_) => Speaks::Unclaimed,
+        };
+        match speaks {
+            Speaks::Yes => return true,
+            Speaks::Unclaimed => self.m.unclaimed.inc(1),
+            Speaks::NotItsActor => {
+                let why = format!(
+                    "{origin:?} sent a message as actor {actor}, which another process holds"
+                );
+                self.refuse(service, "not_its_actor", &why);
+            }
+        }
+        false
+    }
+
+    fn ingest(&mut self, origin: Origin, bytes: &[u8]) {
         // Read in place from shared memory: the only copy is into the replay's storage.
         let batch = match TransitionBatch::view(bytes, &self.expect) {
             Ok(b) => b,
             Err(e) => return self.reject(Service::Transitions, &e),
         };
         let b = batch.batch();
+        if !self.speaks_for(Service::Transitions, origin, b.actor) {
+            return;
+        }
         self.links.received(b.actor, bytes.len());
         match self.stream(b.actor, b.stream).takes(b.stream, b.seq) {
             None => return,
@@ -718,12 +776,19 @@ impl State {
         }
     }
 
-    fn control(&mut self, bytes: &[u8]) {
+    fn control(&mut self, origin: Origin, bytes: &[u8]) {
         let kind = apex_proto::wire::Header::peek(bytes).map(|h| h.kind);
         match kind {
             Ok(Kind::Hello) => match Hello::decode(bytes, self.expect.run) {
                 Ok(h) => match h.check(self.spec_hash, None) {
                     Ok(()) => {
+                        let claimed = match self.identities.lock() {
+                            Ok(mut ids) => ids.claim(origin, &h),
+                            Err(_) => Err("the replay is stopping".into()),
+                        };
+                        if let Err(why) = claimed {
+                            return self.refuse(Service::Control, "not_its_actor", &why);
+                        }
                         self.refused.remove(&h.id);
                         // Acknowledged from now on, before its first batch is taken: an
                         // actor that hears nothing takes the link to be down.
@@ -749,6 +814,7 @@ impl State {
                 Err(e) => self.reject(Service::Control, &e),
             },
             Ok(Kind::Heartbeat) => match Heartbeat::decode(bytes, self.expect.run) {
+                Ok(hb) if !self.speaks_for(Service::Control, origin, hb.actor) => {}
                 Ok(hb) => {
                     self.links.heartbeat(&hb, bytes.len());
                     // Answered at once, so the echo times the link, not the ack period.
@@ -760,6 +826,7 @@ impl State {
             },
             // Checked here, passed on to the learner as it came.
             Ok(Kind::EvalReport) => match EvalReport::decode(bytes, self.expect.run) {
+                Ok(r) if !self.speaks_for(Service::Control, origin, r.actor) => {}
                 Ok(r) => {
                     tracing::debug!(actor = r.actor, id = r.id, "evaluation report");
                     self.eval_reports.push(bytes.to_vec());

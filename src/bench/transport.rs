@@ -102,8 +102,12 @@ impl Setup {
             if link != NetLink::Tcp {
                 let d = dir.path().join("certs");
                 apex_transport::certs::init(&d)?;
-                apex_transport::certs::issue(&d, "learner", &[host.to_string()])?;
-                apex_transport::certs::issue(&d, "bench", &[])?;
+                use apex_transport::certs::{DAYS, Holder, issue};
+                let router = Holder::Router {
+                    hosts: vec![host.to_string()],
+                };
+                issue(&d, "learner", &router, DAYS)?;
+                issue(&d, "bench", &Holder::Actor, DAYS)?;
                 let t = files(&d, "learner");
                 config += &format!(
                     "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",

@@ -604,3 +604,29 @@ pub fn check_accounts(stats: &serde_json::Value, actors: &[PathBuf]) {
     assert!(held <= collected, "{held} rows from {collected}: {stats}");
     assert!(held + unacknowledged + lost >= collected, "{stats}");
 }
+
+/// `apex certs init` and `apex certs issue` in `dir`, through the command; `learner` (the
+/// replay's host here) gets the router's certificate.
+pub fn certs(dir: &Path, names: &[&str]) {
+    let d = dir.to_str().expect("a UTF-8 path");
+    let out = apex(&["certs", "init", "--dir", d], Duration::from_secs(30));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for name in names {
+        let router = (*name == "learner").then_some("--router");
+        let args = ["certs", "issue", name, "--dir", d];
+        let out = apex(
+            &[&args[..], router.as_slice()].concat(),
+            Duration::from_secs(30),
+        );
+        assert!(out.status.success(), "{}", text(&out.stderr));
+    }
+}
+
+/// The TLS files of `name` in the certificate directory `dir`.
+pub fn tls_files(dir: &Path, name: &str) -> apex_transport::TlsFiles {
+    apex_transport::TlsFiles {
+        ca: dir.join("ca.pem"),
+        cert: dir.join(format!("{name}.pem")),
+        key: dir.join(format!("{name}.key")),
+    }
+}

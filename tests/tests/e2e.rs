@@ -5,6 +5,7 @@ mod apex_mode;
 mod checkpoint;
 mod cli;
 mod env_bridge;
+mod fleet;
 mod learning;
 mod mujoco_envs;
 mod multi_host;

@@ -23,7 +23,7 @@ fn log_of(dir: &Path, name: &str) -> String {
 fn certs(dir: &Path, hosts: usize) -> impl Fn(&str) -> [String; 6] {
     let certs = dir.join("certs");
     let c = certs.to_str().unwrap();
-    let mut learner = vec!["certs", "issue", "learner", "--dir", c];
+    let mut learner = vec!["certs", "issue", "learner", "--router", "--dir", c];
     let addrs: Vec<String> = (1..=hosts).map(Hosts::learner_addr).collect();
     for a in &addrs {
         learner.extend(["--host", a.as_str()]);
@@ -50,6 +50,19 @@ fn certs(dir: &Path, hosts: usize) -> impl Fn(&str) -> [String; 6] {
             f("key"),
         ]
     }
+}
+
+/// Waits for the run (its launcher) and then its actor (its log `dir/<actor_log>`) to end, both
+/// with success.
+fn both_end_well(dir: &Path, launcher: &mut Child, actor: &mut Child, actor_log: &str) {
+    let status = wait_for("the run to finish", Duration::from_secs(600), || {
+        launcher.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "apex train: {}", log_of(dir, "train.log"));
+    let status = wait_for("the actor to exit", Duration::from_secs(30), || {
+        actor.0.try_wait().ok().flatten()
+    });
+    assert!(status.success(), "{}", log_of(dir, actor_log));
 }
 
 /// `apex train` on the learner's host with no actors of its own, listening for remote ones
@@ -433,18 +446,7 @@ fn a_python_env_on_another_host_trains_over_tls_and_outlives_its_server_killed_m
         actor_log().contains("the env server is gone").then_some(())
     });
     let _again = pendulum_server(&hosts.actors[0], &name, &server_log);
-    let status = wait_for("the run to finish", Duration::from_secs(600), || {
-        launcher.0.try_wait().ok().flatten()
-    });
-    assert!(
-        status.success(),
-        "apex train: {}",
-        log_of(dir.path(), "train.log")
-    );
-    let status = wait_for("the actor to exit", Duration::from_secs(30), || {
-        actor.0.try_wait().ok().flatten()
-    });
-    assert!(status.success(), "{}", actor_log());
+    both_end_well(dir.path(), &mut launcher, &mut actor, "actor.log");
     let spec = read_json(&run, "spec.json");
     assert_eq!(spec["env_id"], env.as_str(), "{spec}");
     let summary = read_json(&run, "summary.json");
@@ -469,4 +471,50 @@ fn a_python_env_on_another_host_trains_over_tls_and_outlives_its_server_killed_m
     assert!(received <= collected, "{received} > {collected}: {stats}");
     assert!(received + not_taken >= collected, "{stats} {s}");
     assert_eq!(stats["acl_denied"], 0, "{stats}");
+}
+
+#[test]
+fn an_actor_whose_first_join_question_meets_a_dead_link_waits_and_joins_when_it_is_back() {
+    let hosts = Hosts::new("join", 1);
+    let dir = tempfile::tempdir().unwrap();
+    let tls = certs(dir.path(), 1);
+    let run = dir.path().join("run");
+    let id = test_run_id("join");
+    let mut launcher = learner(&hosts, dir.path(), &id, tls("learner"), &[]);
+    wait_for("the run's replay", Duration::from_secs(120), || {
+        apex_process::endpoint(&run, "replay")
+    });
+    // The link is down from the actor's start (its session and its first join question) on,
+    // for 8 s.
+    hosts.set_link(1, false);
+    let cut = Instant::now();
+    let endpoint = format!("tls/{}:{PORT}", Hosts::learner_addr(1));
+    let mut actor = Child::spawn(
+        Hosts::command(&hosts.actors[0], &bin("apex-actor"))
+            .args(["--connect", &endpoint, "--run-id", &id])
+            .args(tls("robot-1"))
+            .args(["--actor-id", "101"])
+            .arg("--run-dir")
+            .arg(dir.path().join("actor-1"))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.path().join("actor-1.log")).unwrap()),
+    );
+    wait_for("the actor to say it waits", Duration::from_secs(30), || {
+        let log = log_of(dir.path(), "actor-1.log");
+        log.contains("waiting for the replay of run").then_some(())
+    });
+    std::thread::sleep(Duration::from_secs(8).saturating_sub(cut.elapsed()));
+    assert!(
+        actor.0.try_wait().unwrap().is_none(),
+        "{}",
+        log_of(dir.path(), "actor-1.log")
+    );
+    hosts.set_link(1, true);
+    wait_for("the actor to join", Duration::from_secs(60), || {
+        log_of(dir.path(), "actor-1.log")
+            .contains("joined the run")
+            .then_some(())
+    });
+    both_end_well(dir.path(), &mut launcher, &mut actor, "actor-1.log");
 }

@@ -6,10 +6,11 @@ use apex_proto::wire::{Header, RunInfo, VERSION};
 use apex_proto::{RunId, Service};
 use apex_telemetry::{fetch, scrape_value};
 use apex_tests::{
-    Child, actor_hello, apex, apex_bin, bin, check_accounts, free_port, kill_test_config, pid_of,
-    read_json, run_bin, signal, spawn_replay, start_replay, test_run_id, text, wait_for,
+    Child, actor_hello, apex, apex_bin, bin, certs, check_accounts, free_port, kill_test_config,
+    pid_of, read_json, run_bin, signal, spawn_replay, start_replay, test_run_id, text,
+    tls_files as tls, wait_for,
 };
-use apex_transport::{Link, TlsFiles, TransportConfig, TransportError};
+use apex_transport::{Link, TransportConfig, TransportError};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -336,28 +337,6 @@ fn a_remote_actor_whose_build_steps_another_env_than_the_run_exits_78() {
     assert!(server.terminate(Duration::from_secs(10)).is_some());
 }
 
-/// `apex certs init` and `apex certs issue` in `dir`, through the command.
-fn certs(dir: &Path, names: &[&str]) {
-    let d = dir.to_str().unwrap();
-    let out = apex(&["certs", "init", "--dir", d], Duration::from_secs(30));
-    assert!(out.status.success(), "{}", text(&out.stderr));
-    for name in names {
-        let out = apex(
-            &["certs", "issue", name, "--dir", d],
-            Duration::from_secs(30),
-        );
-        assert!(out.status.success(), "{}", text(&out.stderr));
-    }
-}
-
-fn tls(dir: &Path, name: &str) -> TlsFiles {
-    TlsFiles {
-        ca: dir.join("ca.pem"),
-        cert: dir.join(format!("{name}.pem")),
-        key: dir.join(format!("{name}.key")),
-    }
-}
-
 /// A replay alone on a TLS `endpoint`, with the learner's certificate of `certs`.
 fn tls_replay(
     dir: &Path,
@@ -478,7 +457,7 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
     let id = test_run_id("acl");
     let run = RunId::new(&id).unwrap();
     let (mut server, addr) = tls_replay(dir.path(), &id, &[&endpoint], &certs_dir);
-    let remote = |name: &str| {
+    let remote = |name: &str, actor: u32| {
         let cfg = TransportConfig {
             tls: Some(tls(&certs_dir, name)),
             ..Default::default()
@@ -488,14 +467,14 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
         });
         // Up once the join question is answered.
         wait_for("the join answer", Duration::from_secs(30), || {
-            let hello = actor_hello(run.hash(), 7, 0);
+            let hello = actor_hello(run.hash(), actor, 0);
             link.ask(Service::Join, &hello, Duration::from_secs(2))
                 .ok()
                 .flatten()
         });
         link
     };
-    let (honest, intruder) = (remote("robot-1"), remote("robot-2"));
+    let (honest, intruder) = (remote("robot-1", 7), remote("robot-2", 8));
     // The learner's side, on the replay's host: the replay relays its weights.
     let learner = Link::new(&run, &TransportConfig::default(), "acl-test-learner").unwrap();
     let weights_in = honest.receiver(Service::Weights).unwrap();
@@ -504,12 +483,16 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
         learner.sender(Service::Weights).unwrap(),
         intruder.sender(Service::Weights).unwrap(),
     );
-    let peek = intruder.receiver(Service::Transitions).unwrap();
+    // Its subscription to transitions (its own name's: another's never meet a subscriber of
+    // its session) is refused too, and counted below.
+    let _peek = intruder.receiver(Service::Transitions).unwrap();
     // Serving weights is publishing them when actors pull: its queryable must be refused too.
     let _served = intruder
-        .serve(Service::Weights, |_| Ok(b"weights of an intruder".to_vec()))
+        .serve(Service::Weights, |_, _| {
+            Ok(b"weights of an intruder".to_vec())
+        })
         .unwrap();
-    let (mut got_real, mut got_fake, mut peeked) = (0, 0, 0);
+    let (mut got_real, mut got_fake) = (0, 0);
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(20)
         && (got_real < 5 || start.elapsed() < Duration::from_secs(3))
@@ -524,12 +507,10 @@ fn an_actor_with_a_valid_certificate_may_not_publish_weights_or_read_transitions
                 _ => got_fake += 1,
             })
             .unwrap();
-        peeked += peek.drain(|_| ()).unwrap();
     }
     // The learner's weights reach the actor, so the path works; the intruder's never do.
     assert!(got_real >= 5, "the learner's weights did not arrive");
     assert_eq!(got_fake, 0, "an actor published weights");
-    assert_eq!(peeked, 0, "an actor read another's transitions");
     // Its subscription and its queryable are refused and counted (its puts may not even
     // leave its host: no one subscribes to weights).
     wait_for(

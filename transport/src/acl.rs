@@ -4,22 +4,27 @@
 //! Every client of the router (the replay's process) is on another host — the processes of
 //! the run's own host use shared memory, and the replay itself is the router's own session,
 //! which access control does not judge. A client is authenticated by its certificate when the
-//! run uses TLS, but it is still only an actor: it may put transitions and control (hello,
-//! heartbeats), subscribe to stop and acknowledgements, and ask to join and for newer
-//! weights (the replay answers; see [`crate::net`]); it sees which of those have a receiver.
-//! Anything else is denied: it cannot publish or serve weights, read other actors'
-//! transitions, or reach sampling (which never leaves the host anyway). Wildcard
-//! subscriptions (`apex/**`) are denied too, since a rule must cover the whole key
-//! expression.
+//! run uses TLS, and its certificate's common name is its identity: each name of the run's
+//! fleet is a subject of its own that may put transitions and control and ask to join only
+//! under key expressions of its name ([`named`]), so zenoh itself refuses a put under
+//! another's. Every name may also subscribe to stop and acknowledgements, ask for newer weights
+//! (the replay answers; see [`crate::net`]), and see which of those have a receiver. Anything
+//! else is denied: it cannot publish or serve weights, read transitions, or reach sampling
+//! (which never leaves the host anyway). Wildcard subscriptions (`apex/**`) are denied too,
+//! since a rule must cover the whole key expression. Without TLS there is no identity: one
+//! subject for anyone, under any name.
 //!
-//! zenoh reports its decisions only as `trace` events of its access-control module; [`layer`]
-//! is that module's one trace subscriber. It counts the refusals of real messages
-//! ([`denied`], the replay's `apex_replay_acl_denied_total`) and keeps the first of each kind
-//! with the peer's identity (interface, certificate name, link, zenoh id) for the replay to
-//! log ([`take_refusals`]). zenoh also decides every kind of message for a key expression
-//! ahead, when a peer declares it (its cache): those nine decisions follow a "caching
-//! permissions" event on the same thread, and are not counted — which needs each peer to
-//! match one subject (one decision per kind).
+//! zenoh 1.10 reports its decisions only as `trace` events of its access-control module (its
+//! drop statistics need its `stats` feature and its admin space, both off here); [`layer`] is
+//! that module's one trace subscriber. It counts the refusals of real messages ([`denied`], the
+//! replay's `apex_replay_acl_denied_total`) and keeps the first of each kind with the peer's
+//! identity (interface, certificate name, link, zenoh id) for the replay to log
+//! ([`take_refusals`]). This reads zenoh's words, so it is pinned twice: zenoh's version is
+//! exact (`=1.10.2`), and `remote_actors::an_actor_with_a_valid_certificate_may_not_publish_…`
+//! fails when a refusal is no longer counted. zenoh also decides every kind of message for a
+//! key expression ahead, when a peer declares it (its cache): those nine decisions follow a
+//! "caching permissions" event on the same thread, and are not counted — which needs each peer
+//! to match one subject (one decision per kind): one name, one subject.
 
 use apex_proto::{RunId, Service};
 use serde_json::{Value, json};
@@ -32,39 +37,83 @@ use tracing_subscriber::Layer;
 use tracing_subscriber::filter::Targets;
 use tracing_subscriber::layer::Context;
 
-/// The router's `access_control` section for `run`.
-pub(crate) fn config(run: &RunId) -> Value {
+/// Who may act on the router: the names of a run's certificates, one subject each, or (no
+/// TLS) anyone, under any name.
+pub(crate) enum Fleet<'a> {
+    Names(&'a [String]),
+    Anyone,
+}
+
+/// The router's `access_control` section for `run`. An actor's transitions, control and join
+/// question go to key expressions of its name (`apex/<run>/transitions/<name>`, [`named`]):
+/// each name is a subject of its own, matched by its certificate's common name, that may put
+/// and ask only under its name. What every actor shares (weights, stop, acks) is one set of
+/// rules for all.
+pub(crate) fn config(run: &RunId, fleet: &Fleet) -> Value {
     use Service::*;
-    let rule = |id: &str, flow: &str, messages: &[&str], services: &[Service]| {
-        let keys: Vec<String> = services.iter().map(|&s| run.service(s)).collect();
-        json!({ "id": id, "flows": [flow], "messages": messages, "permission": "allow", "key_exprs": keys })
-    };
-    let rules = [
-        rule("remote-sends", "ingress", &["put"], &[Transitions, Control]),
+    let rule = |id: &str, flow: &str, messages: &[&str], keys: Vec<String>| json!({ "id": id, "flows": [flow], "messages": messages, "permission": "allow", "key_exprs": keys });
+    let keys = |services: &[Service]| services.iter().map(|&s| run.service(s)).collect();
+    let any_name = |services: &[Service]| services.iter().map(|&s| named(run, s, "*")).collect();
+    let mut rules = vec![
         rule(
-            "remote-subscribes",
+            "subscribe",
             "ingress",
             &["declare_subscriber"],
-            &[Stop, Acks],
+            keys(&[Stop, Acks]),
         ),
-        rule("remote-asks", "ingress", &["query"], &[Join, Weights]),
-        rule("remote-receives", "egress", &["put"], &[Stop, Acks]),
-        rule("remote-is-answered", "egress", &["reply"], &[Join, Weights]),
+        rule("ask-weights", "ingress", &["query"], keys(&[Weights])),
+        rule("receive", "egress", &["put"], keys(&[Stop, Acks])),
         rule(
-            "remote-sees-receivers",
+            "is-answered",
+            "egress",
+            &["reply"],
+            [keys(&[Weights]), any_name(&[Join])].concat(),
+        ),
+        rule(
+            "sees-receivers",
             "egress",
             &["declare_subscriber", "declare_queryable"],
-            &[Transitions, Control, Join, Weights],
+            [keys(&[Weights]), any_name(&[Transitions, Control, Join])].concat(),
         ),
     ];
-    let ids: Vec<&Value> = rules.iter().map(|r| &r["id"]).collect();
+    let shared: Vec<Value> = rules.iter().map(|r| r["id"].clone()).collect();
+    let names: Vec<&str> = match fleet {
+        Fleet::Names(names) => names.iter().map(String::as_str).collect(),
+        Fleet::Anyone => vec!["*"],
+    };
+    let (mut subjects, mut policies) = (Vec::new(), Vec::new());
+    for (i, name) in names.iter().enumerate() {
+        let (sends, asks) = (format!("sends-{i}"), format!("asks-{i}"));
+        let own = |services: &[Service]| services.iter().map(|&s| named(run, s, name)).collect();
+        rules.push(rule(
+            &sends,
+            "ingress",
+            &["put"],
+            own(&[Transitions, Control]),
+        ));
+        rules.push(rule(&asks, "ingress", &["query"], own(&[Join])));
+        let subject = format!("actor-{i}");
+        subjects.push(match fleet {
+            Fleet::Names(_) => json!({ "id": subject, "cert_common_names": [name] }),
+            Fleet::Anyone => json!({ "id": subject }),
+        });
+        let mut ids = shared.clone();
+        ids.extend([json!(sends), json!(asks)]);
+        policies.push(json!({ "rules": ids, "subjects": [subject] }));
+    }
     json!({
         "enabled": true,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{ "id": "remote" }],
-        "policies": [{ "rules": ids, "subjects": ["remote"] }],
+        "subjects": subjects,
+        "policies": policies,
     })
+}
+
+/// The key expression of `service` for the actor named `name` (its certificate's common name),
+/// or for all of them (`*`).
+pub(crate) fn named(run: &RunId, service: Service, name: &str) -> String {
+    format!("{}/{name}", run.service(service))
 }
 
 /// zenoh's access-control module, whose `trace` events carry its decisions.

@@ -28,6 +28,15 @@ pub struct TransportConfig {
     /// zenoh's defaults (buffer sizes, lease); apex's own settings (mode, endpoints, scouting
     /// off) are applied on top. See `deploy/zenoh/learner.json5`.
     pub zenoh_config: Option<PathBuf>,
+    /// The names (certificates' common names) that may act in this run over TLS: each gets
+    /// its own key expressions and access-control subject, so no certificate can act as
+    /// another. Empty (the default): the name of every certificate beside `tls.ca` (where
+    /// `apex certs issue` and `apex certs sign` write them), read when the replay starts.
+    pub fleet: Vec<String>,
+    /// The largest message the router takes from another host, set by the replay from its run
+    /// (its largest transition batch); not a config key. `None`: zenoh's 1 GiB.
+    #[serde(skip)]
+    pub largest_message: Option<usize>,
     /// Allow plaintext `tcp/` endpoints on addresses other than loopback (logged as a warning
     /// on every start): anyone on that network could join the run or read its weights.
     pub insecure: bool,
@@ -44,6 +53,8 @@ impl Default for TransportConfig {
             run_id: None,
             zenoh_config: None,
             tls: None,
+            fleet: Vec::new(),
+            largest_message: None,
             insecure: false,
         }
     }

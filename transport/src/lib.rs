@@ -42,7 +42,7 @@ mod ipc;
 pub mod net;
 
 pub use config::{TlsFiles, TransportConfig, secured};
-pub use net::Served;
+pub use net::{INSECURE, Served};
 
 use apex_proto::wire::Role;
 use apex_proto::{RunId, Service};
@@ -67,6 +67,8 @@ pub enum TransportError {
     },
     #[error("refused by the run: {0}")]
     Refused(String),
+    #[error(transparent)]
+    Cert(#[from] certs::CertError),
     #[error(
         "TLS handshake with {endpoint} refused: {why} (CA {}, certificate {}: are they the run's CA and a certificate it issued, from `apex certs`?)",
         ca.display(),
@@ -84,8 +86,21 @@ impl TransportError {
     /// Whether the run refused this side (its version, env or certificate): asking again as it
     /// is gets the same answer, unlike a link that is down or a side not up yet.
     pub fn is_refusal(&self) -> bool {
-        matches!(self, Self::Refused(_) | Self::Tls { .. })
+        matches!(self, Self::Refused(_) | Self::Tls { .. } | Self::Cert(_))
     }
+}
+
+/// Where a message came from, as its carrier knows it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Origin<'a> {
+    /// A process of this host (shared memory): the run's own, trusted.
+    Host,
+    /// An actor of another host, under the name its link authenticated: its certificate's
+    /// common name, which the router's access control ties to the key the message came on
+    /// ([`INSECURE`] on a plaintext link, where anyone may say anything).
+    Peer(&'a str),
+    /// The run's router, to a process of another host.
+    Router,
 }
 
 pub(crate) fn ipc_err(
@@ -227,12 +242,12 @@ impl Link {
         }
     }
 
-    /// Answers `service`'s questions from other hosts with `handler` (`Err(text)` refuses
-    /// with that text); `None` on a link that reaches no other host.
+    /// Answers `service`'s questions from other hosts with `handler`, given who asked
+    /// (`Err(text)` refuses with that text); `None` on a link that reaches no other host.
     pub fn serve(
         &self,
         service: Service,
-        handler: impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static,
+        handler: impl Fn(Origin, &[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static,
     ) -> Result<Option<Served>, TransportError> {
         self.net
             .as_ref()
@@ -488,8 +503,13 @@ impl Receiver {
     /// Hands every queued message to `f`, from this host (in place in shared memory) and
     /// from others; returns how many.
     pub fn drain(&self, mut f: impl FnMut(&[u8])) -> Result<usize, TransportError> {
+        self.drain_from(|_, b| f(b))
+    }
+
+    /// [`Receiver::drain`], saying where each message came from.
+    pub fn drain_from(&self, mut f: impl FnMut(Origin, &[u8])) -> Result<usize, TransportError> {
         let mut n = match &self.ipc {
-            Some(r) => r.drain(&mut f)?,
+            Some(r) => r.drain(&mut |b: &[u8]| f(Origin::Host, b))?,
             None => 0,
         };
         if let Some(r) = &self.net {
@@ -508,20 +528,26 @@ impl Receiver {
 
     /// Hands at most one queued message to `f`; returns whether there was one.
     pub fn take_one(&self, f: impl FnOnce(&[u8])) -> Result<bool, TransportError> {
+        self.take_one_from(|_, b| f(b))
+    }
+
+    /// [`Receiver::take_one`], saying where the message came from.
+    pub fn take_one_from(&self, f: impl FnOnce(Origin, &[u8])) -> Result<bool, TransportError> {
         let mut f = Some(f);
-        let mut call = |b: &[u8]| {
+        let mut call = |o: Origin, b: &[u8]| {
             if let Some(f) = f.take() {
-                f(b)
+                f(o, b)
             }
         };
         let net_first = self.net_first.replace(!self.net_first.get());
-        let from_net =
-            |call: &mut dyn FnMut(&[u8])| self.net.as_ref().is_some_and(|r| r.take_one(call));
+        let from_net = |call: &mut dyn FnMut(Origin, &[u8])| {
+            self.net.as_ref().is_some_and(|r| r.take_one(call))
+        };
         if net_first && from_net(&mut call) {
             return Ok(true);
         }
         if let Some(r) = &self.ipc
-            && r.take_one(&mut call)?
+            && r.take_one(&mut |b: &[u8]| call(Origin::Host, b))?
         {
             return Ok(true);
         }

@@ -22,7 +22,8 @@
 //! versions, always the newest, and nobody waits on it; a restarted or reconnected actor gets
 //! the current weights at once.
 
-use crate::{TlsFiles, TransportConfig, TransportError};
+use crate::acl::{Fleet, named};
+use crate::{Origin, TlsFiles, TransportConfig, TransportError};
 use apex_proto::{RunId, Service};
 use std::collections::VecDeque;
 use std::path::Path;
@@ -55,6 +56,19 @@ pub const ASK_NEWER: Duration = Duration::from_secs(5);
 /// How long a weights answer may take to reach its asker's link: 20 MB needs about 3 Mbit/s.
 pub const ANSWER_WITHIN: Duration = Duration::from_secs(60);
 
+/// The name a process of another host acts under on a plaintext link: there is no
+/// certificate to tell one from another.
+pub const INSECURE: &str = "insecure";
+
+/// The services whose key expressions carry the sender's name ([`crate::acl::named`]): what an
+/// actor sends and asks. Everything else is one key for the whole run.
+fn keyed(service: Service) -> bool {
+    matches!(
+        service,
+        Service::Transitions | Service::Control | Service::Join
+    )
+}
+
 /// The services that cross hosts; every other one stays on the host (iceoryx2).
 pub(crate) fn carried(service: Service) -> bool {
     matches!(
@@ -76,6 +90,7 @@ pub(crate) fn config(
     side: &Side,
     file: Option<&Path>,
     tls: Option<&TlsFiles>,
+    (fleet, largest): (&Fleet, Option<usize>),
 ) -> Result<zenoh::Config, TransportError> {
     let mut c = match file {
         Some(path) => zenoh::Config::from_file(path).map_err(|e| TransportError::Net {
@@ -102,7 +117,11 @@ pub(crate) fn config(
         ("adminspace/enabled", "false".into()),
     ];
     if let Side::Listen(_) = side {
-        settings.push(("access_control", crate::acl::config(run).to_string()));
+        settings.push(("access_control", crate::acl::config(run, fleet).to_string()));
+        // A peer's message is reassembled up to this size, and dropped past it.
+        if let Some(most) = largest {
+            settings.push(("transport/link/rx/max_message_size", most.to_string()));
+        }
         // zenoh gives a blocking message one deadline to enter the link's queue whole, all its
         // fragments (`zenoh-transport` `common/pipeline.rs`, `WaitTime`), and closes the link
         // past it: at its 5 s a 20 MB weights answer never reached an actor behind 12 Mbit/s.
@@ -123,6 +142,9 @@ pub(crate) fn config(
             ("transport/link/tls/connect_certificate", path(&t.cert)),
             ("transport/link/tls/connect_private_key", path(&t.key)),
             ("transport/link/tls/enable_mtls", "true".into()),
+            // A peer whose certificate expires is let go; a renewed one (the same name in the
+            // same files) is read when its link opens again.
+            ("transport/link/tls/close_link_on_expiration", "true".into()),
         ]);
     }
     for (k, v) in settings {
@@ -139,6 +161,26 @@ pub(crate) struct Net {
     session: Session,
     run: RunId,
     cfg: TransportConfig,
+    /// Whose key expressions this side uses for what actors send: its own name (a client), or
+    /// every name (`*`, the router).
+    name: String,
+}
+
+/// The names that may act on the router of `cfg`: with TLS, `cfg.fleet` or the certificates
+/// beside the CA's; without, anyone.
+fn fleet(cfg: &TransportConfig) -> Result<Vec<String>, TransportError> {
+    let Some(tls) = &cfg.tls else {
+        return Ok(Vec::new());
+    };
+    if !cfg.fleet.is_empty() {
+        return Ok(cfg.fleet.clone());
+    }
+    let dir = tls.ca.parent().unwrap_or(Path::new("."));
+    let names = crate::certs::names_in(dir)?;
+    if names.is_empty() {
+        tracing::warn!(dir = %dir.display(), "no certificates beside the CA's and no transport.fleet: no actor of another host can act in this run");
+    }
+    Ok(names)
 }
 
 impl Net {
@@ -147,7 +189,27 @@ impl Net {
         cfg: &TransportConfig,
         side: &Side,
     ) -> Result<Self, TransportError> {
-        let c = config(run, side, cfg.zenoh_config.as_deref(), cfg.tls.as_ref())?;
+        let (names, name) = match (side, &cfg.tls) {
+            (Side::Listen(_), _) => (fleet(cfg)?, "*".to_string()),
+            // An expired or unreadable certificate is refused here, with its reason.
+            (Side::Connect(_), Some(tls)) => (Vec::new(), crate::certs::common_name(&tls.cert)?),
+            (Side::Connect(_), None) => (Vec::new(), INSECURE.to_string()),
+        };
+        let who = match &cfg.tls {
+            Some(_) => Fleet::Names(&names),
+            None => Fleet::Anyone,
+        };
+        if let (Side::Listen(_), Fleet::Names(n)) = (side, &who) {
+            tracing::info!(fleet = ?n, "the names that may act in this run from other hosts");
+        }
+        let limits = (&who, cfg.largest_message);
+        let c = config(
+            run,
+            side,
+            cfg.zenoh_config.as_deref(),
+            cfg.tls.as_ref(),
+            limits,
+        )?;
         // A certificate the router will never take is an error now, not retries for ever (the
         // handshake checks the router's name as zenoh does, unless the user's file said not to).
         if let (Side::Connect(endpoints), Some(tls)) = (side, &cfg.tls)
@@ -165,11 +227,15 @@ impl Net {
             session,
             run: run.clone(),
             cfg: cfg.clone(),
+            name,
         })
     }
 
     fn key(&self, service: Service) -> String {
-        self.run.service(service)
+        match keyed(service) {
+            true => named(&self.run, service, &self.name),
+            false => self.run.service(service),
+        }
     }
 
     pub(crate) fn sender(&self, service: Service) -> Result<NetSender, TransportError> {
@@ -211,15 +277,9 @@ impl Net {
                     .and_then(|p| <[u8; 8]>::try_from(p.to_bytes().as_ref()).ok())
                     .map_or(0, u64::from_le_bytes);
                 let Ok(mut o) = held.lock() else { return };
-                match o.newest.clone() {
-                    Some(bytes) if o.serial > have => {
-                        o.answered += 1;
-                        answer(query, o.serial, bytes);
-                    }
-                    _ => {
-                        o.waiting.retain(|(asked, _)| asked.elapsed() < ASK_NEWER);
-                        o.waiting.push((std::time::Instant::now(), query));
-                    }
+                match o.newest.is_some() && o.serial > have {
+                    true => o.answer(query),
+                    false => o.wait(query),
                 }
             })
             .wait()
@@ -245,8 +305,15 @@ impl Net {
             _ => (64, true),
         };
         let inbox = Arc::new(Inbox {
-            queue: Mutex::new(VecDeque::new()),
+            queue: Mutex::new(Queued::default()),
             cap,
+            // One sender's share: the window of half the actors the run takes, for a host
+            // whose actors share a certificate; a quarter of the control queue.
+            per_sender: match service {
+                Service::Transitions => cap.div_ceil(2),
+                _ => cap.div_ceil(4),
+            },
+            per_sender_bytes: PER_SENDER_BYTES,
             overwrite,
             overflowed: AtomicU64::new(0),
             wake,
@@ -263,7 +330,10 @@ impl Net {
         let subscriber = self
             .session
             .declare_subscriber(key.clone())
-            .callback(move |sample| into.push(sample.payload().clone()))
+            .callback(move |sample| {
+                let name = keyed(service).then(|| sender_name(sample.key_expr().as_str()));
+                into.push(sample.payload().clone(), name)
+            })
             .wait()
             .map_err(net(format!("subscriber on {key}")))?;
         Ok(NetReceiver {
@@ -274,12 +344,13 @@ impl Net {
         })
     }
 
-    /// Answers queries on `service` with `handler`: `Ok(bytes)` is the reply, `Err(text)` a
-    /// refusal the asker reads as [`TransportError::Refused`].
+    /// Answers queries on `service` with `handler` (given the asker's name, [`Origin::Peer`]):
+    /// `Ok(bytes)` is the reply, `Err(text)` a refusal the asker reads as
+    /// [`TransportError::Refused`].
     pub(crate) fn serve(
         &self,
         service: Service,
-        handler: impl Fn(&[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static,
+        handler: impl Fn(Origin, &[u8]) -> Result<Vec<u8>, String> + Send + Sync + 'static,
     ) -> Result<Served, TransportError> {
         let key = self.key(service);
         let queryable = self
@@ -287,7 +358,12 @@ impl Net {
             .declare_queryable(key.clone())
             .callback(move |query| {
                 let asked = query.payload().map(|p| p.to_bytes().into_owned());
-                let _ = match handler(asked.as_deref().unwrap_or(&[])) {
+                let name = sender_name(query.key_expr().as_str());
+                let origin = match keyed(service) {
+                    true => Origin::Peer(&name),
+                    false => Origin::Router,
+                };
+                let _ = match handler(origin, asked.as_deref().unwrap_or(&[])) {
                     Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
                     Err(text) => query.reply_err(text).wait(),
                 };
@@ -355,13 +431,46 @@ impl NetSender {
     }
 }
 
+/// Answers on their way at most: each holds a thread while its asker's link takes it.
+const ANSWERING_AT_MOST: usize = 64;
+/// Questions waiting at most (for a newer message, or for an answering thread); past it the
+/// oldest is let go (its asker asks again when it times out).
+const WAITING_AT_MOST: usize = 1024;
+
 /// What an offer holds: its newest message, numbered, the questions waiting for a newer
-/// one than it, and how many answers it sent.
+/// one than it or for a thread to answer, the answers on their way, and how many it sent.
 struct Offered {
     serial: u64,
     newest: Option<ZBytes>,
-    waiting: Vec<(std::time::Instant, zenoh::query::Query)>,
+    waiting: VecDeque<(std::time::Instant, zenoh::query::Query)>,
+    answering: Arc<std::sync::atomic::AtomicUsize>,
     answered: u64,
+}
+
+impl Offered {
+    /// Answers `query` with the newest message if a thread is free, else lets it wait.
+    fn answer(&mut self, query: zenoh::query::Query) {
+        let Some(bytes) = self.newest.clone() else {
+            return self.wait(query);
+        };
+        if self.answering.load(Ordering::Relaxed) >= ANSWERING_AT_MOST {
+            return self.wait(query);
+        }
+        self.answered += 1;
+        answer(query, self.serial, bytes, self.answering.clone());
+    }
+
+    fn wait(&mut self, query: zenoh::query::Query) {
+        while self
+            .waiting
+            .front()
+            .is_some_and(|(asked, _)| asked.elapsed() >= ASK_NEWER)
+            || self.waiting.len() >= WAITING_AT_MOST
+        {
+            self.waiting.pop_front();
+        }
+        self.waiting.push_back((std::time::Instant::now(), query));
+    }
 }
 
 impl Default for Offered {
@@ -372,7 +481,8 @@ impl Default for Offered {
         Self {
             serial: now.map_or(0, |d| d.as_micros() as u64),
             newest: None,
-            waiting: Vec::new(),
+            waiting: VecDeque::new(),
+            answering: Arc::default(),
             answered: 0,
         }
     }
@@ -388,13 +498,10 @@ impl NetOffer {
     /// Replaces the offered message and answers every receiver waiting for it.
     pub(crate) fn set(&self, bytes: &[u8]) {
         let Ok(mut o) = self.state.lock() else { return };
-        let z = ZBytes::from(bytes.to_vec());
         o.serial += 1;
-        o.newest = Some(z.clone());
-        let serial = o.serial;
-        o.answered += o.waiting.len() as u64;
-        for (_, query) in o.waiting.drain(..) {
-            answer(query, serial, z.clone());
+        o.newest = Some(ZBytes::from(bytes.to_vec()));
+        for (_, query) in std::mem::take(&mut o.waiting) {
+            o.answer(query);
         }
     }
 
@@ -405,10 +512,18 @@ impl NetOffer {
     }
 }
 
-/// Replies to `query` with message `serial` from a thread of its own: the reply waits for
-/// room on the asker's link (the asker's question asks for blocking; a slow link holds only
-/// this thread), and says its serial in the attachment for the asker's next question.
-fn answer(query: zenoh::query::Query, serial: u64, bytes: ZBytes) {
+/// Replies to `query` with message `serial` from a thread of its own, counted in
+/// `answering` while it lasts: the reply waits for room on the asker's link (the asker's
+/// question asks for blocking; a slow link holds only this thread), and says its serial in
+/// the attachment for the asker's next question.
+fn answer(
+    query: zenoh::query::Query,
+    serial: u64,
+    bytes: ZBytes,
+    answering: Arc<std::sync::atomic::AtomicUsize>,
+) {
+    answering.fetch_add(1, Ordering::Relaxed);
+    let on_its_way = answering.clone();
     let spawned = std::thread::Builder::new()
         .name("apex-offer".into())
         .spawn(move || {
@@ -416,8 +531,10 @@ fn answer(query: zenoh::query::Query, serial: u64, bytes: ZBytes) {
                 .reply(query.key_expr().clone(), bytes)
                 .attachment(serial.to_le_bytes().to_vec())
                 .wait();
+            on_its_way.fetch_sub(1, Ordering::Relaxed);
         });
     if let Err(e) = spawned {
+        answering.fetch_sub(1, Ordering::Relaxed);
         tracing::warn!(error = %e, "could not answer a weights question");
     }
 }
@@ -451,7 +568,7 @@ fn pull(session: Session, key: String, inbox: Arc<Inbox>) -> Result<Puller, Tran
                             .map(u64::from_le_bytes);
                         if let Some(serial) = serial.filter(|&s| s > have) {
                             have = serial;
-                            inbox.push(sample.payload().clone());
+                            inbox.push(sample.payload().clone(), None);
                         }
                     }
                 }
@@ -526,9 +643,45 @@ impl Signal {
     }
 }
 
+/// The sender's name in a key expression of [`named`]: its last chunk.
+fn sender_name(key: &str) -> Arc<str> {
+    key.rsplit_once('/').map_or(key, |(_, name)| name).into()
+}
+
+/// The most bytes one sender's messages may hold in a queue of the router: a flood of large
+/// messages from one certificate waits at its own share (its messages past it are dropped,
+/// counted), not at everyone's.
+const PER_SENDER_BYTES: usize = 64 << 20;
+
+/// An inbox's messages, each with its sender's name for a service whose keys carry it, and
+/// what each sender holds of them (messages, bytes).
+#[derive(Default)]
+struct Queued {
+    messages: VecDeque<(ZBytes, Option<Arc<str>>)>,
+    held: std::collections::HashMap<Arc<str>, (usize, usize)>,
+}
+
+impl Queued {
+    fn pop(&mut self) -> Option<(ZBytes, Option<Arc<str>>)> {
+        let (bytes, name) = self.messages.pop_front()?;
+        if let Some(n) = &name
+            && let Some((count, held)) = self.held.get_mut(n)
+        {
+            (*count, *held) = (*count - 1, *held - bytes.len());
+            if *count == 0 {
+                self.held.remove(n);
+            }
+        }
+        Some((bytes, name))
+    }
+}
+
 struct Inbox {
-    queue: Mutex<VecDeque<ZBytes>>,
+    queue: Mutex<Queued>,
     cap: usize,
+    /// What one sender's messages may take of it: a count and bytes.
+    per_sender: usize,
+    per_sender_bytes: usize,
     /// Full: drop the oldest (newest-wins data) or the arriving message (counted).
     overwrite: bool,
     overflowed: AtomicU64,
@@ -536,24 +689,35 @@ struct Inbox {
 }
 
 impl Inbox {
-    fn push(&self, bytes: ZBytes) {
+    fn push(&self, bytes: ZBytes, name: Option<Arc<str>>) {
         let Ok(mut q) = self.queue.lock() else { return };
-        if q.len() >= self.cap {
+        if let Some(n) = &name {
+            let (count, held) = q.held.get(n).copied().unwrap_or_default();
+            if count >= self.per_sender || held + bytes.len() > self.per_sender_bytes {
+                self.overflowed.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+        }
+        if q.messages.len() >= self.cap {
             if !self.overwrite {
                 self.overflowed.fetch_add(1, Ordering::Relaxed);
                 return;
             }
-            q.pop_front();
+            q.pop();
         }
-        q.push_back(bytes);
+        if let Some(n) = &name {
+            let e = q.held.entry(n.clone()).or_default();
+            (e.0, e.1) = (e.0 + 1, e.1 + bytes.len());
+        }
+        q.messages.push_back((bytes, name));
         drop(q);
         if let Some(w) = &self.wake {
             w.raise();
         }
     }
 
-    fn pop(&self) -> Option<ZBytes> {
-        self.queue.lock().ok()?.pop_front()
+    fn pop(&self) -> Option<(ZBytes, Option<Arc<str>>)> {
+        self.queue.lock().ok()?.pop()
     }
 }
 
@@ -568,11 +732,13 @@ impl NetReceiver {
         self.inbox.overflowed.load(Ordering::Relaxed)
     }
 
-    /// Hands at most one queued message to `f`; returns whether there was one.
-    pub(crate) fn take_one(&self, f: &mut dyn FnMut(&[u8])) -> bool {
+    /// Hands at most one queued message to `f`, with where it came from; returns whether
+    /// there was one.
+    pub(crate) fn take_one(&self, f: &mut dyn FnMut(Origin, &[u8])) -> bool {
         match self.inbox.pop() {
-            Some(z) => {
-                f(&z.to_bytes());
+            Some((z, name)) => {
+                let origin = name.as_deref().map_or(Origin::Router, Origin::Peer);
+                f(origin, &z.to_bytes());
                 true
             }
             None => false,
@@ -585,16 +751,68 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_flooding_sender_fills_only_its_share_of_a_queue() {
+        let inbox = Inbox {
+            queue: Mutex::new(Queued::default()),
+            cap: 8,
+            per_sender: 4,
+            per_sender_bytes: 1000,
+            overwrite: false,
+            overflowed: AtomicU64::new(0),
+            wake: None,
+        };
+        let (flood, honest): (Arc<str>, Arc<str>) = ("robot-1".into(), "robot-2".into());
+        for _ in 0..100 {
+            inbox.push(ZBytes::from(vec![0u8; 10]), Some(flood.clone()));
+        }
+        // At its share (4 messages): the rest is dropped, counted, and the queue has room.
+        assert_eq!(inbox.overflowed.load(Ordering::Relaxed), 96);
+        for _ in 0..4 {
+            inbox.push(ZBytes::from(vec![1u8; 10]), Some(honest.clone()));
+        }
+        let names = |inbox: &Inbox| {
+            let mut n = Vec::new();
+            while let Some((_, name)) = inbox.pop() {
+                n.push(name.unwrap().to_string());
+            }
+            n
+        };
+        assert_eq!(names(&inbox).iter().filter(|n| *n == "robot-2").count(), 4);
+        // Its share in bytes too: one message of 1,001 bytes is past it; taken ones free it.
+        inbox.push(ZBytes::from(vec![0u8; 1001]), Some(flood.clone()));
+        inbox.push(ZBytes::from(vec![0u8; 600]), Some(flood.clone()));
+        inbox.push(ZBytes::from(vec![0u8; 600]), Some(flood.clone()));
+        assert_eq!(inbox.overflowed.load(Ordering::Relaxed), 98);
+        assert_eq!(names(&inbox).len(), 1);
+        assert!(inbox.queue.lock().unwrap().held.is_empty());
+    }
+
+    #[test]
     fn the_deployed_learner_config_loads_and_apex_settings_win() {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/learner.json5");
         let side = Side::Listen(vec!["tcp/127.0.0.1:7447".into()]);
         let run = RunId::new("r").unwrap();
-        let c = config(&run, &side, Some(&file), None).unwrap();
+        let c = config(
+            &run,
+            &side,
+            Some(&file),
+            None,
+            (&Fleet::Anyone, Some(1 << 21)),
+        )
+        .unwrap();
         let json = format!("{c}");
         assert!(json.contains("\"router\""), "{json}");
         assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
-        assert!(json.contains("remote-sends"), "{json}");
-        let missing = config(&run, &side, Some(Path::new("/nonexistent.json5")), None).unwrap_err();
+        assert!(json.contains("sends-0"), "{json}");
+        assert!(json.contains("2097152"), "{json}");
+        let missing = config(
+            &run,
+            &side,
+            Some(Path::new("/nonexistent.json5")),
+            None,
+            (&Fleet::Anyone, None),
+        )
+        .unwrap_err();
         assert!(missing.to_string().contains("nonexistent"), "{missing}");
     }
 }

@@ -1,5 +1,10 @@
 use super::{Header, Kind, WireError, open, start};
 
+/// How a join refusal starts when another live process holds the actor id asked for: asked
+/// again, it passes once that process has fallen silent (it died, or moved), and never while it
+/// acts. Every other refusal is final.
+pub const IN_USE: &str = "actor id in use: ";
+
 /// The largest text a [`RunInfo`] field may hold (1 MiB): a config is a few KiB.
 const MAX_TEXT: usize = 1 << 20;
 

@@ -32,7 +32,7 @@ pub use control::{
     ActorChange, ActorEvent, Heartbeat, Hello, MAX_HOST, MAX_SPEC_JSON, Role, hostname,
 };
 pub use eval::{EvalOrder, EvalReport, MAX_EVAL_EPISODES};
-pub use join::{RunInfo, Stop};
+pub use join::{IN_USE, RunInfo, Stop};
 pub use priorities::PriorityUpdate;
 pub use progress::{Progress, ReplayStatus};
 pub use sample::{SampleReply, SampleReplyRef, SampleRequest};
@@ -57,6 +57,9 @@ pub const HEADER_LEN: usize = 32;
 
 /// Largest count of rows any message may declare; a bigger one is refused before allocating.
 pub const MAX_ROWS: usize = 1 << 20;
+/// Most rows of one transition batch an actor sends (its flush size plus one step of its envs):
+/// what a run's router makes room for ([`TransitionBatch::encoded_len`]).
+pub const MAX_BATCH_ROWS: usize = 1 << 14;
 /// Largest weight snapshot accepted (1 GiB).
 pub const MAX_WEIGHT_BYTES: usize = 1 << 30;
 

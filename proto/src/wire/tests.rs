@@ -78,6 +78,9 @@ fn every_message_round_trips() {
             b.batch()
         );
         assert_eq!(TransitionBatch::rows_in(&bytes), 5);
+        // The most a batch of 5 takes: exactly its length with priorities.
+        let most = TransitionBatch::encoded_len(5, 3, 1);
+        assert!(bytes.len() == most || (!p && bytes.len() == most - 4 * 5));
     }
     let mut buf = Vec::new();
     let w = WeightSnapshot {

@@ -30,6 +30,12 @@ pub struct TransitionBatch<'a> {
 }
 
 impl TransitionBatch<'_> {
+    /// The encoded length of a batch of `n` rows with priorities: the most a batch of `n`
+    /// rows takes on the wire.
+    pub fn encoded_len(n: usize, obs_dim: usize, act_dim: usize) -> usize {
+        super::HEADER_LEN + 16 + 4 * n * (2 * obs_dim + act_dim + 2) + 2 * n
+    }
+
     /// Encodes into `buf` (cleared first). The column lengths must agree with the row count and
     /// the dims; a mismatch is an error, so a sender cannot emit what a receiver would refuse.
     pub fn encode(
