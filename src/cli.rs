@@ -58,9 +58,9 @@ pub enum CertsCommand {
         /// A DNS name or IP address the router is reached at (repeatable).
         #[arg(long = "host", requires = "router")]
         hosts: Vec<String>,
-        /// Days the certificate is valid.
-        #[arg(long, default_value_t = apex_transport::certs::DAYS)]
-        days: u32,
+        /// How long the certificate is valid: 365d, 12h, 30m, 90s.
+        #[arg(long, default_value_t = apex_transport::certs::Validity::YEAR)]
+        valid_for: apex_transport::certs::Validity,
         #[arg(long, default_value = "apex-certs")]
         dir: PathBuf,
     },
@@ -75,9 +75,12 @@ pub enum CertsCommand {
     /// certificate DIR/NAME.pem, to copy back to that host.
     Sign {
         csr: PathBuf,
-        /// Days the certificate is valid.
-        #[arg(long, default_value_t = apex_transport::certs::DAYS)]
-        days: u32,
+        /// Replace the certificate already signed for that name (renewal; the key stays).
+        #[arg(long)]
+        renew: bool,
+        /// How long the certificate is valid: 365d, 12h, 30m, 90s.
+        #[arg(long, default_value_t = apex_transport::certs::Validity::YEAR)]
+        valid_for: apex_transport::certs::Validity,
         #[arg(long, default_value = "apex-certs")]
         dir: PathBuf,
     },

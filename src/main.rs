@@ -199,7 +199,7 @@ fn main() -> Result<()> {
             name,
             router,
             hosts,
-            days,
+            valid_for,
             dir,
         }) => {
             use apex_transport::certs::Holder;
@@ -207,9 +207,9 @@ fn main() -> Result<()> {
                 true => Holder::Router { hosts },
                 false => Holder::Actor,
             };
-            let (cert, key) = apex_transport::certs::issue(&dir, &name, &holder, days)?;
+            let (cert, key) = apex_transport::certs::issue(&dir, &name, &holder, valid_for)?;
             println!(
-                "{} and {} (mode 0600), signed by {}, valid {days} days",
+                "{} and {} (mode 0600), signed by {}, valid for {valid_for}",
                 cert.display(),
                 key.display(),
                 dir.join("ca.pem").display()
@@ -225,10 +225,15 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
-        Command::Certs(CertsCommand::Sign { csr, days, dir }) => {
-            let (name, cert) = apex_transport::certs::sign(&dir, &csr, days)?;
+        Command::Certs(CertsCommand::Sign {
+            csr,
+            renew,
+            valid_for,
+            dir,
+        }) => {
+            let (name, cert) = apex_transport::certs::sign(&dir, &csr, valid_for, renew)?;
             println!(
-                "{} for {name}, valid {days} days: copy it to {name}'s host, beside its key",
+                "{} for {name}, valid for {valid_for}: copy it to {name}'s host, beside its key",
                 cert.display()
             );
             Ok(())

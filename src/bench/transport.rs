@@ -102,12 +102,12 @@ impl Setup {
             if link != NetLink::Tcp {
                 let d = dir.path().join("certs");
                 apex_transport::certs::init(&d)?;
-                use apex_transport::certs::{DAYS, Holder, issue};
+                use apex_transport::certs::{Holder, Validity, issue};
                 let router = Holder::Router {
                     hosts: vec![host.to_string()],
                 };
-                issue(&d, "learner", &router, DAYS)?;
-                issue(&d, "bench", &Holder::Actor, DAYS)?;
+                issue(&d, "learner", &router, Validity::YEAR)?;
+                issue(&d, "bench", &Holder::Actor, Validity::YEAR)?;
                 let t = files(&d, "learner");
                 config += &format!(
                     "[transport.tls]\nca = {:?}\ncert = {:?}\nkey = {:?}\n",

@@ -21,6 +21,23 @@ fn tls_flags(t: &TlsFiles) -> Vec<String> {
         .collect()
 }
 
+/// `apex train` with no actors of its own, listening on `endpoint` with the router's
+/// certificate of `certs`, in `dir/run` (its log `dir/train.log`), `extra` flags after its own.
+fn train(dir: &Path, endpoint: &str, id: &str, certs: &Path, extra: &[&str]) -> Child {
+    Child::spawn(
+        Command::new(apex_tests::apex_bin())
+            .args(["train", "--actors", "0", "--quiet", "--listen", endpoint])
+            .args(["--run-id", id])
+            .args(tls_flags(&files(certs, "learner")))
+            .args(extra)
+            .arg("--run-dir")
+            .arg(dir.join("run"))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("train.log")).unwrap()),
+    )
+}
+
 /// `apex-actor` with `cert`'s files as actor `id`, its log in `dir/<log>.log`.
 fn actor(dir: &Path, endpoint: &str, run_id: &str, id: u32, cert: &TlsFiles, log: &str) -> Child {
     let file = std::fs::File::create(dir.join(format!("{log}.log"))).unwrap();
@@ -51,17 +68,7 @@ fn a_certificate_cannot_act_as_another_robots_actor_nor_a_second_process_as_a_li
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let id = test_run_id("fleet");
     let run = RunId::new(&id).unwrap();
-    let mut launcher = Child::spawn(
-        Command::new(apex_tests::apex_bin())
-            .args(["train", "--actors", "0", "--quiet", "--listen", &endpoint])
-            .args(["--run-id", &id])
-            .args(tls_flags(&files(&c, "learner")))
-            .arg("--run-dir")
-            .arg(&run_dir)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.path().join("train.log")).unwrap()),
-    );
+    let mut launcher = train(dir.path(), &endpoint, &id, &c, &[]);
     let mut honest = actor(
         dir.path(),
         &endpoint,
@@ -242,4 +249,104 @@ fn a_certificate_cannot_act_as_another_robots_actor_nor_a_second_process_as_a_li
     for key in ["resent", "reconnects", "dropped"] {
         assert_eq!(own[key], 0, "{key}: {own}");
     }
+}
+
+/// `apex certs request NAME` in `dir/NAME`, signed by the CA of `certs` for `valid` (replacing the
+/// certificate signed before with `renew`), and the CA's and the new certificate put in the
+/// robot's directory, each file whole.
+fn signed(dir: &Path, certs: &Path, name: &str, valid: &str, renew: bool) -> TlsFiles {
+    let (robot, d) = (dir.join(name), |p: &Path| p.to_str().unwrap().to_string());
+    let csr = robot.join(format!("{name}.csr"));
+    let mut calls = vec![];
+    if !renew {
+        calls.push(vec![
+            "certs".to_string(),
+            "request".into(),
+            name.into(),
+            "--dir".into(),
+            d(&robot),
+        ]);
+    }
+    let mut sign = vec![
+        "certs".to_string(),
+        "sign".into(),
+        d(&csr),
+        "--dir".into(),
+        d(certs),
+    ];
+    sign.extend(["--valid-for".into(), valid.into()]);
+    if renew {
+        sign.push("--renew".into());
+    }
+    calls.push(sign);
+    for args in calls {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = apex_tests::apex(&args, Duration::from_secs(30));
+        assert!(out.status.success(), "{}", apex_tests::text(&out.stderr));
+    }
+    for f in ["ca.pem".to_string(), format!("{name}.pem")] {
+        let tmp = robot.join(format!("{f}.tmp"));
+        std::fs::copy(certs.join(&f), &tmp).unwrap();
+        std::fs::rename(&tmp, robot.join(&f)).unwrap();
+    }
+    files(&robot, name)
+}
+
+#[test]
+fn a_short_lived_certificate_renewed_in_place_keeps_its_actor_and_one_left_to_expire_is_locked_out()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let (c, run_dir) = (dir.path().join("certs"), dir.path().join("run"));
+    certs(&c, &["learner"]);
+    let (renewed, expiring) = (
+        signed(dir.path(), &c, "robot-5", "40s", false),
+        signed(dir.path(), &c, "robot-6", "40s", false),
+    );
+    let issued = Instant::now();
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
+    let id = test_run_id("renew");
+    let mut launcher = train(dir.path(), &endpoint, &id, &c, &["--steps", "25000"]);
+    let mut kept = actor(dir.path(), &endpoint, &id, 500, &renewed, "robot-5");
+    let _left = actor(dir.path(), &endpoint, &id, 600, &expiring, "robot-6");
+    let log = |name: &str| {
+        std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default()
+    };
+    wait_for("both actors to join", Duration::from_secs(60), || {
+        (log("robot-5").contains("actor connected") && log("robot-6").contains("actor connected"))
+            .then_some(())
+    });
+    // robot-5 renews while it acts: the same key, a certificate for an hour, in place.
+    signed(dir.path(), &c, "robot-5", "1h", true);
+    let replay = wait_for("the replay's metrics", Duration::from_secs(30), || {
+        apex_process::endpoint(&run_dir, "replay")
+    });
+    let up = |page: &str, actor: u32| {
+        scrape_value(page, &format!("apex_actor_link_up{{actor=\"{actor}\"}}"))
+    };
+    // Past the first certificates' 40 s: the router let both links go; robot-5 came back with
+    // its new certificate, robot-6's old one is refused at every try.
+    let page = wait_for(
+        "robot-6's lease to run out",
+        Duration::from_secs(120),
+        || {
+            let page = fetch(replay, "/metrics").ok()?;
+            (issued.elapsed() > Duration::from_secs(40) && up(&page, 600) == Some(0.0))
+                .then_some(page)
+        },
+    );
+    assert_eq!(up(&page, 500), Some(1.0), "{page}");
+    std::thread::sleep(Duration::from_secs(6));
+    let page = fetch(replay, "/metrics").unwrap();
+    assert_eq!(
+        (up(&page, 500), up(&page, 600)),
+        (Some(1.0), Some(0.0)),
+        "{page}"
+    );
+    let status = wait_exit(&mut launcher, Duration::from_secs(600));
+    assert!(status.success(), "{}", log("train"));
+    assert!(
+        wait_exit(&mut kept, Duration::from_secs(30)).success(),
+        "{}",
+        log("robot-5")
+    );
 }

@@ -358,6 +358,33 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     let (ours, theirs) = (dir.path().join("certs"), dir.path().join("other-ca"));
     certs(&ours, &["learner", "robot-1"]);
     certs(&theirs, &["robot-2"]);
+    // robot-3's key never leaves it: it asks, the CA's machine signs, the certificate goes back.
+    let robot_3 = dir.path().join("robot-3");
+    let d = |p: &Path| p.to_str().unwrap().to_string();
+    for args in [
+        vec![
+            "certs".into(),
+            "request".into(),
+            "robot-3".into(),
+            "--dir".into(),
+            d(&robot_3),
+        ],
+        vec![
+            "certs".into(),
+            "sign".into(),
+            d(&robot_3.join("robot-3.csr")),
+            "--dir".into(),
+            d(&ours),
+        ],
+    ] {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = apex(&args, Duration::from_secs(30));
+        assert!(out.status.success(), "{}", text(&out.stderr));
+    }
+    assert!(!ours.join("robot-3.key").exists());
+    for f in ["ca.pem", "robot-3.pem"] {
+        std::fs::copy(ours.join(f), robot_3.join(f)).unwrap();
+    }
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let quic = format!("quic/127.0.0.1:{}", free_port());
     let id = test_run_id("tls");
@@ -374,6 +401,20 @@ fn over_tls_only_actors_with_a_certificate_of_the_run_get_in() {
     });
     let reply = wait_for("the join answer", Duration::from_secs(30), || {
         link.ask(Service::Join, &hello, Duration::from_secs(2))
+            .ok()
+            .flatten()
+    });
+    assert!(RunInfo::decode(&reply, run.hash()).is_ok());
+    // So is the robot whose request the CA signed, with its own key.
+    let signed = TransportConfig {
+        tls: Some(tls(&robot_3, "robot-3")),
+        ..Default::default()
+    };
+    let link_3 = Link::remote(&run, &signed, std::slice::from_ref(&endpoint)).unwrap();
+    let reply = wait_for("robot-3's join answer", Duration::from_secs(30), || {
+        let hello = actor_hello(run.hash(), 8, 0);
+        link_3
+            .ask(Service::Join, &hello, Duration::from_secs(2))
             .ok()
             .flatten()
     });

@@ -28,8 +28,47 @@ use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use time::{Duration, OffsetDateTime};
 
-/// How long a certificate is valid by default: a year.
-pub const DAYS: u32 = 365;
+/// How long a certificate is valid: `365d` (the default), `12h`, `30m`, `90s`; from 10 s (a
+/// short-lived certificate, renewed before it runs out) to ten years.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Validity(pub std::time::Duration);
+
+impl Validity {
+    pub const YEAR: Validity = Validity(std::time::Duration::from_secs(365 * 86_400));
+}
+
+impl std::str::FromStr for Validity {
+    type Err = CertError;
+
+    fn from_str(s: &str) -> Result<Self, CertError> {
+        let bad = || CertError::BadValidity(s.to_string());
+        let split = s.find(|c: char| !c.is_ascii_digit()).ok_or_else(bad)?;
+        let (n, unit) = s.split_at(split);
+        let n: u64 = n.parse().map_err(|_| bad())?;
+        let secs = match unit {
+            "d" => n.checked_mul(86_400),
+            "h" => n.checked_mul(3_600),
+            "m" => n.checked_mul(60),
+            "s" => Some(n),
+            _ => None,
+        }
+        .ok_or_else(bad)?;
+        if !(10..=3650 * 86_400).contains(&secs) {
+            return Err(bad());
+        }
+        Ok(Self(std::time::Duration::from_secs(secs)))
+    }
+}
+
+impl std::fmt::Display for Validity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0.as_secs() {
+            s if s % 86_400 == 0 => write!(f, "{}d", s / 86_400),
+            s if s % 3_600 == 0 => write!(f, "{}h", s / 3_600),
+            s => write!(f, "{s}s"),
+        }
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum CertError {
@@ -53,8 +92,10 @@ pub enum CertError {
         name: String,
         expired: String,
     },
-    #[error("a certificate must be valid for 1 to 3650 days, not {0}")]
-    BadDays(u32),
+    #[error(
+        "a certificate's validity is a number and a unit (d, h, m or s) from 10s to 3650d, not {0:?}"
+    )]
+    BadValidity(String),
 }
 
 fn cert_err(what: &str) -> impl FnOnce(rcgen::Error) -> CertError + '_ {
@@ -133,17 +174,19 @@ fn check_name(name: &str) -> Result<(), CertError> {
 }
 
 /// The parameters of `name`'s certificate for `holder`, valid from an hour ago (clocks differ)
-/// for `days`.
-fn leaf_params(name: &str, holder: &Holder, days: u32) -> Result<CertificateParams, CertError> {
+/// until `valid` from now.
+fn leaf_params(
+    name: &str,
+    holder: &Holder,
+    valid: Validity,
+) -> Result<CertificateParams, CertError> {
     check_name(name)?;
-    if !(1..=3650).contains(&days) {
-        return Err(CertError::BadDays(days));
-    }
     let mut p = CertificateParams::new(Vec::<String>::new()).map_err(cert_err("parameters"))?;
     p.distinguished_name.push(DnType::CommonName, name);
     let now = OffsetDateTime::now_utc();
     p.not_before = now - Duration::hours(1);
-    p.not_after = now + Duration::days(i64::from(days));
+    p.not_after =
+        now + Duration::try_from(valid.0).map_err(|_| CertError::BadValidity(valid.to_string()))?;
     p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     p.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
     if let Holder::Router { hosts } = holder {
@@ -173,14 +216,14 @@ fn issuer(dir: &Path) -> Result<Issuer<'static, KeyPair>, CertError> {
     Ok(Issuer::new(ca_params()?, ca_key))
 }
 
-/// Issues `<name>.pem` and `<name>.key` in `dir` for `holder`, signed by its CA, valid `days`.
+/// Issues `<name>.pem` and `<name>.key` in `dir` for `holder`, signed by its CA, for `valid`.
 pub fn issue(
     dir: &Path,
     name: &str,
     holder: &Holder,
-    days: u32,
+    valid: Validity,
 ) -> Result<(PathBuf, PathBuf), CertError> {
-    let params = leaf_params(name, holder, days)?;
+    let params = leaf_params(name, holder, valid)?;
     let issuer = issuer(dir)?;
     let key = KeyPair::generate().map_err(cert_err("key"))?;
     let cert = params
@@ -217,9 +260,15 @@ pub fn request(dir: &Path, name: &str) -> Result<PathBuf, CertError> {
 }
 
 /// On the CA's machine: signs the request at `csr` (from [`request`]) with `dir`'s CA as an
-/// actor host's certificate valid `days`, whatever the request asked for, and writes
-/// `<name>.pem` in `dir`. The request's signature proves its sender holds the key.
-pub fn sign(dir: &Path, csr: &Path, days: u32) -> Result<(String, PathBuf), CertError> {
+/// actor host's certificate for `valid`, whatever the request asked for, and writes
+/// `<name>.pem` in `dir`; with `renew`, in place of the one there (whole: a reader sees the
+/// old file or the new one). The request's signature proves its sender holds the key.
+pub fn sign(
+    dir: &Path,
+    csr: &Path,
+    valid: Validity,
+    renew: bool,
+) -> Result<(String, PathBuf), CertError> {
     let text = std::fs::read_to_string(csr).map_err(io(csr))?;
     let asked = CertificateSigningRequestParams::from_pem(&text)
         .map_err(cert_err(&csr.display().to_string()))?;
@@ -227,12 +276,15 @@ pub fn sign(dir: &Path, csr: &Path, days: u32) -> Result<(String, PathBuf), Cert
         what: csr.display().to_string(),
         detail: "the request names no common name".into(),
     })?;
-    let params = leaf_params(&name, &Holder::Actor, days)?;
+    let params = leaf_params(&name, &Holder::Actor, valid)?;
     let cert = params
         .signed_by(&asked.public_key, &issuer(dir)?)
         .map_err(cert_err("certificate"))?;
     let pem = dir.join(format!("{name}.pem"));
-    create(&pem, cert.pem().as_bytes(), 0o644)?;
+    match renew {
+        true => apex_proto::write_atomic(&pem, cert.pem()).map_err(io(&pem))?,
+        false => create(&pem, cert.pem().as_bytes(), 0o644)?,
+    }
     Ok((name, pem))
 }
 
@@ -313,7 +365,7 @@ mod tests {
                 .unwrap()
                 .contains("BEGIN CERTIFICATE")
         );
-        let (pem, key) = issue(dir.path(), "robot-1", &Holder::Actor, DAYS).unwrap();
+        let (pem, key) = issue(dir.path(), "robot-1", &Holder::Actor, Validity::YEAR).unwrap();
         assert_eq!(common_name(&pem).unwrap(), "robot-1");
         for k in [key, dir.path().join("ca.key")] {
             let mode = std::fs::metadata(&k).unwrap().permissions().mode() & 0o777;
@@ -321,20 +373,20 @@ mod tests {
         }
         assert!(matches!(init(dir.path()), Err(CertError::Exists { .. })));
         assert!(matches!(
-            issue(dir.path(), "robot-1", &Holder::Actor, DAYS),
+            issue(dir.path(), "robot-1", &Holder::Actor, Validity::YEAR),
             Err(CertError::Exists { .. })
         ));
         assert!(matches!(
-            issue(dir.path(), "a/b", &Holder::Actor, DAYS),
+            issue(dir.path(), "a/b", &Holder::Actor, Validity::YEAR),
             Err(CertError::BadName(_))
         ));
         assert!(matches!(
-            issue(dir.path(), "robot-2", &Holder::Actor, 0),
-            Err(CertError::BadDays(0))
+            "0d".parse::<Validity>(),
+            Err(CertError::BadValidity(_))
         ));
         let none = tempfile::tempdir().unwrap();
         assert!(
-            issue(none.path(), "x", &Holder::Actor, DAYS)
+            issue(none.path(), "x", &Holder::Actor, Validity::YEAR)
                 .unwrap_err()
                 .to_string()
                 .contains("ca.key")
@@ -348,8 +400,8 @@ mod tests {
         let router = Holder::Router {
             hosts: vec!["10.0.0.5".into(), "learner.lab".into()],
         };
-        let (r, _) = issue(dir.path(), "learner", &router, 30).unwrap();
-        let (a, _) = issue(dir.path(), "robot-1", &Holder::Actor, DAYS).unwrap();
+        let (r, _) = issue(dir.path(), "learner", &router, "30d".parse().unwrap()).unwrap();
+        let (a, _) = issue(dir.path(), "robot-1", &Holder::Actor, Validity::YEAR).unwrap();
         let (r, a) = (std::fs::read(r).unwrap(), std::fs::read(a).unwrap());
         let (r, a) = (
             x509_parser::pem::parse_x509_pem(&r).unwrap().1,
@@ -375,6 +427,25 @@ mod tests {
     }
 
     #[test]
+    fn an_expired_certificate_is_refused_with_its_date() {
+        let dir = tempfile::tempdir().unwrap();
+        init(dir.path()).unwrap();
+        let mut p = leaf_params("robot-9", &Holder::Actor, Validity::YEAR).unwrap();
+        p.not_before = OffsetDateTime::now_utc() - Duration::days(3);
+        p.not_after = OffsetDateTime::now_utc() - Duration::days(1);
+        let key = KeyPair::generate().unwrap();
+        let cert = p.signed_by(&key, &issuer(dir.path()).unwrap()).unwrap();
+        let pem = dir.path().join("robot-9.pem");
+        std::fs::write(&pem, cert.pem()).unwrap();
+        let e = common_name(&pem).unwrap_err();
+        assert!(matches!(e, CertError::Expired { .. }), "{e}");
+        assert!(e.to_string().contains("robot-9 expired at"), "{e}");
+        // Left out of the fleet, with the others kept.
+        issue(dir.path(), "robot-1", &Holder::Actor, Validity::YEAR).unwrap();
+        assert_eq!(names_in(dir.path()).unwrap(), ["robot-1".to_string()]);
+    }
+
+    #[test]
     fn a_request_signed_elsewhere_keeps_the_key_on_the_robot() {
         let (ca, robot) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
         init(ca.path()).unwrap();
@@ -382,16 +453,24 @@ mod tests {
         assert!(robot.path().join("robot-7.key").exists());
         let copied = ca.path().join("robot-7.csr");
         std::fs::copy(&csr, &copied).unwrap();
-        let (name, pem) = sign(ca.path(), &copied, 7).unwrap();
+        let week = "7d".parse().unwrap();
+        let (name, pem) = sign(ca.path(), &copied, week, false).unwrap();
         assert_eq!(name, "robot-7");
         assert!(!ca.path().join("robot-7.key").exists());
         assert_eq!(common_name(&pem).unwrap(), "robot-7");
-        // Signed again: refused rather than overwritten.
+        // Signed again: refused rather than overwritten, unless renewed.
         assert!(matches!(
-            sign(ca.path(), &copied, 7),
+            sign(ca.path(), &copied, week, false),
             Err(CertError::Exists { .. })
         ));
+        sign(ca.path(), &copied, "90s".parse().unwrap(), true).unwrap();
         std::fs::write(&copied, "not a request").unwrap();
-        assert!(sign(ca.path(), &copied, 7).is_err());
+        assert!(sign(ca.path(), &copied, week, true).is_err());
+        let v = |s: &str| s.parse::<Validity>().map(|v| v.0.as_secs());
+        assert_eq!((v("12h").unwrap(), v("90s").unwrap()), (43_200, 90));
+        for bad in ["9s", "3651d", "5y", "d", ""] {
+            assert!(v(bad).is_err(), "{bad}");
+        }
+        assert_eq!(Validity::YEAR.to_string(), "365d");
     }
 }
