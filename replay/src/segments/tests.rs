@@ -1,8 +1,10 @@
 use super::*;
-use crate::PrioritizedBatch;
+use crate::{PrioritizedBatch, PrioritizedConfig, PrioritizedReplay, PriorityState};
+use apex_telemetry::Metrics;
 use proptest::prelude::*;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
+use std::time::Instant;
 
 const D: usize = 3;
 const A: usize = 2;
