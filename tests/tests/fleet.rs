@@ -335,8 +335,16 @@ fn a_short_lived_certificate_renewed_in_place_keeps_its_actor_and_one_left_to_ex
         },
     );
     assert_eq!(up(&page, 500), Some(1.0), "{page}");
-    std::thread::sleep(Duration::from_secs(6));
-    let page = fetch(replay, "/metrics").unwrap();
+    // Later, once robot-5 has sent more (it acts on), robot-6 is still out.
+    let sent = |page: &str| {
+        let series = "apex_actor_link_bytes_total{actor=\"500\",direction=\"out\"}";
+        scrape_value(page, series).unwrap_or(0.0)
+    };
+    let before = sent(&page);
+    let page = wait_for("robot-5 to send more", Duration::from_secs(60), || {
+        let page = fetch(replay, "/metrics").ok()?;
+        (sent(&page) > before).then_some(page)
+    });
     assert_eq!(
         (up(&page, 500), up(&page, 600)),
         (Some(1.0), Some(0.0)),
