@@ -99,41 +99,51 @@ static double wake_us(void) {
   return dt / (2.0 * HANDS) * 1e6;
 }
 
-// 12 independent chains of 8-wide f32 FMAs, kept in registers: more chains than FMA units times
-// their latency (2 x 4 cycles on Zen 3), so the units, not the chains, set the pace.
-enum { FMA_ROUNDS = 400000000 };
+// 12 independent chains of f32 FMAs, kept in registers: more chains than FMA units times their
+// latency (2 x 4 cycles on Zen 3, Zen 5 and Intel's AVX-512 cores), so the units, not the
+// chains, set the pace. Two widths: 8 lanes (AVX2) and 16 (AVX-512). Which is faster is the
+// machine's: Zen 4 splits a 16-wide FMA into two 8-wide halves (the same peak), Zen 5 and Xeons
+// run it whole (twice the peak); the peak is the faster of the two, measured.
+enum { FMA_ROUNDS = 400000000, CHAINS = 12 };
 static volatile float fma_sink;
 
-__attribute__((target("avx2,fma"))) static void *fma_chains(void *arg) {
-  (void)arg;
-  __m256 b = _mm256_set1_ps(0.999999f), c = _mm256_set1_ps(1e-7f);
-  __m256 a0 = b, a1 = b, a2 = b, a3 = b, a4 = b, a5 = b, a6 = b, a7 = b, a8 = b, a9 = b, a10 = b,
-         a11 = b;
-  for (long i = 0; i < FMA_ROUNDS; i++) {
-#define FMA(x) x = _mm256_fmadd_ps(x, b, c);
-    FMA(a0) FMA(a1) FMA(a2) FMA(a3) FMA(a4) FMA(a5) FMA(a6) FMA(a7) FMA(a8) FMA(a9) FMA(a10) FMA(a11)
-#undef FMA
-    // Keeps the compiler from folding the chains away.
-    __asm__ volatile("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5), "+x"(a6),
-                     "+x"(a7), "+x"(a8), "+x"(a9), "+x"(a10), "+x"(a11));
+#define FMA_CHAINS(name, isa, vec, set1, fmadd, add, store, lanes)                             \
+  __attribute__((target(isa))) static void *name(void *arg) {                                \
+    (void)arg;                                                                                 \
+    vec b = set1(0.999999f), c = set1(1e-7f);                                                  \
+    vec a0 = b, a1 = b, a2 = b, a3 = b, a4 = b, a5 = b, a6 = b, a7 = b, a8 = b, a9 = b, a10 = b, \
+        a11 = b;                                                                               \
+    for (long i = 0; i < FMA_ROUNDS; i++) {                                                    \
+      a0 = fmadd(a0, b, c); a1 = fmadd(a1, b, c); a2 = fmadd(a2, b, c);                        \
+      a3 = fmadd(a3, b, c); a4 = fmadd(a4, b, c); a5 = fmadd(a5, b, c);                        \
+      a6 = fmadd(a6, b, c); a7 = fmadd(a7, b, c); a8 = fmadd(a8, b, c);                        \
+      a9 = fmadd(a9, b, c); a10 = fmadd(a10, b, c); a11 = fmadd(a11, b, c);                    \
+      /* Keeps the compiler from folding the chains away. */                                   \
+      __asm__ volatile("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5),        \
+                       "+v"(a6), "+v"(a7), "+v"(a8), "+v"(a9), "+v"(a10), "+v"(a11));          \
+    }                                                                                          \
+    vec s = add(add(add(a0, a1), add(a2, a3)), add(add(a4, a5), add(a6, a7)));                 \
+    s = add(s, add(add(a8, a9), add(a10, a11)));                                               \
+    float out[lanes];                                                                          \
+    store(out, s);                                                                             \
+    fma_sink = out[0];                                                                         \
+    return NULL;                                                                               \
   }
-  __m256 s = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(a0, a1), _mm256_add_ps(a2, a3)),
-                           _mm256_add_ps(_mm256_add_ps(a4, a5), _mm256_add_ps(a6, a7)));
-  s = _mm256_add_ps(s, _mm256_add_ps(_mm256_add_ps(a8, a9), _mm256_add_ps(a10, a11)));
-  float out[8];
-  _mm256_storeu_ps(out, s);
-  fma_sink = out[0];
-  return NULL;
-}
+FMA_CHAINS(fma_chains8, "avx2,fma", __m256, _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps,
+           _mm256_storeu_ps, 8)
+FMA_CHAINS(fma_chains16, "avx512f", __m512, _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps,
+           _mm512_storeu_ps, 16)
 
-// GFLOP/s of `threads` threads running the chains at once (an FMA is two flops).
+// GFLOP/s of `threads` threads running `lanes`-wide chains at once (an FMA is two flops).
+static int lanes = 8;
 static double fma_gflops(int threads) {
   pthread_t t[2];
+  void *(*chains)(void *) = lanes == 16 ? fma_chains16 : fma_chains8;
   double t0 = now();
   for (int i = 0; i < threads; i++)
-    if (pthread_create(&t[i], NULL, fma_chains, NULL) != 0) return 0;
+    if (pthread_create(&t[i], NULL, chains, NULL) != 0) return 0;
   for (int i = 0; i < threads; i++) pthread_join(t[i], NULL);
-  return threads * (double)FMA_ROUNDS * 12 * 8 * 2 / (now() - t0) * 1e-9;
+  return threads * (double)FMA_ROUNDS * CHAINS * lanes * 2 / (now() - t0) * 1e-9;
 }
 static double fma_one(void) { return fma_gflops(1); }
 static double fma_two(void) { return fma_gflops(2); }
@@ -151,9 +161,19 @@ static double best(double (*probe)(void), int runs, int lowest) {
 int main(int argc, char **argv) {
   if (argc > 1 && strcmp(argv[1], "--peak") == 0) {
     double one = best(fma_one, 2, 0), two = best(fma_two, 2, 0);
-    printf("f32 FMA peak %.1f GFLOP/s on 1 thread, %.1f GFLOP/s on 2 (12 chains of 8-wide FMAs "
-           "per thread); best of 2 each\n",
-           one, two);
+    int width = 8;
+    printf("8-wide (AVX2) f32 FMA: %.1f GFLOP/s on 1 thread, %.1f on 2\n", one, two);
+    if (__builtin_cpu_supports("avx512f")) {
+      lanes = 16;
+      double one16 = best(fma_one, 2, 0), two16 = best(fma_two, 2, 0);
+      printf("16-wide (AVX-512) f32 FMA: %.1f GFLOP/s on 1 thread, %.1f on 2\n", one16, two16);
+      if (two16 > two) one = one16, two = two16, width = 16;
+    } else {
+      printf("16-wide (AVX-512) f32 FMA: none (the CPU has no avx512f)\n");
+    }
+    printf("f32 FMA peak %.1f GFLOP/s on 1 thread, %.1f GFLOP/s on 2 (%d-wide, the faster "
+           "width; %d chains per thread, best of 2 each)\n",
+           one, two, width, CHAINS);
     return 0;
   }
   if (argc > 1) {

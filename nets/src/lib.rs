@@ -26,7 +26,7 @@ mod torso;
 pub use activation::Activation;
 pub use actor::{Actor, ActorKind, LOG_STD_MAX, LOG_STD_MIN};
 pub use critic::TwinCritic;
-pub use dense::{PARALLEL_MACS, activate, dense, dense_bn};
+pub use dense::{PARALLEL_MACS, activate, dense, dense_bn, multiply_adds};
 pub use device::{DeviceChoice, DeviceError, device};
 pub use heap::keep_freed_memory;
 pub use ofenet::{Ofenet, OfenetConfig};

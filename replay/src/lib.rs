@@ -10,6 +10,7 @@ mod identity;
 pub mod join;
 #[cfg(feature = "server")]
 mod links;
+pub mod memory;
 mod prioritized;
 mod rate_limiter;
 pub mod segments;

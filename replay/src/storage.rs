@@ -47,11 +47,11 @@ impl Storage {
         if capacity == 0 {
             return Err(ReplayError::ZeroCapacity);
         }
-        let record = (record_len(obs_dim, act_dim) * size_of::<f32>()) as u64;
+        let record = record_bytes(obs_dim, act_dim);
         let need = (capacity as u64)
             .saturating_mul(record)
             .saturating_add(index_bytes);
-        if let Some(available) = available_memory()
+        if let Some(available) = crate::memory::available()
             && need > available
         {
             return Err(ReplayError::TooLarge {
@@ -197,30 +197,8 @@ fn record_len(obs_dim: usize, act_dim: usize) -> usize {
     2 * obs_dim + act_dim + 2
 }
 
-/// Bytes of memory this process may still take: Linux's `MemAvailable`, lowered to what is left
-/// of the cgroup's `memory.max` when the process runs under a limit (a container); `None` where
-/// neither is known.
-fn available_memory() -> Option<u64> {
-    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kib: u64 = meminfo
-        .lines()
-        .find_map(|l| l.strip_prefix("MemAvailable:"))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
-    let read = |name: &str| -> Option<u64> {
-        std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
-            .ok()?
-            .trim()
-            .parse()
-            .ok()
-    };
-    // cgroup v2 at the root of the process's namespace; "max" (no limit) does not parse.
-    let cgroup =
-        read("memory.max").map(|max| max.saturating_sub(read("memory.current").unwrap_or(0)));
-    Some(cgroup.map_or(kib * 1024, |left| left.min(kib * 1024)))
+pub(crate) fn record_bytes(obs_dim: usize, act_dim: usize) -> u64 {
+    (record_len(obs_dim, act_dim) * size_of::<f32>()) as u64
 }
 
 /// One transition as a one-row batch (tests write rows one at a time).

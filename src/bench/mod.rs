@@ -68,6 +68,10 @@ pub struct BenchArgs {
     /// Update, infer, srank: actor and critics as MLP-DenseNets, as the presets (the peer's `dense`).
     #[arg(long)]
     dense: bool,
+    /// Update: no OFENet, the critics and actor on the raw observation (the thesis'
+    /// *Original*, `apex train --no-ofe`); the peer has no such row.
+    #[arg(long)]
+    no_ofe: bool,
     /// Update: the learner's threads (`learner.threads`; 0 = every core), as the peer's
     /// `threads` argument, whose default is 2.
     #[arg(long, default_value_t = 0)]

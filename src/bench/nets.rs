@@ -19,8 +19,8 @@ const BATCH: usize = 256;
 const INFER_BATCH: usize = 32;
 
 /// The peer's exact networks: OFENet 8×30 Swish DenseNet (BatchNorm in every layer with
-/// `--bn`), SAC actor and critics as 2×U ReLU MLPs (MLP-DenseNets with `--dense`), Adam 3e-4
-/// everywhere.
+/// `--bn`; none with `--no-ofe`), SAC actor and critics as 2×U ReLU MLPs (MLP-DenseNets with
+/// `--dense`), Adam 3e-4 everywhere.
 fn peer_config(args: &BenchArgs) -> LearnerConfig {
     let torso = TorsoConfig {
         arch: if args.dense {
@@ -36,6 +36,7 @@ fn peer_config(args: &BenchArgs) -> LearnerConfig {
     LearnerConfig {
         batch_size: BATCH,
         threads: args.threads,
+        use_ofenet: !args.no_ofe,
         ofenet: OfenetConfig {
             layers: 8,
             total_units: 240,
@@ -66,7 +67,11 @@ fn name(args: &BenchArgs) -> String {
     if ![0, 2].contains(&args.threads) {
         name.push_str(&format!("-{}t", args.threads));
     }
-    for (on, flag) in [(args.bn, "-bn"), (args.dense, "-dense")] {
+    for (on, flag) in [
+        (args.bn, "-bn"),
+        (args.dense, "-dense"),
+        (args.no_ofe, "-no-ofe"),
+    ] {
         if on {
             name.push_str(flag);
         }
@@ -89,10 +94,17 @@ fn batch() -> Batch {
     }
 }
 
+/// One `RESULT` line per run of updates, then one `GEMM` line: the GFLOP (two per
+/// multiply-add) of one update's dense GEMMs, which `scripts/bench-update` turns into GFLOP/s
+/// beside the cores' FMA peak.
 pub fn update(args: &BenchArgs) -> Result<()> {
     let mut agent = agent(args)?;
     let batch = batch();
+    let before = apex_nets::multiply_adds();
     time_ms(args, "update", "loss", || agent.update(&batch).critic_loss);
+    let calls = (args.warmup + args.reps * args.steps).max(1) as f64;
+    let gflop = 2.0 * (apex_nets::multiply_adds() - before) as f64 / calls * 1e-9;
+    println!("GEMM {} update {} {gflop:.4}", name(args), args.units);
     Ok(())
 }
 

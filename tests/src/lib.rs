@@ -367,17 +367,24 @@ pub fn actor_hello(run: u64, id: u32, spec_hash: u64) -> Vec<u8> {
 /// An `apex-replay` for Pendulum-v1 on its own in `dir` (run id `id`; a capacity of 1000 and
 /// no warm-up: no learner samples it), with `extra` appended to its `config.toml`; returns it and its metrics address.
 pub fn start_replay(dir: &Path, id: &str, extra: &str) -> (Child, std::net::SocketAddr) {
+    pendulum_replay_files(dir, 1000, extra);
+    spawn_replay(dir, id)
+}
+
+/// The run files an `apex-replay` of Pendulum-v1 reads in `dir`: its spec, and a config of
+/// `capacity` with no warm-up (no learner samples it) and `extra` appended. Returns the spec.
+pub fn pendulum_replay_files(dir: &Path, capacity: usize, extra: &str) -> apex_proto::RunSpec {
     let spec = apex_envs::make("Pendulum-v1")
         .expect("Pendulum-v1")
         .spec()
         .clone();
-    let spec = serde_json::to_string(&spec).expect("a spec serialises");
-    std::fs::write(dir.join("spec.json"), spec).expect("write spec.json");
+    let json = serde_json::to_string(&spec).expect("a spec serialises");
+    std::fs::write(dir.join("spec.json"), json).expect("write spec.json");
     let config = format!(
-        "seed = 1\n[prioritized]\ncapacity = 1000\n[rate_limiter]\nmin_size = 1\nhold_warm_up = false\n{extra}"
+        "seed = 1\n[prioritized]\ncapacity = {capacity}\n[rate_limiter]\nmin_size = 1\nhold_warm_up = false\n{extra}"
     );
     std::fs::write(dir.join("config.toml"), config).expect("write config.toml");
-    spawn_replay(dir, id)
+    spec
 }
 
 /// An `apex-replay` of the run files in `dir` (run id `id`), its log in `dir/replay.log`;
@@ -628,5 +635,55 @@ pub fn tls_files(dir: &Path, name: &str) -> apex_transport::TlsFiles {
         ca: dir.join("ca.pem"),
         cert: dir.join(format!("{name}.pem")),
         key: dir.join(format!("{name}.key")),
+    }
+}
+
+/// A memory cgroup of its own under this process's (v1 or v2), limited to `limit` bytes,
+/// removed when dropped (after the processes put in it have ended).
+pub struct MemoryCgroup {
+    dir: PathBuf,
+}
+
+impl MemoryCgroup {
+    pub fn new(tag: &str, limit: u64) -> Self {
+        let own = apex_replay::memory::MemoryCgroup::own()
+            .expect("a memory cgroup (v1 or v2) in /proc/self/cgroup");
+        let dir = own
+            .dir
+            .join(format!("apex-test-{tag}-{}", std::process::id()));
+        std::fs::create_dir(&dir).unwrap_or_else(|e| {
+            panic!(
+                "creating the memory cgroup {} (needs root): {e}",
+                dir.display()
+            )
+        });
+        let cgroup = Self { dir };
+        std::fs::write(cgroup.dir.join(own.limit), limit.to_string())
+            .unwrap_or_else(|e| panic!("limiting {}: {e}", cgroup.dir.display()));
+        cgroup
+    }
+
+    /// `program` started inside the cgroup: a shell puts itself in, then becomes `program`
+    /// (after `fork`, a multi-threaded test process may not allocate to write the pid itself).
+    pub fn command(&self, program: &Path) -> Command {
+        let mut cmd = Command::new("sh");
+        cmd.arg("-c")
+            .arg(r#"echo $$ > "$0/cgroup.procs" && exec "$@""#)
+            .arg(&self.dir)
+            .arg(program);
+        cmd
+    }
+}
+
+impl Drop for MemoryCgroup {
+    fn drop(&mut self) {
+        // A cgroup goes only once empty; its processes are reaped by now, but the kernel may
+        // take a moment to see them gone.
+        for _ in 0..100 {
+            if std::fs::remove_dir(&self.dir).is_ok() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 }

@@ -10,6 +10,7 @@ mod learning;
 mod mujoco_envs;
 mod multi_host;
 mod remote_actors;
+mod replay_memory;
 mod replay_server;
 mod segments;
 mod stops;

@@ -4,6 +4,16 @@
 use burn::backend::flex::FlexTensor;
 use burn::tensor::TensorData;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Multiply-adds of every GEMM this process has run: what a benchmark divides by its time to
+/// give GFLOP/s against the cores' FMA peak (one relaxed add per product, not per element).
+static MULTIPLY_ADDS: AtomicU64 = AtomicU64::new(0);
+
+/// The multiply-adds of all dense GEMMs so far (two flops each).
+pub fn multiply_adds() -> u64 {
+    MULTIPLY_ADDS.load(Ordering::Relaxed)
+}
 
 /// A tensor whose storage is exactly its elements, row-major.
 pub(super) fn packed(t: FlexTensor) -> FlexTensor {
@@ -114,6 +124,7 @@ pub(super) fn gemm(dst: &mut [f32], accumulate: bool, lhs: Mat, rhs: Mat) {
         (m * k == 0 || lhs.span() < lhs.data.len()) && (k * n == 0 || rhs.span() < rhs.data.len()),
         "dense: operand smaller than its shape"
     );
+    MULTIPLY_ADDS.fetch_add((m * n * k) as u64, Ordering::Relaxed);
     let blocks = match m * n * k >= PARALLEL_MACS {
         true => rayon::current_num_threads().min(n / MIN_BLOCK_COLS).max(1),
         false => 1,

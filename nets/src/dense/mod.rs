@@ -30,7 +30,7 @@ use burn::nn::{BatchNorm, Linear};
 use burn::tensor::{Device, Tensor};
 
 pub use act::Act;
-pub use matmul::PARALLEL_MACS;
+pub use matmul::{PARALLEL_MACS, multiply_adds};
 
 /// The backend ops of [`dense`]; the backward helpers are what the `Autodiff` implementation
 /// calls on the backend it wraps.

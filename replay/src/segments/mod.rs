@@ -1,7 +1,8 @@
 //! The replay server's data on disk: every batch it takes is appended to MCAP segment files as
 //! it arrives, by a thread of its own, so a replay killed at any moment (`kill -9`, the OOM
-//! killer, a power cut) comes back with all of it but the last flush interval, and inserting
-//! or sampling never waits for the disk.
+//! killer, a power cut) comes back with all of it but the last flush interval and what still
+//! waited for the disk (at most [`PersistConfig::queue_s`] and `queue_bytes` of batches), and
+//! inserting or sampling never waits for the disk.
 //!
 //! # Layout
 //!
@@ -87,7 +88,8 @@ pub struct PersistConfig {
     /// Append every transition taken to segments in `<run-dir>/replay/` (off: the replay
     /// starts empty after any restart).
     pub enabled: bool,
-    /// Seconds between flushes (chunk closed and `fsync`ed): what a crash may lose at most.
+    /// Seconds between flushes (chunk closed and `fsync`ed): what a crash loses of a disk that
+    /// keeps up.
     pub flush_every_s: f64,
     /// Rows per segment file.
     pub segment_rows: u64,
@@ -96,6 +98,9 @@ pub struct PersistConfig {
     /// Bytes of batches waiting for the disk at most; beyond, batches are kept in memory only
     /// (counted as not persisted) until the disk catches up.
     pub queue_bytes: u64,
+    /// Seconds a batch may wait for the disk at most, the same way: with `flush_every_s`, what
+    /// a kill -9 loses at worst (whichever of this and `queue_bytes` comes first).
+    pub queue_s: f64,
     /// How chunks are compressed.
     pub compression: Codec,
 }
@@ -135,6 +140,7 @@ impl Default for PersistConfig {
             segment_rows: 100_000,
             priorities_every_s: 10.0,
             queue_bytes: 256 << 20,
+            queue_s: 2.0,
             compression: Codec::default(),
         }
     }
@@ -161,6 +167,9 @@ impl PersistConfig {
         if self.queue_bytes < 1 << 20 {
             return bad("persistence.queue_bytes", "must be at least 1 MiB");
         }
+        if !seconds(self.queue_s) {
+            return bad("persistence.queue_s", "must lie in (0, 3600]");
+        }
         Ok(())
     }
 }
@@ -179,6 +188,10 @@ pub enum SegmentError {
         what: String,
         expected: String,
     },
+    #[error(
+        "{path}: changed while the replay was recovered from it (its record of key {key} is gone); is another replay writing to this run directory?"
+    )]
+    Changed { path: String, key: u64 },
     #[error(transparent)]
     Replay(#[from] ReplayError),
 }

@@ -44,8 +44,24 @@ pub struct Recovered {
     pub(super) segments: Vec<(u64, u64, PathBuf)>,
 }
 
+/// Where one record lies and what keys it holds, from [`recover`]'s first pass.
+#[derive(Clone, Copy)]
+struct Placed {
+    segment: usize,
+    /// Its place among the segment's records.
+    index: usize,
+    first_key: u64,
+    len: u64,
+}
+
 /// Rebuilds the replay of `cfg` from the segments in `dir` (see the module docs); `None` when
 /// there are none.
+///
+/// Two passes, so that it needs the replay's memory and one segment's, not twice the replay's:
+/// the first reads every segment for its keys alone (which records form the newest unbroken
+/// run, which of them the newest `capacity` keys keep), then the replay is allocated (refused
+/// up front with the numbers when it would not fit) and the second reads the kept segments
+/// again, one at a time, restoring their rows as they are decoded.
 pub fn recover(
     dir: &Path,
     cfg: &PrioritizedConfig,
@@ -56,28 +72,34 @@ pub fn recover(
         return Ok(None);
     }
     let mut report = RecoveryReport::default();
-    let mut chain: Vec<OwnedRecord> = Vec::new();
+    let mut chain: Vec<Placed> = Vec::new();
     let mut newest: BTreeMap<u32, (u64, u32, u64)> = BTreeMap::new();
     let mut segments = Vec::new();
-    for (first, path) in &files {
+    for (segment, (first, path)) in files.iter().enumerate() {
         let (records, damage) = read(path, meta)?;
         report.segments += 1;
         let mut end = *first;
-        for r in records {
-            report.rows_read += r.len() as u64;
+        for (index, r) in records.into_iter().enumerate() {
+            let len = r.len() as u64;
+            report.rows_read += len;
             let ordered = chain
                 .last()
-                .is_none_or(|p| p.first_key + p.len() as u64 <= r.first_key);
+                .is_none_or(|p| p.first_key + p.len <= r.first_key);
             if !ordered {
-                report.rows_overlapped += chain.iter().map(|c| c.len() as u64).sum::<u64>();
+                report.rows_overlapped += chain.iter().map(|c| c.len).sum::<u64>();
                 chain.clear();
             }
             let at = newest.entry(r.actor).or_default();
             if r.first_key >= at.0 {
                 *at = (r.first_key, r.stream, r.seq);
             }
-            end = r.first_key + r.len() as u64;
-            chain.push(r);
+            end = r.first_key + len;
+            chain.push(Placed {
+                segment,
+                index,
+                first_key: r.first_key,
+                len,
+            });
         }
         if let Some((bytes, why)) = damage {
             report.unreadable_bytes += bytes;
@@ -92,38 +114,50 @@ pub fn recover(
             None
         }
     };
-    let end = chain.last().map_or(0, |r| r.first_key + r.len() as u64);
+    let end = chain.last().map_or(0, |r| r.first_key + r.len);
     let start = chain.first().map_or(0, |r| r.first_key);
     let window = end.saturating_sub(cfg.capacity as u64);
     let keep_from = start.max(window);
     report.keys_before_oldest = start.saturating_sub(window);
-    let obs_dim = meta.obs_dim;
-    let mut replay = PrioritizedReplay::resumed(
-        cfg.clone(),
-        obs_dim,
-        meta.act_dim,
-        keep_from,
-        state.as_ref(),
-    )?;
+    let (obs_dim, act_dim) = (meta.obs_dim, meta.act_dim);
+    let mut replay =
+        PrioritizedReplay::resumed(cfg.clone(), obs_dim, act_dim, keep_from, state.as_ref())?;
     let kept = state
         .as_ref()
         .map_or(0..0, |s| s.first_key..s.first_key + s.scaled.len() as u64);
-    for r in chain
-        .iter()
-        .filter(|r| r.first_key + r.len() as u64 > keep_from)
-    {
-        // Only the rows from `keep_from` on, of the record that straddles it.
-        let (rec, from) = (r.record(), keep_from.saturating_sub(r.first_key) as usize);
-        let at = r.first_key + from as u64;
-        if at > replay.inserted() {
-            report.keys_missing += at - replay.inserted();
-            replay.restore_gap(at - replay.inserted());
+    let keep: Vec<Placed> = chain
+        .into_iter()
+        .filter(|r| r.first_key + r.len > keep_from)
+        .collect();
+    let mut next = keep.iter().peekable();
+    while let Some(&&Placed { segment, .. }) = next.peek() {
+        let path = &files[segment].1;
+        // The first pass read these records from this file; the writer has not started, so a
+        // record that is not where it was means someone else changed the file meanwhile.
+        let (records, _) = read(path, meta)?;
+        while let Some(want) = next.next_if(|r| r.segment == segment) {
+            let r = match records.get(want.index) {
+                Some(r) if r.first_key == want.first_key && r.len() as u64 == want.len => r,
+                _ => {
+                    return Err(SegmentError::Changed {
+                        path: path.display().to_string(),
+                        key: want.first_key,
+                    });
+                }
+            };
+            // Only the rows from `keep_from` on, of the record that straddles it.
+            let (rec, from) = (r.record(), keep_from.saturating_sub(r.first_key) as usize);
+            let at = r.first_key + from as u64;
+            if at > replay.inserted() {
+                report.keys_missing += at - replay.inserted();
+                replay.restore_gap(at - replay.inserted());
+            }
+            let rows = rec.batch.rows.slice(from, rec.len(), obs_dim, act_dim);
+            let initial = rec.batch.priority.map(|p| &p[from..]);
+            replay.restore(&rows, initial, state.as_ref())?;
+            let to = at + rows.len() as u64;
+            report.priorities_restored += to.min(kept.end).saturating_sub(at.max(kept.start));
         }
-        let rows = rec.batch.rows.slice(from, rec.len(), obs_dim, meta.act_dim);
-        let initial = rec.batch.priority.map(|p| &p[from..]);
-        replay.restore(&rows, initial, state.as_ref())?;
-        let to = at + rows.len() as u64;
-        report.priorities_restored += to.min(kept.end).saturating_sub(at.max(kept.start));
     }
     report.rows_restored = replay.len() as u64;
     Ok(Some(Recovered {

@@ -475,28 +475,103 @@ proptest! {
     }
 }
 
-#[test]
-fn a_failing_disk_loses_only_what_it_refused_and_writing_starts_again() {
+/// A writer of `persist` whose first segment lies on a disk that is always full takes 3
+/// batches, and 2 more once its pause is over; returns its counts, what came back, and the
+/// replay it fed.
+fn on_a_full_first_segment(
+    persist: &PersistConfig,
+) -> (PersistStats, Recovered, PrioritizedReplay) {
     let dir = tempfile::tempdir().unwrap();
-    // The first segment's file is a disk that is always full.
     std::os::unix::fs::symlink("/dev/full", dir.path().join(segment_name(0))).unwrap();
     let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
     let m = Metrics::new();
-    let mut p = Persist::start(dir.path(), &persist_cfg(), &cfg(1000), meta(), None, &m).unwrap();
+    let mut p = Persist::start(dir.path(), persist, &cfg(1000), meta(), None, &m).unwrap();
     feed(&mut reference, &mut p, 3);
     writer_until(&p, |s| s.write_failures >= 1 && s.not_persisted == 21);
     // Past the pause, the next batches go to a new segment.
     std::thread::sleep(RETRY_AFTER);
     feed(&mut reference, &mut p, 2);
     let stats = p.close(reference.priority_state());
+    let back = recover(dir.path(), &cfg(1000), &meta()).unwrap().unwrap();
+    (stats, back, reference)
+}
+
+#[test]
+fn a_failing_disk_loses_only_what_it_refused_and_writing_starts_again() {
+    // The first flush meets the full disk; batches 1 and 2 come during the pause.
+    let (stats, back, reference) = on_a_full_first_segment(&persist_cfg());
     assert_eq!(
         (stats.persisted, stats.not_persisted),
         (14, 21),
         "{stats:?}"
     );
-    let back = recover(dir.path(), &cfg(1000), &meta()).unwrap().unwrap();
     let r = &back.report;
     assert_eq!((r.rows_restored, r.damaged.len()), (14, 1), "{r:?}");
     assert!(r.damaged[0].contains("not a regular file"), "{r:?}");
     same_keys_as(&back.replay, &reference);
+}
+
+#[test]
+fn a_segment_whose_finish_fails_at_rotation_counts_its_rows_as_not_persisted() {
+    // No flush before the segment is full: batches 0 and 1 meet the full disk at the
+    // rotation's `finish`, which batch 2 starts, not at a flush.
+    let persist = PersistConfig {
+        segment_rows: 14,
+        flush_every_s: 600.0,
+        ..persist_cfg()
+    };
+    let (stats, back, _) = on_a_full_first_segment(&persist);
+    assert_eq!(
+        (stats.persisted, stats.not_persisted),
+        (14, 21),
+        "every row taken is persisted or counted: {stats:?}"
+    );
+    assert_eq!(back.report.rows_restored, 14, "{:?}", back.report);
+}
+
+#[test]
+fn a_stalled_disk_holds_at_most_queue_s_of_batches_and_counts_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    // Opening a FIFO for writing waits for a reader: the writer stalls at the first segment,
+    // as on a disk that stopped answering.
+    let fifo = dir.path().join(segment_name(0));
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    let cfg_ = PersistConfig {
+        queue_s: 0.2,
+        ..persist_cfg()
+    };
+    let mut reference = PrioritizedReplay::new(cfg(1000), D, A).unwrap();
+    let m = Metrics::new();
+    let mut p = Persist::start(dir.path(), &cfg_, &cfg(1000), meta(), None, &m).unwrap();
+    feed(&mut reference, &mut p, 2);
+    std::thread::sleep(Duration::from_millis(300));
+    // Past queue_s the queue takes nothing more, though it holds far less than queue_bytes.
+    feed(&mut reference, &mut p, 2);
+    let while_stalled = p.stats();
+    let queue_seconds = m.render();
+    // The disk answers again (read before asserting: a failed assertion would leave the
+    // writer stalled and the test hanging in its drop).
+    let reader = std::thread::spawn(move || std::fs::read(&fifo).map(|b| b.len()));
+    assert_eq!(while_stalled.not_persisted, 14, "{while_stalled:?}");
+    let waited = apex_telemetry::scrape_value(&queue_seconds, "apex_replay_persist_queue_seconds");
+    assert!(waited.is_some_and(|w| w >= 0.3), "{queue_seconds}");
+    // Once the writer has taken the queue, batches are queued again.
+    writer_until(&p, |s| s.persisted + s.not_persisted >= 28);
+    std::thread::sleep(RETRY_AFTER);
+    feed(&mut reference, &mut p, 2);
+    let stats = p.close(reference.priority_state());
+    reader.join().unwrap().unwrap();
+    assert_eq!(
+        stats.persisted + stats.not_persisted,
+        42,
+        "every row taken is persisted or counted: {stats:?}"
+    );
+    assert!(
+        stats.persisted >= 14,
+        "the batches after the stall: {stats:?}"
+    );
 }

@@ -38,7 +38,8 @@ pub(super) fn write_priorities(
 pub struct PersistStats {
     /// Rows flushed to segments.
     pub persisted: u64,
-    /// Rows taken but never written: the queue to the disk was full, or a write failed.
+    /// Rows taken but never written: the queue to the disk was full or too far behind
+    /// (`queue_bytes`, `queue_s`), or a write failed.
     pub not_persisted: u64,
     pub write_failures: u64,
     /// Bytes of the segments kept now, the rows they hold, and the bytes per row.
@@ -52,6 +53,7 @@ struct PersistMetrics {
     not_persisted: Counter,
     failures: Counter,
     queued: Gauge,
+    waited: Gauge,
     disk: Gauge,
 }
 
@@ -59,9 +61,10 @@ impl PersistMetrics {
     fn new(m: &Metrics) -> Self {
         Self {
             persisted: m.counter("apex_replay_persisted_total", "Transitions flushed to the replay's segments (they survive a crash).", &[]),
-            not_persisted: m.counter("apex_replay_not_persisted_total", "Transitions taken but not written to segments: the disk queue was full or a write failed (they are in memory only).", &[]),
+            not_persisted: m.counter("apex_replay_not_persisted_total", "Transitions taken but not written to segments: the disk queue was full or too far behind, or a write failed (they are in memory only).", &[]),
             failures: m.counter("apex_replay_segment_write_failures_total", "Segment or priorities writes that failed (disk full, permission, EIO); the writer goes on with a new segment after a pause.", &[]),
             queued: m.gauge("apex_replay_persist_queue_bytes", "Bytes of batches waiting for the disk.", &[]),
+            waited: m.gauge("apex_replay_persist_queue_seconds", "How long the oldest batch waiting for the disk has waited.", &[]),
             disk: m.gauge("apex_replay_segment_bytes", "Bytes of the replay's segment files.", &[]),
         }
     }
@@ -86,6 +89,13 @@ pub struct Persist {
     thread: Option<std::thread::JoinHandle<()>>,
     queued: Arc<AtomicU64>,
     limit: u64,
+    /// Jobs sent and not yet taken by the writer, numbered, with when they were sent; the
+    /// front's age is how far the disk is behind.
+    sent: VecDeque<(u64, Instant)>,
+    jobs: u64,
+    /// Jobs the writer has taken.
+    taken: Arc<AtomicU64>,
+    max_wait: Duration,
     every: Duration,
     last_priorities: Instant,
     /// Rows kept in memory only since the queue last filled; `None` while it has room.
@@ -112,6 +122,7 @@ impl Persist {
         let (tx, rx) = mpsc::channel();
         let (give_back, spare) = mpsc::channel();
         let queued = Arc::new(AtomicU64::new(0));
+        let taken = Arc::new(AtomicU64::new(0));
         let disk = Arc::new(AtomicU64::new(0));
         let rows_on_disk = Arc::new(AtomicU64::new(0));
         let closed: VecDeque<Closed> = recovered
@@ -136,6 +147,7 @@ impl Persist {
             newest_end: recovered.map_or(0, |r| r.replay.inserted()),
             retry_at: None,
             queued: queued.clone(),
+            taken: taken.clone(),
             disk: disk.clone(),
             rows_on_disk: rows_on_disk.clone(),
             m: m.clone(),
@@ -151,6 +163,10 @@ impl Persist {
             thread: Some(thread),
             queued,
             limit: cfg.queue_bytes,
+            sent: VecDeque::new(),
+            jobs: 0,
+            taken,
+            max_wait: Duration::from_secs_f64(cfg.queue_s),
             every: Duration::from_secs_f64(cfg.priorities_every_s),
             last_priorities: Instant::now(),
             behind: None,
@@ -172,11 +188,14 @@ impl Persist {
         let batch = *b;
         Record { first_key, batch }.encode(&mut self.buf);
         let (len, queued) = (self.buf.len() as u64, self.queued.load(Ordering::Relaxed));
-        if queued + len > self.limit {
+        let waited = self.waited();
+        if queued + len > self.limit || waited > self.max_wait {
             self.m.not_persisted.inc(rows);
             if self.behind.is_none() {
                 tracing::warn!(
                     queue_bytes = self.limit,
+                    queue_s = self.max_wait.as_secs_f64(),
+                    waited_s = waited.as_secs_f64(),
                     "the disk is behind: batches are kept in memory only until it catches up (counted in apex_replay_not_persisted_total)"
                 );
             }
@@ -186,6 +205,7 @@ impl Persist {
         // Caught up only once the queue is half empty: a queue that hovers at its limit would
         // log at every batch.
         if queued <= self.limit / 2
+            && waited <= self.max_wait / 2
             && let Some(n) = self.behind.take()
         {
             tracing::info!(
@@ -216,6 +236,20 @@ impl Persist {
         let _ = self.send(Job::Priorities(state));
     }
 
+    /// How long the oldest job the writer has not taken yet has waited.
+    fn waited(&mut self) -> Duration {
+        let taken = self.taken.load(Ordering::Acquire);
+        while self.sent.front().is_some_and(|&(job, _)| job < taken) {
+            self.sent.pop_front();
+        }
+        let waited = self
+            .sent
+            .front()
+            .map_or(Duration::ZERO, |(_, t)| t.elapsed());
+        self.m.waited.set(waited.as_secs_f64());
+        waited
+    }
+
     /// Hands `job` to the writer; `false` when it has stopped.
     fn send(&mut self, job: Job) -> bool {
         // The writer ends only when this side is dropped; a panic there is a bug, logged once.
@@ -227,6 +261,8 @@ impl Persist {
             self.tx = None;
             return false;
         }
+        self.sent.push_back((self.jobs, Instant::now()));
+        self.jobs += 1;
         true
     }
 
@@ -301,6 +337,7 @@ struct Writer {
     /// After a failed write: no new segment before this.
     retry_at: Option<Instant>,
     queued: Arc<AtomicU64>,
+    taken: Arc<AtomicU64>,
     disk: Arc<AtomicU64>,
     rows_on_disk: Arc<AtomicU64>,
     m: Arc<PersistMetrics>,
@@ -316,7 +353,11 @@ impl Writer {
         let mut last_flush = Instant::now();
         loop {
             let wait = every.saturating_sub(last_flush.elapsed());
-            match rx.recv_timeout(wait) {
+            let job = rx.recv_timeout(wait);
+            if job.is_ok() {
+                self.taken.fetch_add(1, Ordering::Release);
+            }
+            match job {
                 Ok(Job::Batch {
                     first_key,
                     rows,
