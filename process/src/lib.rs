@@ -1,8 +1,9 @@
 //! What every apex binary does on start: the flags of a run ([`RunArgs`]), logging, a stop
 //! flag raised by SIGINT/SIGTERM, and its metrics server, whose address it writes to
 //! `<run-dir>/endpoints/<role>.metrics` (the bare `host:port`, for the launcher and tests) and
-//! `<role>.json` (a Prometheus `file_sd` target group), so a port picked at random can still
-//! be found and scraped.
+//! `<role>.json` (a Prometheus `file_sd` target group; also to `[metrics] file_sd_dir`), so a
+//! port picked at random can still be found and scraped. A process that ends cleanly takes its
+//! target groups back; one that crashed leaves them, so Prometheus sees it down.
 
 use apex_proto::RunId;
 use apex_proto::services::BadRunId;
@@ -43,9 +44,15 @@ impl RunArgs {
         metrics: &Metrics,
         cfg: &MetricsConfig,
         role: &str,
-    ) -> std::io::Result<std::net::SocketAddr> {
+    ) -> std::io::Result<Endpoint> {
         let port = self.metrics_port.unwrap_or_else(|| cfg.port(role));
-        serve_metrics(metrics, &self.run_dir, role, port)
+        serve_metrics(
+            metrics,
+            &self.run_dir,
+            role,
+            port,
+            cfg.file_sd_dir.as_deref(),
+        )
     }
 }
 
@@ -57,6 +64,11 @@ pub struct MetricsConfig {
     /// `base_port + 2 + i`. 0 = every process picks a free port (recorded in
     /// `<run-dir>/endpoints/<role>.metrics` and logged).
     pub base_port: u16,
+    /// Also write each process's target group to `<file_sd_dir>/<run>-<role>.json`: one
+    /// directory that a Prometheus `file_sd` glob reads for every run (a glob may hold a `*`
+    /// only in its last element, so `runs/*/endpoints/*.json` is refused). Unset: only the
+    /// run directory's own `endpoints/`.
+    pub file_sd_dir: Option<PathBuf>,
 }
 
 impl MetricsConfig {
@@ -115,15 +127,33 @@ pub fn stop_flag() -> std::io::Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
+/// A process's served metrics: its address, and the target groups that dropping it (at a
+/// clean exit) removes.
+#[must_use = "held until the process ends: dropped, it takes the Prometheus targets back"]
+pub struct Endpoint {
+    pub addr: SocketAddr,
+    targets: Vec<PathBuf>,
+}
+
+impl Drop for Endpoint {
+    fn drop(&mut self) {
+        for t in &self.targets {
+            let _ = std::fs::remove_file(t);
+        }
+    }
+}
+
 /// Serves `metrics` on `127.0.0.1:port` (0 = a free port), logs the address and records it in
-/// `<run_dir>/endpoints/<role>.metrics`. A process whose disk is full still starts (a replay
+/// `<run_dir>/endpoints/<role>.metrics`, with its Prometheus target group beside it and in
+/// `file_sd_dir` (as `<run>-<role>.json`). A process whose disk is full still starts (a replay
 /// restarted after a crash, say): the address is then only in its log, with the reason.
 pub fn serve_metrics(
     metrics: &Metrics,
     run_dir: &Path,
     role: &str,
     port: u16,
-) -> std::io::Result<SocketAddr> {
+    file_sd_dir: Option<&Path>,
+) -> std::io::Result<Endpoint> {
     let addr = metrics.serve(SocketAddr::from(([127, 0, 0, 1], port)))?;
     tracing::info!(role, "metrics on http://{addr}/metrics");
     let dir = run_dir.join("endpoints");
@@ -135,16 +165,21 @@ pub fn serve_metrics(
         "targets": [addr.to_string()],
         "labels": { "job": "apex", "role": role, "run": run },
     }]);
+    let mut targets = vec![dir.join(format!("{role}.json"))];
+    targets.extend(file_sd_dir.map(|d| d.join(format!("{run}-{role}.json"))));
     // Written whole: a reader never sees half an address.
-    let record = || -> std::io::Result<()> {
-        std::fs::create_dir_all(&dir)?;
-        apex_proto::write_atomic(&dir.join(format!("{role}.json")), format!("{sd}\n"))?;
-        apex_proto::write_atomic(&dir.join(format!("{role}.metrics")), format!("{addr}\n"))
+    let record = |path: &Path, text: String| -> std::io::Result<()> {
+        std::fs::create_dir_all(path.parent().unwrap_or(Path::new(".")))?;
+        apex_proto::write_atomic(path, text)
     };
-    if let Err(e) = record() {
-        tracing::warn!(error = %e, dir = %dir.display(), "could not record the metrics address");
+    let written = std::iter::once((dir.join(format!("{role}.metrics")), format!("{addr}\n")))
+        .chain(targets.iter().map(|t| (t.clone(), format!("{sd}\n"))))
+        .map(|(path, text)| record(&path, text).map_err(|e| (path, e)))
+        .collect::<Vec<_>>();
+    for (path, e) in written.into_iter().filter_map(Result::err) {
+        tracing::warn!(error = %e, path = %path.display(), "could not record the metrics address");
     }
-    Ok(addr)
+    Ok(Endpoint { addr, targets })
 }
 
 /// The metrics address `role` recorded in `run_dir`, once it has.
@@ -162,13 +197,30 @@ mod tests {
     fn endpoints_are_recorded_for_the_launcher_and_for_prometheus() {
         let dir = tempfile::tempdir().unwrap();
         let m = Metrics::new();
-        let addr = serve_metrics(&m, dir.path(), "actor-3", 0).unwrap();
-        assert_eq!(endpoint(dir.path(), "actor-3"), Some(addr));
-        let sd = std::fs::read_to_string(dir.path().join("endpoints/actor-3.json")).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&sd).unwrap();
-        assert_eq!(v[0]["targets"][0], addr.to_string());
-        assert_eq!(v[0]["labels"]["role"], "actor-3");
-        let ports = MetricsConfig { base_port: 9100 };
+        let run = dir.path().join("run-7");
+        let shared = dir.path().join("targets");
+        let served = serve_metrics(&m, &run, "actor-3", 0, Some(&shared)).unwrap();
+        let addr = served.addr;
+        assert_eq!(endpoint(&run, "actor-3"), Some(addr));
+        let targets = [
+            run.join("endpoints/actor-3.json"),
+            shared.join("run-7-actor-3.json"),
+        ];
+        for t in &targets {
+            let sd = std::fs::read_to_string(t).unwrap();
+            let v: serde_json::Value = serde_json::from_str(&sd).unwrap();
+            assert_eq!(v[0]["targets"][0], addr.to_string());
+            assert_eq!(v[0]["labels"]["role"], "actor-3");
+            assert_eq!(v[0]["labels"]["run"], "run-7");
+        }
+        // A clean exit takes the targets back; the address stays for whoever reads it.
+        drop(served);
+        assert!(targets.iter().all(|t| !t.exists()), "{targets:?}");
+        assert_eq!(endpoint(&run, "actor-3"), Some(addr));
+        let ports = MetricsConfig {
+            base_port: 9100,
+            ..MetricsConfig::default()
+        };
         assert_eq!(
             (
                 ports.port("replay"),

@@ -9,6 +9,7 @@ mod fleet;
 mod learning;
 mod mujoco_envs;
 mod multi_host;
+mod prometheus;
 mod remote_actors;
 mod replay_memory;
 mod replay_server;

@@ -34,6 +34,10 @@ struct Args {
     /// Port of /metrics on 127.0.0.1 (default: from [metrics] of the config; 0 = a free one).
     #[arg(long)]
     metrics_port: Option<u16>,
+    /// With --connect: also write this actor's Prometheus target group to
+    /// DIR/<dir-name>-<actor|relay>.json, the directory a `file_sd` glob of this host reads.
+    #[arg(long, requires = "connect")]
+    file_sd_dir: Option<PathBuf>,
     /// zenoh endpoint(s) of a run on another host, e.g. tcp/192.168.1.10:7447 (repeatable):
     /// act for that run instead of one in --run-dir.
     #[arg(long, requires = "run_id")]
@@ -110,7 +114,7 @@ fn main() -> Result<ExitCode> {
     };
     let run = RunDir::open(dir)?;
     let run_id = run_args.run_id()?;
-    run_args.serve(&metrics, &run.section("metrics")?, &format!("actor-{id}"))?;
+    let _endpoint = run_args.serve(&metrics, &run.section("metrics")?, &format!("actor-{id}"))?;
     let mut actor = ActorProcess::new(
         &run,
         &run_id,
@@ -159,7 +163,8 @@ fn remote(
     });
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let role = if args.relay { "relay" } else { "actor" };
-    process::serve_metrics(metrics, &dir, role, args.metrics_port.unwrap_or(0))?;
+    let port = args.metrics_port.unwrap_or(0);
+    let _endpoint = process::serve_metrics(metrics, &dir, role, port, args.file_sd_dir.as_deref())?;
     let tls = match (&args.ca, &args.cert, &args.key) {
         (Some(ca), Some(cert), Some(key)) => Some(TlsFiles {
             ca: ca.clone(),
