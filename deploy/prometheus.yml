@@ -1,10 +1,10 @@
 # Scrapes every process of every apex run that writes its target groups to /srv/apex/targets:
 # set `[metrics] file_sd_dir = "/srv/apex/targets"` in the runs' config (and `--file-sd-dir` on
-# remote actors). Each process writes <run>-<role>.json there when its /metrics is up, with
-# labels job="apex", role="replay|learner|actor-<i>" and run="<run-dir name>", and removes it
-# when it stops cleanly (one that crashed stays, and is reported down). A file_sd glob may hold
-# a `*` only in its last element: for one run without file_sd_dir, list its
-# <run-dir>/endpoints/*.json instead.
+# remote actors and relays). Each process writes <run-id>-<run>-<role>.json there when its
+# /metrics is up, with labels job="apex", role="replay|learner|actor-<i>|actor|relay",
+# run="<run-dir name>" and run_id="<run id>", and removes it when it stops cleanly (one that
+# crashed stays, and is reported down). A file_sd glob may hold a `*` only in its last element:
+# for one run without file_sd_dir, list its <run-dir>/endpoints/*.json instead.
 global:
   scrape_interval: 5s
   evaluation_interval: 15s

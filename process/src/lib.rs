@@ -38,21 +38,18 @@ impl RunArgs {
         }
     }
 
-    /// Starts serving `metrics` for `role`, on `--metrics-port` or the config's port.
+    /// Starts serving `metrics` for `role` of run `run`, on `--metrics-port` or the config's
+    /// port.
     pub fn serve(
         &self,
         metrics: &Metrics,
         cfg: &MetricsConfig,
         role: &str,
+        run: &RunId,
     ) -> std::io::Result<Endpoint> {
         let port = self.metrics_port.unwrap_or_else(|| cfg.port(role));
-        serve_metrics(
-            metrics,
-            &self.run_dir,
-            role,
-            port,
-            cfg.file_sd_dir.as_deref(),
-        )
+        let sd = cfg.file_sd_dir.as_deref();
+        serve_metrics(metrics, &self.run_dir, role, run, port, sd)
     }
 }
 
@@ -145,12 +142,15 @@ impl Drop for Endpoint {
 
 /// Serves `metrics` on `127.0.0.1:port` (0 = a free port), logs the address and records it in
 /// `<run_dir>/endpoints/<role>.metrics`, with its Prometheus target group beside it and in
-/// `file_sd_dir` (as `<run>-<role>.json`). A process whose disk is full still starts (a replay
-/// restarted after a crash, say): the address is then only in its log, with the reason.
+/// `file_sd_dir` (as `<run-id>-<run>-<role>.json`). Its series are labelled `run` (the directory's name)
+/// and `run_id` (the run's id, which processes on other hosts share). A process whose disk is
+/// full still starts (a replay restarted after a crash, say): the address is then only in its
+/// log, with the reason.
 pub fn serve_metrics(
     metrics: &Metrics,
     run_dir: &Path,
     role: &str,
+    run_id: &RunId,
     port: u16,
     file_sd_dir: Option<&Path>,
 ) -> std::io::Result<Endpoint> {
@@ -163,10 +163,12 @@ pub fn serve_metrics(
         .unwrap_or_default();
     let sd = serde_json::json!([{
         "targets": [addr.to_string()],
-        "labels": { "job": "apex", "role": role, "run": run },
+        "labels": { "job": "apex", "role": role, "run": run, "run_id": run_id.as_str() },
     }]);
     let mut targets = vec![dir.join(format!("{role}.json"))];
-    targets.extend(file_sd_dir.map(|d| d.join(format!("{run}-{role}.json"))));
+    // Unique per run, directory and role: several actors of one host share a role name.
+    let shared = format!("{}-{run}-{role}.json", run_id.as_str());
+    targets.extend(file_sd_dir.map(|d| d.join(shared)));
     // Written whole: a reader never sees half an address.
     let record = |path: &Path, text: String| -> std::io::Result<()> {
         std::fs::create_dir_all(path.parent().unwrap_or(Path::new(".")))?;
@@ -199,12 +201,13 @@ mod tests {
         let m = Metrics::new();
         let run = dir.path().join("run-7");
         let shared = dir.path().join("targets");
-        let served = serve_metrics(&m, &run, "actor-3", 0, Some(&shared)).unwrap();
+        let id = RunId::new("run-7-1234").unwrap();
+        let served = serve_metrics(&m, &run, "actor-3", &id, 0, Some(&shared)).unwrap();
         let addr = served.addr;
         assert_eq!(endpoint(&run, "actor-3"), Some(addr));
         let targets = [
             run.join("endpoints/actor-3.json"),
-            shared.join("run-7-actor-3.json"),
+            shared.join("run-7-1234-run-7-actor-3.json"),
         ];
         for t in &targets {
             let sd = std::fs::read_to_string(t).unwrap();
@@ -212,6 +215,7 @@ mod tests {
             assert_eq!(v[0]["targets"][0], addr.to_string());
             assert_eq!(v[0]["labels"]["role"], "actor-3");
             assert_eq!(v[0]["labels"]["run"], "run-7");
+            assert_eq!(v[0]["labels"]["run_id"], "run-7-1234");
         }
         // A clean exit takes the targets back; the address stays for whoever reads it.
         drop(served);

@@ -1,11 +1,12 @@
-//! deploy/prometheus/ against a real Prometheus (Debian's, by scripts/setup-prometheus): it
-//! finds every process of a live distributed Pendulum run through `[metrics] file_sd_dir`,
-//! loads the rules without an error, and every series a rule reads exists on the live run, so
-//! a rule naming a metric (or a label) that apex does not export fails here. A clean stop
-//! takes the targets back.
+//! deploy/prometheus/ and deploy/grafana/ against a real Prometheus (Debian's, by
+//! scripts/setup-prometheus): it finds every process of a live distributed Pendulum run, and a
+//! weights relay beside it, through `[metrics] file_sd_dir`; loads the rules without an error;
+//! every series a rule reads exists on the live run, and every query of every dashboard panel
+//! returns a series, so a rule or a panel naming a metric (or a label) that apex does not
+//! export fails here. A clean stop takes the targets back.
 
 use apex_proto::{RunId, Service};
-use apex_tests::{Child, apex_bin, free_port, wait_for};
+use apex_tests::{Child, apex_bin, bin, free_port, wait_for};
 use apex_transport::{Link, TransportConfig};
 use std::net::SocketAddr;
 use std::path::Path;
@@ -96,7 +97,7 @@ fn selectors(expr: &str) -> Vec<String> {
 }
 
 #[test]
-fn every_series_the_rules_read_exists_on_a_live_run_scraped_through_file_sd() {
+fn every_series_the_rules_and_the_dashboard_read_exists_on_a_live_run_scraped_through_file_sd() {
     assert_eq!(
         selectors(
             r#"sum by (run) (rate(apex_a_total{role="replay",x="y"}[1m])) or up{job="apex"} > apex:b"#
@@ -111,7 +112,12 @@ fn every_series_the_rules_read_exists_on_a_live_run_scraped_through_file_sd() {
     let targets = dir.path().join("targets");
     let run = dir.path().join("run");
     let cfg = dir.path().join("run.toml");
-    std::fs::write(&cfg, format!("[metrics]\nfile_sd_dir = {targets:?}\n")).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    std::fs::write(
+        &cfg,
+        format!("[metrics]\nfile_sd_dir = {targets:?}\n[transport]\nlisten = [{endpoint:?}]\n"),
+    )
+    .unwrap();
     let mut launcher = Child::spawn(
         Command::new(apex_bin())
             .args(["train", "--actors", "2", "--steps", "100000000", "--quiet"])
@@ -147,9 +153,19 @@ fn every_series_the_rules_read_exists_on_a_live_run_scraped_through_file_sd() {
     let tx = link.sender(Service::Transitions).unwrap();
     tx.wait_for_receivers(1, Duration::from_secs(60)).unwrap();
     tx.send(b"garbage, not a batch").unwrap();
+    // The weights relay of an actor host (here the same one), for the dashboard's relay row.
+    let mut relay = Child::spawn(
+        Command::new(bin("apex-actor"))
+            .args(["--connect", &endpoint, "--run-id", id.trim(), "--relay"])
+            .arg("--run-dir")
+            .arg(dir.path().join("relay"))
+            .arg("--file-sd-dir")
+            .arg(&targets)
+            .env("RUST_LOG", "warn"),
+    );
 
     // Every process of the run, found through the file_sd directory and up.
-    let roles = ["replay", "learner", "actor-0", "actor-1"];
+    let roles = ["replay", "learner", "actor-0", "actor-1", "relay"];
     wait_for(
         "Prometheus to scrape the run",
         Duration::from_secs(120),
@@ -202,7 +218,43 @@ fn every_series_the_rules_read_exists_on_a_live_run_scraped_through_file_sd() {
         }
     }
 
+    // Every query of every panel gives a series: the run's directory name for $run, its id
+    // for $run_id, every actor for $actor.
+    let dashboard: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("deploy/grafana/dashboards/apex.json")).unwrap(),
+    )
+    .unwrap();
+    let fill = |q: &str| {
+        q.replace("$run_id", id.trim())
+            .replace("$run", "run")
+            .replace("$actor", ".*")
+    };
+    let panels = dashboard["panels"].as_array().unwrap();
+    let queries: Vec<(String, String)> = panels
+        .iter()
+        .flat_map(|p| {
+            let title = p["title"].as_str().unwrap_or_default().to_string();
+            let targets = p["targets"].as_array().cloned().unwrap_or_default();
+            targets
+                .into_iter()
+                .map(move |t| (title.clone(), fill(t["expr"].as_str().unwrap())))
+        })
+        .collect();
+    assert!(queries.len() >= 20, "{}", queries.len());
+    for (title, q) in &queries {
+        let what = format!("a series of panel {title:?}: {q}");
+        wait_for(&what, Duration::from_secs(60), || {
+            (series(addr, q) > 0).then_some(())
+        });
+    }
+    for v in dashboard["templating"]["list"].as_array().unwrap() {
+        for s in selectors(&fill(v["definition"].as_str().unwrap_or_default())) {
+            assert!(series(addr, &s) > 0, "variable {}: {s}", v["name"]);
+        }
+    }
+
     // A clean stop takes every target back.
+    assert!(relay.terminate(Duration::from_secs(30)).is_some());
     assert!(launcher.terminate(Duration::from_secs(60)).is_some());
     let left: Vec<_> = std::fs::read_dir(&targets)
         .unwrap()
@@ -210,4 +262,23 @@ fn every_series_the_rules_read_exists_on_a_live_run_scraped_through_file_sd() {
         .map(|e| e.path())
         .collect();
     assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn the_readme_lists_every_dashboard_panel_with_its_promql() {
+    let readme = std::fs::read_to_string(repo().join("README.md")).unwrap();
+    let dashboard: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("deploy/grafana/dashboards/apex.json")).unwrap(),
+    )
+    .unwrap();
+    for p in dashboard["panels"].as_array().unwrap() {
+        for t in p["targets"].as_array().into_iter().flatten() {
+            let expr = t["expr"].as_str().unwrap().replace('|', "\\|");
+            assert!(
+                readme.contains(&format!("`{expr}`")),
+                "{}: {expr}",
+                p["title"]
+            );
+        }
+    }
 }

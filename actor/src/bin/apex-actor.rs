@@ -35,7 +35,8 @@ struct Args {
     #[arg(long)]
     metrics_port: Option<u16>,
     /// With --connect: also write this actor's Prometheus target group to
-    /// DIR/<dir-name>-<actor|relay>.json, the directory a `file_sd` glob of this host reads.
+    /// DIR/<run-id>-<dir-name>-<actor|relay>.json, the directory a `file_sd` glob of this host
+    /// reads.
     #[arg(long, requires = "connect")]
     file_sd_dir: Option<PathBuf>,
     /// zenoh endpoint(s) of a run on another host, e.g. tcp/192.168.1.10:7447 (repeatable):
@@ -114,7 +115,8 @@ fn main() -> Result<ExitCode> {
     };
     let run = RunDir::open(dir)?;
     let run_id = run_args.run_id()?;
-    let _endpoint = run_args.serve(&metrics, &run.section("metrics")?, &format!("actor-{id}"))?;
+    let role = format!("actor-{id}");
+    let _endpoint = run_args.serve(&metrics, &run.section("metrics")?, &role, &run_id)?;
     let mut actor = ActorProcess::new(
         &run,
         &run_id,
@@ -164,7 +166,8 @@ fn remote(
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let role = if args.relay { "relay" } else { "actor" };
     let port = args.metrics_port.unwrap_or(0);
-    let _endpoint = process::serve_metrics(metrics, &dir, role, port, args.file_sd_dir.as_deref())?;
+    let sd = args.file_sd_dir.as_deref();
+    let _endpoint = process::serve_metrics(metrics, &dir, role, &run_id, port, sd)?;
     let tls = match (&args.ca, &args.cert, &args.key) {
         (Some(ca), Some(cert), Some(key)) => Some(TlsFiles {
             ca: ca.clone(),

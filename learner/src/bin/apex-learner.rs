@@ -57,7 +57,7 @@ fn learn(Args { run: args, resume }: Args) -> Result<()> {
         let device = apex_nets::device(cfg.device)?;
         (Agent::new(&cfg, d, a, device), TrainState::default())
     };
-    let _endpoint = args.serve(&metrics, &dir.section("metrics")?, "learner")?;
+    let _endpoint = args.serve(&metrics, &dir.section("metrics")?, "learner", &run_id)?;
     let (mut replay, mut broadcast, progress) = apex_learner::remote::connect(
         &run_id,
         &dir.section("transport")?,

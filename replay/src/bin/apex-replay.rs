@@ -84,7 +84,7 @@ fn main() -> Result<()> {
     let (d, a) = (run.spec.obs_dim(), run.spec.act_dim());
     let mut server = Server::new(&run_id, &cfg, &run, seed, &metrics, resume)
         .context("starting the replay server")?;
-    let _endpoint = args.serve(&metrics, &run.section("metrics")?, "replay")?;
+    let _endpoint = args.serve(&metrics, &run.section("metrics")?, "replay", &run_id)?;
     tracing::info!(
         run = run_id.as_str(),
         obs_dim = d,
