@@ -126,9 +126,7 @@ impl PrioritizedReplay {
     /// Bytes a full replay of `capacity` takes (its records and its sum tree): what
     /// [`PrioritizedReplay::new`] checks against the memory available.
     pub fn bytes_when_full(capacity: usize, obs_dim: usize, act_dim: usize) -> u64 {
-        (capacity as u64)
-            .saturating_mul(crate::storage::record_bytes(obs_dim, act_dim))
-            .saturating_add(PriorityTree::bytes(capacity))
+        crate::storage::bytes_when_full(capacity, obs_dim, act_dim, PriorityTree::bytes(capacity))
     }
 
     pub fn new(

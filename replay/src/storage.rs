@@ -48,9 +48,7 @@ impl Storage {
             return Err(ReplayError::ZeroCapacity);
         }
         let record = record_bytes(obs_dim, act_dim);
-        let need = (capacity as u64)
-            .saturating_mul(record)
-            .saturating_add(index_bytes);
+        let need = bytes_when_full(capacity, obs_dim, act_dim, index_bytes);
         if let Some(available) = crate::memory::available()
             && need > available
         {
@@ -199,6 +197,18 @@ fn record_len(obs_dim: usize, act_dim: usize) -> usize {
 
 pub(crate) fn record_bytes(obs_dim: usize, act_dim: usize) -> u64 {
     (record_len(obs_dim, act_dim) * size_of::<f32>()) as u64
+}
+
+/// Bytes of `capacity` records and the `index_bytes` kept beside them.
+pub(crate) fn bytes_when_full(
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    index_bytes: u64,
+) -> u64 {
+    (capacity as u64)
+        .saturating_mul(record_bytes(obs_dim, act_dim))
+        .saturating_add(index_bytes)
 }
 
 /// One transition as a one-row batch (tests write rows one at a time).
